@@ -1,0 +1,24 @@
+"""jaxfin: a differentiable JAX simulator of a piezoelectric smart projectile fin under
+CGT model reference adaptive control (Mani, Singh, Parimi, Yim, Trabia)."""
+
+import jax as _jax
+
+# float64 everywhere: the model spans 1e-10 m/V to 1e10 Pa and is stiff. This must run
+# before any jaxfin array is created (module-level defaults below create arrays).
+_jax.config.update("jax_enable_x64", True)
+
+from ._aero import AeroPoint as AeroPoint, AeroPolynomial as AeroPolynomial
+from ._beam import Beam as Beam, FEModel as FEModel, SectionProperties as SectionProperties
+from ._closed_loop import ClosedLoop as ClosedLoop, Solution as Solution
+from ._control import CGTController as CGTController, ReferenceModel as ReferenceModel
+from ._modal import (
+    ModalModel as ModalModel,
+    SPRCertificate as SPRCertificate,
+    modal_model as modal_model,
+    spr_certificate as spr_certificate,
+)
+from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOptions, simulate as simulate
+from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
+from ._validate import JaxfinWarning as JaxfinWarning
+
+__version__ = "0.1.0"

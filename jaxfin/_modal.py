@@ -1,0 +1,135 @@
+"""Modal model (eqs 15-19) and the strict-positive-realness certificate (eqs 24-28).
+
+MODEL.md §4-5. The generalized symmetric eigenproblem K_m v = ω² M v is solved through the
+Cholesky factor of M, so it runs under `jit` and is differentiable (distinct eigenvalues).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._aero import AeroPoint
+from ._beam import FEModel
+from ._validate import warn
+
+_Modes = Float[Array, " 2n"]
+
+
+class ModalModel(eqx.Module):
+    """η̈_i = −2ζ_iω_i η̇_i − ω_i² η_i + b_{1i} u + d_i,  θ = C_0 η  (eq 18-19).
+
+    Modes are sorted by ω². Eigenvector signs are fixed so that c_{0i} ≥ 0 (the sign is
+    arbitrary in the eigenproblem; c_{0i}·b_{1i} does not depend on it).
+
+    **Fields:**
+    - `omega_sq`: ω_i² [rad²/s²]; a non-positive value means the aerodynamic stiffness p_a
+      overwhelms the structure (an unstable plant).
+    - `zeta`: modal damping ratios ζ_i [-].
+    - `b1`: Vᵀ B0, modal input gains [√kg·m/(s²·V)·…] (mass-normalized modal units).
+    - `c0`: e*ᵀV/L, fin angle per unit modal coordinate [rad per modal unit].
+    - `ba`: Vᵀ e*/L, modal gains of the aerodynamic moment [per N·m·s²].
+    - `m_a0`: aerodynamic moment at θ = 0 [N·m]; the disturbance is d = ba·m_a0.
+    - `V`: (2n, 2n) mass-normalized eigenvectors, q = V η.
+    """
+
+    omega_sq: _Modes
+    zeta: _Modes
+    b1: _Modes
+    c0: _Modes
+    ba: _Modes
+    m_a0: Float[Array, ""]
+    V: Float[Array, "2n 2n"]
+
+    @property
+    def omega(self) -> _Modes:
+        """Natural frequencies ω_i [rad/s] (0 for a non-positive ω²)."""
+        return jnp.sqrt(jnp.clip(self.omega_sq, 0.0))
+
+    @property
+    def d(self) -> _Modes:
+        """Aerodynamic disturbance d = Vᵀ B_a m_a0 of eq (18)."""
+        return self.ba * self.m_a0
+
+    @property
+    def stable(self) -> Bool[Array, ""]:
+        return jnp.all(self.omega_sq > 0)
+
+
+def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
+    """Modal decomposition of the aero-stiffened FE model (eqs 16-18).
+
+    K_m = K − (p_a/L²)·e* e*ᵀ (eq 16, MODEL.md §3) is symmetric, so K_m v = ω² M v is a
+    symmetric-definite problem: with M = R Rᵀ, R⁻¹ K_m R⁻ᵀ = U Λ Uᵀ and V = R⁻ᵀ U, which
+    gives Vᵀ M V = I and V⁻¹ = Vᵀ M.
+    """
+    n_dof = fe.M.shape[0]
+    tip = fe.tip
+    e_star = jnp.zeros(n_dof).at[tip].set(1.0)
+    K_m = fe.K - (aero.p_a / fe.L**2) * jnp.outer(e_star, e_star)
+    R = jnp.linalg.cholesky(fe.M)
+    solve_R = lambda X: jax.scipy.linalg.solve_triangular(R, X, lower=True)
+    A = solve_R(solve_R(K_m).T).T
+    A = 0.5 * (A + A.T)
+    lam, U = jnp.linalg.eigh(A)
+    V = jax.scipy.linalg.solve_triangular(R.T, U, lower=False)
+    # Fix the arbitrary eigenvector sign: tip displacement component non-negative.
+    sign = jnp.where(V[tip] < 0, -1.0, 1.0)
+    V = V * sign[None, :]
+    b1 = V.T @ fe.B0
+    c0 = V[tip] / fe.L
+    ba = V[tip] / fe.L  # Vᵀ B_a with B_a = e*/L (eq 15)
+    zeta = jnp.broadcast_to(jnp.asarray(zeta, dtype=jnp.float64), lam.shape)
+    return ModalModel(omega_sq=lam, zeta=zeta, b1=b1, c0=c0, ba=ba, m_a0=aero.m_a0, V=V)
+
+
+class SPRCertificate(eqx.Module):
+    """Modal SPR test of y = θ̇ + μθ (eqs 24-28, MODEL.md §5).
+
+    Each term c_{0i}b_{1i}(s + μ)/(s² + 2ζ_iω_i s + ω_i²) is SPR iff c_{0i}b_{1i} > 0 and
+    0 < μ < 2ζ_iω_i, and a sum of SPR terms is SPR.
+
+    **Fields:**
+    - `mu`: the output weight μ tested [1/s].
+    - `mu_star`: μ* = min_i 2ζ_iω_i [1/s].
+    - `c0b1`: c_{0i}b_{1i} per mode [rad/(s²·V)].
+    - `margin`: μ* − μ [1/s]; positive when μ is inside the SPR range.
+    - `stable`: all ω_i² > 0.
+    - `ok`: the verdict: stable, every c_{0i}b_{1i} > 0 and 0 < μ < μ*.
+    """
+
+    mu: Float[Array, ""]
+    mu_star: Float[Array, ""]
+    c0b1: _Modes
+    margin: Float[Array, ""]
+    stable: Bool[Array, ""]
+    ok: Bool[Array, ""]
+
+
+def spr_certificate(modal: ModalModel, mu) -> SPRCertificate:
+    mu = jnp.asarray(mu, dtype=jnp.float64)
+    mu_star = jnp.min(2.0 * modal.zeta * modal.omega)
+    c0b1 = modal.c0 * modal.b1
+    margin = mu_star - mu
+    stable = modal.stable
+    ok = stable & jnp.all(c0b1 > 0) & (margin > 0) & (mu > 0)
+    return SPRCertificate(mu=mu, mu_star=mu_star, c0b1=c0b1, margin=margin, stable=stable, ok=ok)
+
+
+def warn_if_unsafe(cert: SPRCertificate) -> None:
+    """Warn (never raise) with numbers when the certificate fails. Concrete values only."""
+    if isinstance(cert.ok, jax.core.Tracer):
+        return
+    if not bool(cert.stable):
+        warn("plant is unstable: a modal ω² is non-positive (the aerodynamic stiffness p_a overwhelms the beam)")
+    bad = np.flatnonzero(np.asarray(cert.c0b1) <= 0)
+    if bad.size:
+        warn(f"SPR violated: c0_i*b1_i <= 0 for modes {bad.tolist()} (values {np.asarray(cert.c0b1)[bad]})")
+    if float(cert.margin) <= 0:
+        warn(
+            f"SPR violated: mu = {float(cert.mu):.6g} >= mu* = min 2*zeta_i*omega_i = {float(cert.mu_star):.6g} "
+            f"(margin {float(cert.margin):+.3g} 1/s); the adaptive law's stability proof does not apply"
+        )

@@ -1,0 +1,107 @@
+"""A scenario: every parameter of one run, and the one-way pipeline that simulates it.
+
+parameters → beam (`Beam.assemble`) → modal model (`modal_model`) → closed loop
+(`ClosedLoop`) → solution (`simulate`) → metrics (`compute_metrics`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._aero import AeroPoint, AeroPolynomial
+from ._beam import Beam
+from ._closed_loop import ClosedLoop, Solution, make_solution
+from ._control import CGTController
+from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
+from ._solver import AbstractSolver, DiffraxSolver
+from ._validate import as_float, check_finite, check_int, check_range
+
+
+class SimulationOptions(eqx.Module):
+    """How to integrate (all static: they fix shapes and compiled code).
+
+    **Fields:**
+    - `T`: horizon [s] (paper: 10).
+    - `n_save`: number of saved instants on the uniform grid [0, T] (≥ 2).
+    - `rtol`, `atol`: step-size controller tolerances (atol in the mixed state units).
+    - `max_steps`: step budget; exhausting it is a per-solve result code, not an exception.
+    - `solver`: the time integrator (the seam of `jaxfin/_solver`).
+    """
+
+    T: float = eqx.field(default=10.0, static=True)
+    n_save: int = eqx.field(default=1001, static=True)
+    rtol: float = eqx.field(default=1e-7, static=True)
+    atol: float = eqx.field(default=1e-9, static=True)
+    max_steps: int = eqx.field(default=100_000, static=True)
+    solver: AbstractSolver = DiffraxSolver()
+
+    def __check_init__(self):
+        check_range("simulation.T", self.T, low=0.0)
+        check_int("simulation.n_save", self.n_save, low=2)
+        check_range("simulation.rtol", self.rtol, low=0.0, high=1.0)
+        check_range("simulation.atol", self.atol, low=0.0)
+        check_int("simulation.max_steps", self.max_steps, low=1)
+
+    @property
+    def ts(self) -> Float[Array, " n_save"]:
+        return jnp.linspace(0.0, self.T, self.n_save)
+
+
+class Scenario(eqx.Module):
+    """One simulation: structure, aerodynamics, controller, command and options.
+
+    Defaults reproduce the paper's Section IV case at α = −10°. `aero` is the aerodynamic
+    point actually simulated; `Scenario.paper(alpha_deg)` and the scenario files derive it
+    from `aero_poly` at `alpha_deg` unless m_a0 / p_a are given directly.
+
+    **Fields:** `beam`, `alpha_deg` [deg], `aero_poly`, `aero`, `controller`, `options`.
+    """
+
+    beam: Beam = Beam()
+    alpha_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
+    aero_poly: AeroPolynomial = AeroPolynomial()
+    aero: AeroPoint = AeroPolynomial()(-10.0)
+    controller: CGTController = CGTController()
+    options: SimulationOptions = SimulationOptions()
+
+    def __check_init__(self):
+        check_finite("aero.alpha_deg", self.alpha_deg)
+
+    @classmethod
+    def paper(cls, alpha_deg: float = -10.0, theta_cmd_deg: float = 10.0, **options) -> "Scenario":
+        """The paper's case (Section IV-A) at one angle of attack."""
+        poly = AeroPolynomial()
+        return cls(
+            alpha_deg=alpha_deg,
+            aero_poly=poly,
+            aero=poly(alpha_deg),
+            controller=CGTController(theta_cmd=math.radians(theta_cmd_deg)),
+            options=SimulationOptions(**options),
+        )
+
+    def modal(self) -> ModalModel:
+        """beam → FE → modal model (eqs 12-19)."""
+        return modal_model(self.beam.assemble(), self.aero, self.beam.zeta)
+
+    def spr(self) -> SPRCertificate:
+        return spr_certificate(self.modal(), self.controller.mu)
+
+    def closed_loop(self) -> ClosedLoop:
+        return ClosedLoop(plant=self.modal(), controller=self.controller)
+
+
+@eqx.filter_jit
+def simulate(scenario: Scenario) -> Solution:
+    """Simulate one scenario on its save grid. Pure and jittable; `vmap` it for batches.
+
+    Numerical failure does not raise: see `Solution.result` / `Solution.ok`.
+    """
+    cl = scenario.closed_loop()
+    opts = scenario.options
+    ts = opts.ts
+    raw = opts.solver.solve(cl, cl.init(), ts, rtol=opts.rtol, atol=opts.atol, max_steps=opts.max_steps)
+    return make_solution(cl, ts, raw.ys, raw.result, raw.num_steps, raw.num_rejected)

@@ -1,0 +1,4 @@
+"""Time integration of the closed loop: one seam, several solvers (see base.py)."""
+
+from .base import AbstractSolver as AbstractSolver, RawSolution as RawSolution
+from .diffrax_solver import DiffraxSolver as DiffraxSolver

@@ -1,0 +1,45 @@
+"""Plain diffrax: any diffrax solver with a PID step-size controller."""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+
+from .base import AbstractSolver, RawSolution
+
+
+class DiffraxSolver(AbstractSolver):
+    """`diffrax.diffeqsolve` with an adaptive PID controller.
+
+    The default, `Kvaerno5` (ESDIRK, L-stable), handles both stiffnesses of the loop: modal
+    frequencies up to ~3e4 rad/s and the fast adaptive feedback (ν̂₁·Σc₀b₁ up to ~1e4 1/s).
+    Gradients use diffrax's recursive checkpoint adjoint.
+
+    **Fields:** `solver` (a diffrax solver), `adjoint` (a diffrax adjoint),
+    `dt0` initial step [s].
+    """
+
+    solver: diffrax.AbstractSolver = diffrax.Kvaerno5()
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint()
+    dt0: float = eqx.field(default=1e-6, static=True)
+
+    def solve(self, closed_loop, y0, ts, *, rtol, atol, max_steps) -> RawSolution:
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, args: closed_loop(t, y)),
+            self.solver,
+            t0=ts[0],
+            t1=ts[-1],
+            dt0=self.dt0,
+            y0=y0,
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            adjoint=self.adjoint,
+            max_steps=max_steps,
+            throw=False,
+        )
+        return RawSolution(
+            ys=sol.ys,
+            result=sol.result,
+            num_steps=sol.stats["num_accepted_steps"],
+            num_rejected=sol.stats["num_rejected_steps"],
+        )

@@ -1,0 +1,105 @@
+"""Input checks that run before any tracing.
+
+Every check names the parameter, the value given and the valid range. Checks act only on
+concrete values: inside `jit`/`vmap` the values are tracers and were (or will be) checked at
+the edge where they entered, e.g. when a scenario file or a sweep distribution was read.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class JaxfinWarning(UserWarning):
+    """A legal but dangerous condition (e.g. SPR violated, unstable plant)."""
+
+
+def warn(msg: str) -> None:
+    warnings.warn(msg, JaxfinWarning, stacklevel=3)
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def as_float(x: Any) -> jax.Array:
+    """Converter for float leaves: float64 arrays (x64 is enabled on import of jaxfin)."""
+    if isinstance(x, (str, bytes)) or (isinstance(x, (list, tuple)) and any(isinstance(v, str) for v in x)):
+        raise TypeError(f"expected a number, got {x!r}")
+    if isinstance(x, bool):
+        raise TypeError(f"expected a number, got the boolean {x!r}")
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def _values(x: Any) -> np.ndarray | None:
+    if not _is_concrete(x):
+        return None
+    try:
+        return np.asarray(x, dtype=float).ravel()
+    except (TypeError, ValueError):
+        return None
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def check_range(
+    name: str,
+    x: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = True,
+    high_open: bool = True,
+) -> None:
+    """Raise `ValueError` unless every element of `x` is finite and inside the range."""
+    vals = _values(x)
+    if vals is None:
+        return
+    lo = "(" if low_open else "["
+    hi = ")" if high_open else "]"
+    rng = f"{lo}{_fmt(low) if low is not None else '-inf'}, {_fmt(high) if high is not None else 'inf'}{hi}"
+    for v in vals:
+        bad = not math.isfinite(v)
+        if low is not None:
+            bad |= v <= low if low_open else v < low
+        if high is not None:
+            bad |= v >= high if high_open else v > high
+        if bad:
+            shown = _fmt(v) if vals.size == 1 else f"{_fmt(v)} (in {np.array2string(vals, precision=4)})"
+            raise ValueError(f"{name} = {shown} is invalid: must be finite and in {rng}")
+
+
+def check_positive(name: str, x: Any) -> None:
+    check_range(name, x, low=0.0)
+
+
+def check_finite(name: str, x: Any) -> None:
+    check_range(name, x)
+
+
+def check_int(name: str, x: Any, *, low: int | None = None, high: int | None = None) -> None:
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+        raise TypeError(f"{name} = {x!r} is invalid: must be an integer")
+    if (low is not None and x < low) or (high is not None and x > high):
+        rng = f"[{low if low is not None else '-inf'}, {high if high is not None else 'inf'}]"
+        raise ValueError(f"{name} = {x} is invalid: must be an integer in {rng}")
+
+
+def check_shape(name: str, x: Any, shapes: tuple[tuple[int, ...], ...]) -> None:
+    shape = tuple(jnp.shape(x))
+    if shape not in shapes:
+        want = " or ".join(str(s) for s in shapes)
+        raise ValueError(f"{name} has shape {shape}: must have shape {want}")
+
+
+def check_choice(name: str, x: Any, choices: tuple[str, ...]) -> None:
+    if x not in choices:
+        raise ValueError(f"{name} = {x!r} is invalid: must be one of {', '.join(map(repr, choices))}")
