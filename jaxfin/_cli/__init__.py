@@ -1,0 +1,49 @@
+"""The `jaxfin` command. Each subcommand lives in its own module with `add_parser` and `run`.
+
+Exit codes: 0 success; 1 a run finished but some solve failed (see its output); 2 bad input
+(one line naming the parameter, the value and what is valid; `--debug` shows the traceback);
+130 interrupted (Ctrl-C; finished work is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Subcommand modules, in the order `jaxfin --help` lists them.
+COMMANDS = ("reproduce", "simulate", "modal")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxfin",
+        description="Differentiable simulator of a piezoelectric smart fin under CGT adaptive control.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        module = importlib.import_module(f"{__name__}.{name}")
+        p = module.add_parser(sub)
+        p.set_defaults(_run=module.run)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks on errors")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("jaxfin: interrupted; finished work is kept (use --resume where offered)", file=sys.stderr)
+        return 130
+    except (ValueError, TypeError, OSError) as e:
+        if getattr(args, "debug", False):
+            raise
+        print(f"jaxfin {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

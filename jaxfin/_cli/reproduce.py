@@ -1,0 +1,101 @@
+"""`jaxfin reproduce`: the paper's Figs 2-3 (θ_cmd = 10°, α = ∓10°, T = 10 s, paper gains)."""
+
+from __future__ import annotations
+
+import time
+
+from ._common import add_out, out_dir, print_table
+
+# What the paper reports (Section IV-A) and what MODEL.md §7 expects of this model.
+PAPER_REPORTED = {-10.0: "~1800 V", 10.0: "just above 2000 V"}
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Figs 2-3 (summary.json + one PNG per case)",
+        description="Simulate the paper's two cases (fin angle command 10°, angle of attack −10° and +10°, "
+        "T = 10 s, Γ = 5e6·I, μ = 0.5, ν̂(0) = (−10, 0, 0)) and write summary.json and fig_alpha_*.png.",
+    )
+    add_out(p)
+    p.add_argument("--alpha", type=float, nargs="+", default=[-10.0, 10.0], metavar="DEG", help="angles of attack [deg]")
+    return p
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from .._io import scenario_to_dict, write_json
+    from .._metrics import compute_metrics, metrics_to_dict
+    from .._modal import warn_if_unsafe
+    from .._plot import plot_case
+    from .._scenario import Scenario, simulate
+
+    out = out_dir(args.out)
+    cases, rows, status = [], [], 0
+    for alpha in args.alpha:
+        sc = Scenario.paper(alpha_deg=alpha)
+        cert = sc.spr()
+        warn_if_unsafe(cert)
+        t0 = time.perf_counter()
+        sol = simulate(sc)
+        sol.theta.block_until_ready()
+        wall = time.perf_counter() - t0
+        m = metrics_to_dict(compute_metrics(sol))
+        if not bool(sol.ok):
+            status = 1
+        fig = out / f"fig_alpha_{alpha:+g}.png"
+        plot_case(sol, fig, title=f"Adaptive control: fin angle command 10°, angle of attack {alpha:+g}°")
+        case = {
+            "alpha_deg": alpha,
+            "theta_cmd_deg": 10.0,
+            "theta_at_6s_deg": m["theta_6s_deg"],
+            "theta_final_deg": m["theta_final_deg"],
+            "settling_time_s": m["settling_time"],
+            "peak_voltage_V": m["peak_voltage"],
+            "final_voltage_V": m["final_voltage"],
+            "mu_star": float(cert.mu_star),
+            "spr_margin": float(cert.margin),
+            "spr_ok": bool(cert.ok),
+            "omega_rad_s": np.asarray(sc.modal().omega).tolist(),
+            "solver_ok": bool(sol.ok),
+            "num_steps": int(sol.num_steps),
+            "wall_time_s": wall,
+            "figure": fig.name,
+            "metrics": m,
+            "scenario": scenario_to_dict(sc),
+        }
+        cases.append(case)
+        rows.append(
+            [
+                f"{alpha:+g}",
+                f"{m['theta_6s_deg']:.3f}",
+                f"{m['theta_final_deg']:.3f}",
+                f"{m['settling_time']:.2f}",
+                f"{m['peak_voltage']:.0f}",
+                f"{m['final_voltage']:.0f}",
+                PAPER_REPORTED.get(alpha, "-"),
+                f"{float(cert.mu_star):.4f}",
+                f"{float(cert.margin):+.4f}",
+            ]
+        )
+    write_json(
+        out / "summary.json",
+        {
+            "paper_reported": {
+                "convergence": "fin angle converges in less than 6 s",
+                "voltage": {"-10": "around 1800 V", "+10": "just above 2000 V"},
+                "modal_overshoot": "none",
+            },
+            "cases": cases,
+        },
+    )
+    print("jaxfin reproduce: θ_cmd = 10°, T = 10 s, 'paper' reference reading (MODEL.md §6)")
+    print_table(
+        rows,
+        ["alpha[deg]", "θ(6s)[deg]", "θ(T)[deg]", "t_settle[s]", "peak|u|[V]", "u(T)[V]", "paper u", "mu*", "SPR margin"],
+    )
+    print("paper: 'converges in less than 6 s'. The ~1.19 kV static voltage of this model vs the paper's")
+    print("1.8-2.0 kV is a documented, unexplained gap (README, 'Gap to the paper').")
+    print(f"wrote {out / 'summary.json'} and {len(cases)} figures")
+    return status

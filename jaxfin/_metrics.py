@@ -1,0 +1,109 @@
+"""Closed-loop performance metrics, computed on the save grid of a `Solution`.
+
+All metrics are jittable, vmappable and (almost everywhere) differentiable; integrals use the
+trapezoidal rule on the save grid, so choose `n_save` fine enough for the quantity wanted.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._closed_loop import Solution
+
+_S = Float[Array, ""]
+
+
+class Metrics(eqx.Module):
+    """**Fields** (angles in degrees where the name says `_deg`, else SI):
+    - `settling_time`: last time θ is outside the 2 % band |θ − θ_cmd| ≤ 0.02|θ_cmd| [s]
+      (T if it never settles, 0 if never outside).
+    - `rise_time`: 10 % → 90 % of θ_cmd [s] (NaN-free: T when not reached).
+    - `overshoot`: max(θ − θ_cmd)/|θ_cmd| ·100, floored at 0 [%].
+    - `theta_6s_deg`, `theta_final_deg`: θ at 6 s (interpolated) and at T [deg].
+    - `peak_voltage`: max |u| [V]; `final_voltage`: u(T) [V].
+    - `ise_theta`, `iae_theta`: ∫(θ − θ_cmd)² dt [rad²·s], ∫|θ − θ_cmd| dt [rad·s].
+    - `ise_ref`: ∫(θ − θ_ref)² dt [rad²·s], tracking error of the reference angle trajectory.
+    - `ise_y`, `iae_y`: ∫ỹ² dt [rad²/s], ∫|ỹ| dt [rad].
+    - `ise_u`: ∫u² dt [V²·s].
+    - `peak_modal` (2n,): max_t |η_i(t)| per mode [modal units].
+    """
+
+    settling_time: _S
+    rise_time: _S
+    overshoot: _S
+    theta_6s_deg: _S
+    theta_final_deg: _S
+    peak_voltage: _S
+    final_voltage: _S
+    ise_theta: _S
+    iae_theta: _S
+    ise_ref: _S
+    ise_y: _S
+    iae_y: _S
+    ise_u: _S
+    peak_modal: Float[Array, " 2n"]
+
+
+SCALAR_METRICS = tuple(f for f in Metrics.__dataclass_fields__ if f != "peak_modal")
+
+
+def _trapz(f, t):
+    return jnp.sum(0.5 * (f[1:] + f[:-1]) * jnp.diff(t))
+
+
+def _first_crossing(t, x, level):
+    """First time x(t) ≥ level, linearly interpolated; t[-1] if never."""
+    above = x >= level
+    i = jnp.argmax(above)
+    i0 = jnp.maximum(i - 1, 0)
+    frac = jnp.clip((level - x[i0]) / jnp.where(x[i] != x[i0], x[i] - x[i0], 1.0), 0.0, 1.0)
+    t_cross = jnp.where(i > 0, t[i0] + frac * (t[i] - t[i0]), t[0])
+    return jnp.where(jnp.any(above), t_cross, t[-1])
+
+
+def settling_time(t, theta, theta_cmd, band: float = 0.02):
+    """Last exit from the band |θ − θ_cmd| ≤ band·|θ_cmd|, linearly interpolated."""
+    err = jnp.abs(theta - theta_cmd) - band * jnp.abs(theta_cmd)
+    outside = err > 0
+    # Index of the last sample outside the band.
+    idx = jnp.arange(t.shape[0])
+    last = jnp.max(jnp.where(outside, idx, -1))
+    nxt = jnp.minimum(last + 1, t.shape[0] - 1)
+    frac = jnp.clip(err[last] / jnp.where(err[last] != err[nxt], err[last] - err[nxt], 1.0), 0.0, 1.0)
+    t_exit = t[last] + frac * (t[nxt] - t[last])
+    return jnp.where(last < 0, t[0], jnp.where(last == t.shape[0] - 1, t[-1], t_exit))
+
+
+def compute_metrics(sol: Solution) -> Metrics:
+    t, th, cmd = sol.t, sol.theta, sol.theta_cmd
+    e = th - cmd
+    sgn = jnp.where(cmd >= 0, 1.0, -1.0)
+    frac = sgn * th / jnp.where(cmd != 0, jnp.abs(cmd), 1.0)  # progress toward the command
+    rise = _first_crossing(t, frac, 0.9) - _first_crossing(t, frac, 0.1)
+    return Metrics(
+        settling_time=settling_time(t, th, cmd),
+        rise_time=rise,
+        overshoot=jnp.maximum(jnp.max(frac) - 1.0, 0.0) * 100.0,
+        theta_6s_deg=jnp.rad2deg(jnp.interp(jnp.minimum(6.0, t[-1]), t, th)),
+        theta_final_deg=jnp.rad2deg(th[-1]),
+        peak_voltage=jnp.max(jnp.abs(sol.u)),
+        final_voltage=sol.u[-1],
+        ise_theta=_trapz(e**2, t),
+        iae_theta=_trapz(jnp.abs(e), t),
+        ise_ref=_trapz((th - sol.theta_ref) ** 2, t),
+        ise_y=_trapz(sol.y_tilde**2, t),
+        iae_y=_trapz(jnp.abs(sol.y_tilde), t),
+        ise_u=_trapz(sol.u**2, t),
+        peak_modal=jnp.max(jnp.abs(sol.eta), axis=0),
+    )
+
+
+def metrics_to_dict(m: Metrics) -> dict:
+    """Plain floats (and a list for `peak_modal`), for JSON."""
+    import numpy as np
+
+    out = {k: float(np.asarray(getattr(m, k))) for k in SCALAR_METRICS}
+    out["peak_modal"] = np.asarray(m.peak_modal).tolist()
+    return out
