@@ -1,0 +1,410 @@
+"""Uncertain parameters: distributions, deterministic sampling, and mapping into a `Scenario`.
+
+A sweep file is a scenario TOML plus an `[uncertain]` table with one entry per uncertain
+parameter. Each entry is an inline table with a `dist` key and the distribution's
+parameters, given **absolutely** (in the parameter's own unit) or **relative to the
+nominal** value x₀ that the scenario's other tables give:
+
+| `dist` | keys (absolute)            | keys (relative)                  | notes |
+|---|---|---|---|
+| `"uniform"`     | `low`, `high`                  | `rel_low`, `rel_high`            | both bounds required, low < high |
+| `"normal"`      | `mean` (optional), `std`       | `rel_mean`, `rel_std`            | mean defaults to x₀ |
+| `"lognormal"`   | `median` (optional), `sigma`   | `rel_median`                     | X = median·exp(σ·Z); median defaults to x₀; σ is the std of ln X (≈ the relative std for small σ) |
+| `"truncnormal"` | `mean`, `std`, `low`, `high`   | `rel_mean`, `rel_std`, `rel_low`, `rel_high` | a normal restricted to [low, high]; a missing bound is ±∞; mean defaults to x₀ |
+
+Relative keys are fractions of |x₀|: a location `rel_low = r` means x₀ + r·|x₀| (so
+`rel_low = -0.2, rel_high = 0.2` is x₀ ± 20 %, also for a negative x₀ such as α = −10°),
+and `rel_std = s` means std = s·|x₀|. A key and its `rel_` twin are exclusive. Examples:
+
+```toml
+[uncertain]
+zeta = { dist = "uniform", low = 0.003, high = 0.008 }
+p_a  = { dist = "normal", rel_std = 0.2 }
+E_b  = { dist = "truncnormal", rel_std = 0.05, rel_low = -0.15, rel_high = 0.15 }
+J_f  = { dist = "lognormal", sigma = 0.1 }
+```
+
+**Parameters** (`PARAMETERS`, with units): `zeta` (all modes get the sampled value),
+`p_a`, `m_a0`, `alpha_deg`, `E_b`, `E_p`, `rho_b`, `rho_p`, `h_b`, `h_p`, `b`, `L`, `d31`,
+`J_f` (beam/aero tables) and `mu` (controller). Sampling `alpha_deg` recomputes `p_a` and
+`m_a0` from the scenario's `aero_poly` at the sampled α, unless those are sampled too.
+Samples outside a parameter's valid range (e.g. a normal E_b < 0) are not clipped: the
+sweep marks them `invalid_sample`. Bounded distributions must lie inside the valid range
+(checked when the table is read); unbounded ones warn if more than 1e-6 of their mass is
+outside it.
+
+**Determinism.** Sample i, parameter p is drawn from
+`fold_in(fold_in(key, i), PARAMETERS.index(p))`: a sample depends only on the seed, its
+index and its own distribution, never on the chunk size, the device count, the batch
+composition or which other parameters are uncertain. (Append new parameters at the end of
+`PARAMETERS`; reordering would change every sweep.)
+
+The public pieces, for the sweep and for the tuning's training ensembles:
+`parse_uncertain(table, scenario) -> UncertainSpec`,
+`sample_parameters(spec, key, indices) -> dict[str, Array]`,
+`apply_parameters(scenario, params) -> Scenario`,
+`nominal_parameters(scenario, names) -> dict[str, Array]`,
+`parameters_valid(params) -> Bool[Array, "..."]`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._validate import warn
+
+# name -> (unit, valid low, valid high, low closed?) ; None = unbounded. Append only.
+PARAMETERS: dict[str, tuple[str, float | None, float | None, bool]] = {
+    "zeta": ("-", 0.0, 1.0, False),
+    "p_a": ("N·m/rad", None, None, False),
+    "m_a0": ("N·m", None, None, False),
+    "alpha_deg": ("deg", None, None, False),
+    "E_b": ("Pa", 0.0, None, False),
+    "E_p": ("Pa", 0.0, None, False),
+    "rho_b": ("kg/m³", 0.0, None, False),
+    "rho_p": ("kg/m³", 0.0, None, False),
+    "h_b": ("m", 0.0, None, False),
+    "h_p": ("m", 0.0, None, False),
+    "b": ("m", 0.0, None, False),
+    "L": ("m", 0.0, None, False),
+    "d31": ("m/V", 0.0, None, False),
+    "J_f": ("kg·m²", 0.0, None, True),
+    "mu": ("1/s", 0.0, None, False),
+}
+PARAMETER_NAMES: tuple[str, ...] = tuple(PARAMETERS)
+_BEAM = ("zeta", "E_b", "E_p", "rho_b", "rho_p", "h_b", "h_p", "b", "L", "d31", "J_f")
+
+DISTRIBUTIONS = ("uniform", "normal", "lognormal", "truncnormal")
+_KEYS = {
+    "uniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "lognormal": ("median", "sigma"),
+    "truncnormal": ("mean", "std", "low", "high"),
+}
+_REQUIRED = {"uniform": ("low", "high"), "normal": ("std",), "lognormal": ("sigma",), "truncnormal": ("std",)}
+_NO_REL = ("sigma",)  # keys without a relative twin
+
+
+class Distribution(eqx.Module):
+    """One resolved (absolute) distribution. All fields static: a sweep compiles for its spec.
+
+    **Fields:** `kind` (one of `DISTRIBUTIONS`); `loc`, `scale`: uniform → low, high − low;
+    normal/truncnormal → mean, std; lognormal → ln(median), σ. `low`, `high`: the bounds of
+    `uniform` and `truncnormal` (±∞ when absent).
+    """
+
+    kind: str = eqx.field(static=True)
+    loc: float = eqx.field(static=True)
+    scale: float = eqx.field(static=True)
+    low: float = eqx.field(static=True, default=-math.inf)
+    high: float = eqx.field(static=True, default=math.inf)
+
+    def sample(self, key) -> Float[Array, ""]:
+        """One draw (float64 scalar) from `key`."""
+        if self.kind == "uniform":
+            return self.loc + self.scale * jax.random.uniform(key, dtype=jnp.float64)
+        if self.kind == "normal":
+            return self.loc + self.scale * jax.random.normal(key, dtype=jnp.float64)
+        if self.kind == "lognormal":
+            return jnp.exp(self.loc + self.scale * jax.random.normal(key, dtype=jnp.float64))
+        a = (self.low - self.loc) / self.scale
+        b = (self.high - self.loc) / self.scale
+        z = jax.random.truncated_normal(key, a, b, dtype=jnp.float64)
+        return jnp.clip(self.loc + self.scale * z, self.low, self.high)
+
+    def moments(self) -> tuple[float, float]:
+        """Analytic (mean, std) of the distribution (for checks and reports)."""
+        if self.kind == "uniform":
+            return self.loc + self.scale / 2, self.scale / math.sqrt(12.0)
+        if self.kind == "normal":
+            return self.loc, self.scale
+        if self.kind == "lognormal":
+            s2 = self.scale**2
+            m = math.exp(self.loc + s2 / 2)
+            return m, m * math.sqrt(math.expm1(s2))
+        a, b = (self.low - self.loc) / self.scale, (self.high - self.loc) / self.scale
+        phi = lambda x: 0.0 if math.isinf(x) else math.exp(-x * x / 2) / math.sqrt(2 * math.pi)
+        cdf = lambda x: 0.5 * math.erfc(-x / math.sqrt(2))
+        xphi = lambda x: 0.0 if math.isinf(x) else x * phi(x)
+        Z = cdf(b) - cdf(a)
+        mean = (phi(a) - phi(b)) / Z
+        var = 1.0 + (xphi(a) - xphi(b)) / Z - mean**2
+        return self.loc + self.scale * mean, self.scale * math.sqrt(max(var, 0.0))
+
+    def mass_outside(self, low: float | None, high: float | None) -> float:
+        """Probability of a draw outside (low, high) (None: unbounded)."""
+        cdf = lambda x: 0.5 * math.erfc(-x / math.sqrt(2))
+        if self.kind in ("uniform", "truncnormal"):
+            bad = (low is not None and self.low < low) or (high is not None and self.high > high)
+            return 1.0 if bad else 0.0
+        p = 0.0
+        if self.kind == "normal":
+            if low is not None:
+                p += cdf((low - self.loc) / self.scale)
+            if high is not None:
+                p += 1.0 - cdf((high - self.loc) / self.scale)
+        else:  # lognormal: always > 0
+            if low is not None and low > 0:
+                p += cdf((math.log(low) - self.loc) / self.scale)
+            if high is not None:
+                p += 1.0 - cdf((math.log(high) - self.loc) / self.scale) if high > 0 else 1.0
+        return p
+
+    def describe(self) -> dict:
+        """A JSON-able description (used in the sweep manifest and config hash)."""
+        d = {"dist": self.kind, "loc": self.loc, "scale": self.scale}
+        if self.kind in ("uniform", "truncnormal"):
+            d.update(low=self.low if math.isfinite(self.low) else None, high=self.high if math.isfinite(self.high) else None)
+        return d
+
+
+class UncertainSpec(eqx.Module):
+    """The validated `[uncertain]` table: parameter names (in `PARAMETERS` order) and their
+    resolved distributions, plus the nominal values the relative keys referred to."""
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    dists: tuple[Distribution, ...] = eqx.field(static=True)
+    nominal: tuple[float, ...] = eqx.field(static=True)
+
+    def __getitem__(self, name: str) -> Distribution:
+        return self.dists[self.names.index(name)]
+
+    def describe(self) -> dict:
+        return {n: {**d.describe(), "nominal": x0} for n, d, x0 in zip(self.names, self.dists, self.nominal)}
+
+
+def _did_you_mean(word: str, options) -> str:
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _scalar_nominal(scenario, name: str):
+    """The nominal value as a float, or None if it is not a scalar (a per-mode ζ)."""
+    v = _get(scenario, name)
+    try:
+        a = jnp.asarray(v)
+    except TypeError:
+        return None
+    if a.ndim == 0:
+        return float(a)
+    if a.size >= 1 and bool(jnp.all(a == a.reshape(-1)[0])):
+        return float(a.reshape(-1)[0])
+    return None
+
+
+def _get(scenario, name: str):
+    if name in _BEAM:
+        return getattr(scenario.beam, name)
+    if name in ("p_a", "m_a0"):
+        return getattr(scenario.aero, name)
+    if name == "alpha_deg":
+        return scenario.alpha_deg
+    if name == "mu":
+        return scenario.controller.mu
+    raise KeyError(name)
+
+
+def _number(where: str, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{where}.{key} = {value!r} has type {type(value).__name__}: must be a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{where}.{key} = {v!r} is invalid: must be finite")
+    return v
+
+
+def _range_text(name: str) -> str:
+    _, lo, hi, closed = PARAMETERS[name]
+    return f"{'[' if closed else '('}{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'})"
+
+
+def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: str | None = None) -> Distribution:
+    """Validate one `[uncertain]` entry and resolve its relative keys against `nominal`.
+
+    **Raises:** `TypeError` / `ValueError` naming `uncertain.<name>.<key>`, the value and
+    what is valid.
+    """
+    where = where or f"uncertain.{name}"
+    if not isinstance(entry, dict):
+        raise TypeError(
+            f"{where} = {entry!r} is invalid: must be a table such as "
+            f'{{ dist = "uniform", low = ..., high = ... }} (dist one of {", ".join(DISTRIBUTIONS)})'
+        )
+    if "dist" not in entry:
+        raise ValueError(f"{where}: missing key 'dist': must be one of {', '.join(map(repr, DISTRIBUTIONS))}")
+    kind = entry["dist"]
+    if not isinstance(kind, str) or kind not in DISTRIBUTIONS:
+        raise ValueError(
+            f"{where}.dist = {kind!r} is invalid{_did_you_mean(str(kind), DISTRIBUTIONS)}: "
+            f"must be one of {', '.join(map(repr, DISTRIBUTIONS))}"
+        )
+    base = _KEYS[kind]
+    allowed = ("dist",) + base + tuple(f"rel_{k}" for k in base if k not in _NO_REL)
+    for key in entry:
+        if key not in allowed:
+            raise ValueError(
+                f"unknown key {key!r} in {where}{_did_you_mean(key, allowed)}; "
+                f"valid keys for dist = {kind!r}: {', '.join(allowed[1:])}"
+            )
+    vals: dict[str, float] = {}
+    for key in base:
+        absolute, relative = key in entry, f"rel_{key}" in entry
+        if absolute and relative:
+            raise ValueError(f"{where}: give either {key!r} or 'rel_{key}', not both")
+        if absolute:
+            vals[key] = _number(where, key, entry[key])
+        elif relative:
+            r = _number(where, f"rel_{key}", entry[f"rel_{key}"])
+            if nominal is None:
+                raise ValueError(f"{where}.rel_{key}: relative keys need a scalar nominal value of {name}; give {key!r} instead")
+            if nominal == 0.0:
+                raise ValueError(f"{where}.rel_{key}: the nominal {name} is 0, so relative keys are meaningless; give {key!r} instead")
+            vals[key] = r * abs(nominal) if key in ("std",) else nominal + r * abs(nominal)
+    for key in _REQUIRED[kind]:
+        if key not in vals:
+            twin = f" or 'rel_{key}'" if key not in _NO_REL else ""
+            raise ValueError(f"{where}: dist = {kind!r} needs {key!r}{twin}")
+    for key in ("mean", "median"):
+        if key in base and key not in vals:
+            if nominal is None:
+                raise ValueError(f"{where}: the nominal {name} is not a scalar; give {key!r}")
+            vals[key] = nominal
+    for key in ("std", "sigma"):
+        if key in vals and not vals[key] > 0:
+            raise ValueError(f"{where}.{key} = {vals[key]:.6g} is invalid: must be > 0")
+    if kind == "uniform":
+        lo, hi = vals["low"], vals["high"]
+        if not lo < hi:
+            raise ValueError(f"{where}: low = {lo:.6g} must be < high = {hi:.6g}")
+        dist = Distribution(kind=kind, loc=lo, scale=hi - lo, low=lo, high=hi)
+    elif kind == "normal":
+        dist = Distribution(kind=kind, loc=vals["mean"], scale=vals["std"])
+    elif kind == "lognormal":
+        if not vals["median"] > 0:
+            raise ValueError(f"{where}.median = {vals['median']:.6g} is invalid: a lognormal needs a median > 0")
+        dist = Distribution(kind=kind, loc=math.log(vals["median"]), scale=vals["sigma"])
+    else:
+        lo, hi = vals.get("low", -math.inf), vals.get("high", math.inf)
+        if not lo < hi:
+            raise ValueError(f"{where}: low = {lo:.6g} must be < high = {hi:.6g}")
+        mean, std = vals["mean"], vals["std"]
+        # Beyond ~8σ from the mean the truncated sampler loses accuracy (and the user most
+        # likely mistyped a bound).
+        if (lo - mean) / std > 8.0 or (hi - mean) / std < -8.0:
+            raise ValueError(
+                f"{where}: the interval [{lo:.6g}, {hi:.6g}] lies more than 8 std from mean = {mean:.6g} (std {std:.6g})"
+            )
+        dist = Distribution(kind=kind, loc=mean, scale=std, low=lo, high=hi)
+    _, vlo, vhi, closed = PARAMETERS[name]
+    p_out = dist.mass_outside(vlo, vhi)
+    if dist.kind in ("uniform", "truncnormal"):
+        bad_lo = vlo is not None and (dist.low < vlo or (dist.low == vlo and not closed))
+        bad_hi = vhi is not None and dist.high > vhi
+        if bad_lo or bad_hi:
+            raise ValueError(
+                f"{where}: the interval [{dist.low:.6g}, {dist.high:.6g}] leaves the valid range of {name}, {_range_text(name)}"
+            )
+    elif p_out > 1e-6:
+        warn(
+            f"{where}: {p_out:.3g} of the {kind} distribution lies outside the valid range of {name}, "
+            f"{_range_text(name)}; those samples are marked invalid_sample (use truncnormal or lognormal to avoid them)"
+        )
+    return dist
+
+
+def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> UncertainSpec:
+    """Validate an `[uncertain]` table against `scenario` (which gives the nominal values).
+
+    **Returns:** an `UncertainSpec` with the parameters in `PARAMETERS` order.
+
+    **Raises:** `TypeError` / `ValueError` naming the entry, the value and what is valid.
+    """
+    if not isinstance(table, dict):
+        raise TypeError(f"[uncertain] in {source} must be a table, got {table!r}")
+    if not table:
+        raise ValueError(f"[uncertain] in {source} is empty: give at least one uncertain parameter, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
+    for name in table:
+        if name not in PARAMETERS:
+            raise ValueError(
+                f"unknown uncertain parameter {name!r} in [uncertain] of {source}{_did_you_mean(name, PARAMETERS)}; "
+                f"valid: {', '.join(PARAMETER_NAMES)}"
+            )
+    names = tuple(n for n in PARAMETER_NAMES if n in table)
+    nominal = tuple(_scalar_nominal(scenario, n) for n in names)
+    dists = tuple(parse_distribution(n, table[n], x0) for n, x0 in zip(names, nominal))
+    nominal = tuple(float("nan") if x0 is None else x0 for x0 in nominal)
+    return UncertainSpec(names=names, dists=dists, nominal=nominal)
+
+
+def _draw_one(spec: UncertainSpec, key, index) -> dict[str, Array]:
+    k = jax.random.fold_in(key, index)
+    return {n: d.sample(jax.random.fold_in(k, PARAMETER_NAMES.index(n))) for n, d in zip(spec.names, spec.dists)}
+
+
+def sample_parameters(spec: UncertainSpec, key, indices: Int[Array, " n"]) -> dict[str, Float[Array, " n"]]:
+    """Draw the samples with the given global `indices` (non-negative, < 2³²).
+
+    **Arguments:** `spec` from `parse_uncertain`; `key` a `jax.random.key`; `indices`
+    (n,) integers. Sample i is the same whichever other indices are drawn with it.
+
+    **Returns:** `{name: (n,) float64}` in the parameters' own units (SI; `alpha_deg` in deg).
+    Jittable.
+    """
+    indices = jnp.asarray(indices)
+    return jax.vmap(lambda i: _draw_one(spec, key, i))(indices)
+
+
+def nominal_parameters(scenario, names) -> dict[str, Float[Array, ""]]:
+    """The scenario's own values of `names` (a per-mode ζ gives its first mode's value)."""
+    return {n: jnp.asarray(_get(scenario, n), dtype=jnp.float64).reshape(-1)[0] for n in names}
+
+
+def parameters_valid(params: dict[str, Array]) -> Bool[Array, "..."]:
+    """True where every sampled value is finite and inside its parameter's valid range."""
+    ok = jnp.asarray(True)
+    for n, v in params.items():
+        _, lo, hi, closed = PARAMETERS[n]
+        good = jnp.isfinite(v)
+        if lo is not None:
+            good &= (v >= lo) if closed else (v > lo)
+        if hi is not None:
+            good &= v < hi
+        ok = ok & good
+    return ok
+
+
+def apply_parameters(scenario, params: dict[str, Array]):
+    """Return `scenario` with the parameter values in `params` substituted (unbatched:
+    scalar values; `vmap` it for a batch). Works under `jit`/`vmap` (uses `eqx.tree_at`, so
+    no validation runs: check samples with `parameters_valid`).
+
+    A sampled `zeta` replaces every mode's ζ. A sampled `alpha_deg` recomputes `p_a` and
+    `m_a0` from `scenario.aero_poly` unless they are in `params` too.
+    """
+    for n in params:
+        if n not in PARAMETERS:
+            raise ValueError(f"unknown parameter {n!r}{_did_you_mean(n, PARAMETERS)}; valid: {', '.join(PARAMETER_NAMES)}")
+    f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
+    sc = scenario
+    beam_names = [n for n in _BEAM if n in params]
+    if beam_names:
+        sc = eqx.tree_at(
+            lambda s: [getattr(s.beam, n) for n in beam_names], sc, [f64(params[n]) for n in beam_names]
+        )
+    if "alpha_deg" in params:
+        alpha = f64(params["alpha_deg"])
+        point = sc.aero_poly(alpha)
+        sc = eqx.tree_at(lambda s: (s.alpha_deg, s.aero.p_a, s.aero.m_a0), sc, (alpha, f64(point.p_a), f64(point.m_a0)))
+    for n in ("p_a", "m_a0"):
+        if n in params:
+            sc = eqx.tree_at(lambda s: getattr(s.aero, n), sc, f64(params[n]))
+    if "mu" in params:
+        sc = eqx.tree_at(lambda s: s.controller.mu, sc, f64(params["mu"]))
+    return sc
