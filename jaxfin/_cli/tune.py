@@ -1,0 +1,110 @@
+"""`jaxfin tune`: optax tuning of μ and Γ over an uncertain ensemble → tune.json, tuning.png."""
+
+from __future__ import annotations
+
+from ._common import add_config, add_out, out_dir
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "tune",
+        help="tune mu and Gamma by gradient descent over an uncertain ensemble",
+        description="Tune the CGT gains (mu, Gamma; optionally nu0, Gamma_p) of a scenario file by differentiating "
+        "through the ODE solve (optax), over a training ensemble drawn from its [uncertain] table (the sweep's "
+        "syntax; a default ensemble if absent), under the SPR constraint mu < mu*(1 - margin) for every training "
+        "sample. The [tune] table sets the objective, weights, horizon and optimizer (see jaxfin._tune.TuneConfig). "
+        "Writes tune.json (initial/tuned gains, loss per step, held-out validation metrics before/after, SPR "
+        "margins, timings) and tuning.png.",
+    )
+    add_config(p, what="scenario + [tune] (+ [uncertain])")
+    p.add_argument("--steps", type=int, default=None, metavar="K", help="optimizer steps (overrides tune.steps)")
+    p.add_argument("--n-samples", type=int, default=None, metavar="N", help="training samples per step (overrides tune.n_samples)")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
+    add_out(p, default="jaxfin-tune")
+    return p
+
+
+def plot_tuning(result: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .._plot import STYLE
+
+    tr = result["_trajectories"]
+    t = np.asarray(tr["t"])
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6), constrained_layout=True)
+        ax = axes[0]
+        loss = np.asarray(result["loss_per_step"], dtype=float)
+        ax.plot(np.arange(loss.size), loss, "o-", ms=3, color="C0", label="training loss")
+        v0, v1 = result["validation"]["before"]["loss"], result["validation"]["after"]["loss"]
+        ax.axhline(v0, color="0.5", ls=":", lw=1, label=f"validation before {v0:.4g}")
+        ax.axhline(v1, color="C2", ls="--", lw=1, label=f"validation after {v1:.4g}")
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss (normalized)")
+        ax.set_title("(a) loss")
+        ax.legend()
+        ax = axes[1]
+        mu0, mu1 = result["initial"]["mu"], result["tuned"]["mu"]
+        ax.plot(t, np.rad2deg(tr["theta_before"]), color="0.4", lw=1.4, label=f"before (μ = {mu0:.3g})")
+        ax.plot(t, np.rad2deg(tr["theta_after"]), color="C0", lw=1.6, label=f"tuned (μ = {mu1:.3g})")
+        ax.axhline(np.rad2deg(tr["theta_cmd"]), color="0.4", lw=0.8, ls=":", label="command")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("fin angle θ [deg]")
+        ax.set_title("(b) nominal fin angle")
+        ax.legend(loc="lower right")
+        ax = axes[2]
+        ax.plot(t, tr["u_before"], color="0.4", lw=1.4, label="before")
+        ax.plot(t, tr["u_after"], color="C3", lw=1.6, label="tuned")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("control voltage u [V]")
+        ax.set_title("(c) nominal voltage")
+        ax.legend(loc="lower right")
+        fig.savefig(path)
+        plt.close(fig)
+
+
+def write_outputs(result: dict, out) -> None:
+    from .._io import write_json
+
+    write_json(out / "tune.json", {k: v for k, v in result.items() if not k.startswith("_")})
+    plot_tuning(result, out / "tuning.png")
+
+
+def report(result: dict) -> str:
+    v0, v1 = result["validation"]["before"], result["validation"]["after"]
+    i, f, tm = result["initial"], result["tuned"], result["timing"]
+    e = "ise_theta" if result["objective"] == "command" else "ise_ref"
+    g = lambda d: "[" + ", ".join(f"{x:.3g}" for x in d["Gamma_diag"]) + "]"
+    return "\n".join(
+        [
+            f"objective {result['objective']} (reference {result['reference']!r}); mu_max = {result['mu_max']:.5g} 1/s",
+            f"mu {i['mu']:.5g} -> {f['mu']:.5g} 1/s; Gamma diag {g(i)} -> {g(f)}",
+            f"validation loss {v0['loss']:.5g} -> {v1['loss']:.5g}; {e} mean {v0[e]['mean']:.4g} -> {v1[e]['mean']:.4g} rad^2 s; "
+            f"peak |u| mean {v0['peak_voltage']['mean']:.4g} -> {v1['peak_voltage']['mean']:.4g} V",
+            f"SPR over validation: {v1['spr']['n_spr_ok']}/{v1['n']} ok, min margin {v1['spr']['min_margin']:+.4g} 1/s",
+            f"time per step {tm['step_s']:.3g} s vs forward ensemble {tm['forward_ensemble_s']:.3g} s "
+            f"(gradient/forward {tm['gradient_forward_ratio']:.3g}); step traced {tm['step_traces']}x",
+        ]
+    )
+
+
+def run(args) -> int:
+    import sys
+
+    from .._io import load_scenario
+    from .._tune import Tuner, run_tuning, tune_config_from_dict
+
+    sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
+    cfg = tune_config_from_dict(extras.get("tune", {}), steps=args.steps, n_samples=args.n_samples, seed=args.seed)
+    out = out_dir(args.out)
+    tuner = Tuner(sc, cfg, extras.get("uncertain"))
+    result = run_tuning(tuner, log=lambda msg: print(msg, file=sys.stderr))
+    write_outputs(result, out)
+    print(report(result))
+    print(f"wrote {out / 'tune.json'} and {out / 'tuning.png'}")
+    v1 = result["validation"]["after"]
+    return 1 if v1["n_failed"] else 0

@@ -1,0 +1,772 @@
+"""Gradient-based tuning of the CGT gains μ and Γ (optionally ν̂(0), Γ_p) over an uncertain
+ensemble, by differentiating through the ODE solve (optax).
+
+The loss, for a batch of scenarios s_1..s_N (same distributions as the sweep):
+
+    L(p) = mean_{i ok} [ w_e·E_i(p)/E_0 + w_u·U_i(p)/U_0 ] + w_spr·P(p)
+
+- E_i: ∫(θ − θ_cmd)² dt (objective `"command"`) or ∫(θ − θ_ref)² dt (objective
+  `"reference"`, the tracking error of the reference angle trajectory; the natural target of
+  the `"angle"` reading, MODEL.md §6), on the save grid (trapezoid) up to the horizon T.
+- U_i: ∫u² dt (`voltage = "ise_u"`) or a smooth peak voltage, the p-norm
+  max|u|·(mean (|u|/max|u|)^p)^(1/p) (`voltage = "peak"`; → max|u| as p → ∞).
+- E_0, U_0: the ensemble means at the initial parameters, so the weights are dimensionless.
+- P: the SPR penalty (eqs 24-28, MODEL.md §5). With g_i = μ/(μ*_i(1 − margin)) − 1 it is
+  τ·softplus(smoothmax_i(g_i)/τ) where smoothmax is τ·logsumexp(·/τ) ≥ max: a smooth hinge
+  on the worst sample, so the condition is enforced for every sample, not on average.
+
+Parameterization (raw, unconstrained → user units):
+- μ = μ_max·sigmoid(a), μ_max = min_i μ*_i·(1 − margin) over the training ensemble (a fixed
+  ensemble is then SPR by construction; with fresh samples the penalty covers new ones).
+- Γ = diag(exp(l)) with l ∈ R³ (`gamma = "diagonal"`) or Γ = exp(l)·I (`"scalar"`), or fixed.
+- ν̂(0) = ν̂(0)_init + nu0_scale·n (optional); Γ_p = exp(l_p)·I (optional, needs Γ_p > 0).
+
+Failed samples: a sample whose solve did not succeed (diffrax `throw=False` result code) or
+whose loss or per-sample gradient is not finite is dropped from the mean by a mask (its
+gradient is zeroed with `where` on the gradient itself, so NaNs cannot leak) and counted
+in `StepInfo.n_failed`.
+
+Gradients use the solver's adjoint: `DiffraxSolver` defaults to diffrax's
+`RecursiveCheckpointAdjoint` (discretise-then-optimise, exact gradients of the discrete
+solve), which is what the finite-difference test checks.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any, Literal, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._metrics import Metrics, compute_metrics
+from ._modal import spr_certificate
+from ._scenario import Scenario, SimulationOptions, simulate
+
+OBJECTIVES = ("command", "reference")
+VOLTAGE_TERMS = ("ise_u", "peak")
+GAMMA_MODES = ("diagonal", "scalar", "fixed")
+OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion", "nadam")
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+class TuneConfig(eqx.Module):
+    """The `[tune]` table (all static: it fixes the compiled step).
+
+    **Fields:**
+    - `objective`: `"command"` (∫(θ−θ_cmd)²) or `"reference"` (∫(θ−θ_ref)²); None picks
+      `"command"` for the `"paper"` reading and `"reference"` for `"angle"`.
+    - `w_e`, `w_u`: weights of the tracking and voltage terms (each normalized by its
+      initial ensemble mean). `voltage`: `"ise_u"` or `"peak"`; `peak_p`: p of the p-norm.
+    - `spr_margin`: relative margin m: μ < μ*·(1 − m). `w_spr`, `spr_tau`: penalty weight and
+      smoothing (in units of the relative violation g).
+    - `tune_mu`, `gamma` (`"diagonal"`/`"scalar"`/`"fixed"`), `tune_nu0`, `tune_gamma_p`;
+      `mu_init` [1/s] (None: the scenario's μ, or 0.9·μ_max if that is not below μ_max);
+      `nu0_scale` [V per unit raw]; `gamma_p_init` (used when the scenario's Γ_p is 0).
+    - `optimizer` (optax name), `learning_rate`, `clip_norm` (global-norm clipping; 0: off).
+    - `steps`, `n_samples` (training), `n_val` (validation), `seed`, `resample` (fresh
+      training samples each step instead of a fixed ensemble).
+    - `T` [s], `n_save`: horizon and save grid for tuning (None: `[simulation]`'s).
+    - `solver`: `"scenario"` (the scenario's solver) or a diffrax solver class name
+      (e.g. `"Tsit5"`: explicit, several times faster for the coarse meshes used here).
+    """
+
+    objective: str | None = eqx.field(default=None, static=True)
+    w_e: float = eqx.field(default=1.0, static=True)
+    w_u: float = eqx.field(default=0.1, static=True)
+    voltage: str = eqx.field(default="ise_u", static=True)
+    peak_p: float = eqx.field(default=8.0, static=True)
+    spr_margin: float = eqx.field(default=0.02, static=True)
+    w_spr: float = eqx.field(default=10.0, static=True)
+    spr_tau: float = eqx.field(default=0.01, static=True)
+    tune_mu: bool = eqx.field(default=True, static=True)
+    gamma: str = eqx.field(default="diagonal", static=True)
+    tune_nu0: bool = eqx.field(default=False, static=True)
+    tune_gamma_p: bool = eqx.field(default=False, static=True)
+    mu_init: float | None = eqx.field(default=None, static=True)
+    nu0_scale: float = eqx.field(default=10.0, static=True)
+    gamma_p_init: float = eqx.field(default=1e4, static=True)
+    optimizer: str = eqx.field(default="adam", static=True)
+    learning_rate: float = eqx.field(default=0.1, static=True)
+    clip_norm: float = eqx.field(default=1.0, static=True)
+    steps: int = eqx.field(default=20, static=True)
+    n_samples: int = eqx.field(default=4, static=True)
+    n_val: int = eqx.field(default=8, static=True)
+    seed: int = eqx.field(default=0, static=True)
+    resample: bool = eqx.field(default=False, static=True)
+    T: float | None = eqx.field(default=None, static=True)
+    n_save: int | None = eqx.field(default=None, static=True)
+    solver: str = eqx.field(default="scenario", static=True)
+
+    def __check_init__(self):
+        _choice("tune.objective", self.objective, OBJECTIVES + (None,))
+        _choice("tune.voltage", self.voltage, VOLTAGE_TERMS)
+        _choice("tune.gamma", self.gamma, GAMMA_MODES)
+        _choice("tune.optimizer", self.optimizer, OPTIMIZERS)
+        for name in ("w_e", "w_u", "w_spr", "clip_norm"):
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"tune.{name} = {getattr(self, name)!r}: must be a finite number ≥ 0")
+        for name in ("learning_rate", "spr_tau", "nu0_scale", "gamma_p_init"):
+            if not (getattr(self, name) > 0 and math.isfinite(getattr(self, name))):
+                raise ValueError(f"tune.{name} = {getattr(self, name)!r}: must be a finite number > 0")
+        if not (0.0 <= self.spr_margin < 1.0):
+            raise ValueError(f"tune.spr_margin = {self.spr_margin!r}: must be in [0, 1)")
+        if not self.peak_p >= 1.0:
+            raise ValueError(f"tune.peak_p = {self.peak_p!r}: must be ≥ 1")
+        for name, low in (("steps", 0), ("n_samples", 1), ("n_val", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"tune.{name} = {v!r}: must be an integer ≥ {low}")
+        if self.T is not None and not (self.T > 0):
+            raise ValueError(f"tune.T = {self.T!r}: must be > 0 [s]")
+        if self.n_save is not None and (isinstance(self.n_save, bool) or self.n_save < 2):
+            raise ValueError(f"tune.n_save = {self.n_save!r}: must be an integer ≥ 2")
+        if self.mu_init is not None and not (self.mu_init > 0):
+            raise ValueError(f"tune.mu_init = {self.mu_init!r}: must be > 0 [1/s]")
+        if not (self.tune_mu or self.gamma != "fixed" or self.tune_nu0 or self.tune_gamma_p):
+            raise ValueError("[tune] tunes nothing: set tune_mu, gamma, tune_nu0 or tune_gamma_p")
+        if self.solver != "scenario":
+            import diffrax
+
+            cls = getattr(diffrax, self.solver, None)
+            if not (isinstance(cls, type) and issubclass(cls, diffrax.AbstractSolver)):
+                raise ValueError(f"tune.solver = {self.solver!r}: must be 'scenario' or a diffrax solver name (e.g. 'Tsit5', 'Kvaerno5')")
+
+
+def _choice(name, value, options):
+    if value not in options:
+        shown = ", ".join(repr(o) for o in options if o is not None)
+        raise ValueError(f"{name} = {value!r}: must be one of {shown}")
+
+
+_TUNE_KEYS = {f: (TuneConfig.__dataclass_fields__[f]) for f in TuneConfig.__dataclass_fields__}
+_INT_KEYS = ("steps", "n_samples", "n_val", "seed", "n_save")
+_BOOL_KEYS = ("tune_mu", "tune_nu0", "tune_gamma_p", "resample")
+_STR_KEYS = ("objective", "voltage", "gamma", "optimizer", "solver")
+
+
+def tune_config_from_dict(table: dict, **overrides) -> TuneConfig:
+    """Validate a `[tune]` table (unknown keys and wrong types are errors naming the key)."""
+    import difflib
+
+    data = dict(table)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    for key, value in data.items():
+        if key not in _TUNE_KEYS:
+            close = difflib.get_close_matches(key, list(_TUNE_KEYS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"unknown key {key!r} in [tune]{hint}; valid keys: {', '.join(sorted(_TUNE_KEYS))}")
+        if key in _BOOL_KEYS:
+            ok = isinstance(value, bool)
+        elif key in _INT_KEYS:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif key in _STR_KEYS:
+            ok = isinstance(value, str)
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if ok:
+                data[key] = float(value)
+        if not ok:
+            raise TypeError(f"tune.{key} = {value!r} has type {type(value).__name__}: wrong type")
+    return TuneConfig(**data)
+
+
+# --------------------------------------------------------------------------- ensembles
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack scenarios with identical static structure into one batched `Scenario` (every
+    array leaf gets a leading sample axis). **Raises:** `ValueError` if the static parts
+    (n_elements, reference, solver, options) differ."""
+    scenarios = list(scenarios)
+    dyn, static = zip(*(eqx.partition(s, eqx.is_array) for s in scenarios))
+    for s in static[1:]:
+        if jax.tree.structure(s) != jax.tree.structure(static[0]) or s != static[0]:
+            raise ValueError("cannot stack scenarios whose static fields (n_elements, reference, options) differ")
+    return eqx.combine(jax.tree.map(lambda *xs: jnp.stack(xs), *dyn), static[0])
+
+
+def batch_size(batch: Scenario) -> int:
+    return int(jnp.shape(batch.alpha_deg)[0])
+
+
+def index_batch(batch: Scenario, idx) -> Scenario:
+    dyn, static = eqx.partition(batch, eqx.is_array)
+    return eqx.combine(jax.tree.map(lambda x: x[idx], dyn), static)
+
+
+def with_tuning_options(sc: Scenario, cfg: TuneConfig) -> Scenario:
+    """The scenario with the tuning horizon, save grid and solver."""
+    o = sc.options
+    solver = o.solver
+    if cfg.solver != "scenario":
+        import diffrax
+
+        from ._solver import DiffraxSolver
+
+        solver = DiffraxSolver(solver=getattr(diffrax, cfg.solver)())
+    T = float(cfg.T) if cfg.T is not None else o.T
+    n_save = cfg.n_save if cfg.n_save is not None else (o.n_save if cfg.T is None else max(2, int(round(100 * T)) + 1))
+    opts = SimulationOptions(T=T, n_save=n_save, rtol=o.rtol, atol=o.atol, max_steps=o.max_steps, solver=solver)
+    return eqx.tree_at(lambda s: s.options, sc, opts)
+
+
+# Used when the config has no [uncertain] table (same syntax as the sweep's).
+DEFAULT_UNCERTAIN = {
+    "zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
+    "alpha_deg": {"dist": "uniform", "low": -10.0, "high": 10.0},
+    "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1},
+}
+# Disjoint index ranges of the sweep's sample stream (jax.random.key(seed), sample i):
+# training starts at 0 (the sweep's own first samples), validation and the μ_max
+# calibration draw far away, so the held-out set never overlaps a training set.
+VAL_OFFSET = 1 << 30
+CALIB_OFFSET = 1 << 29
+
+
+def sample_ensemble(base: Scenario, spec, seed: int, indices) -> tuple[Scenario, np.ndarray]:
+    """The samples `indices` of the sweep's ensemble (`jaxfin._distributions`: sample i
+    depends only on the seed and i), as one batched `Scenario`, keeping only valid draws.
+
+    **Returns:** `(batch, kept_indices)`.
+    """
+    from ._distributions import apply_parameters, parameters_valid, sample_parameters
+
+    idx = jnp.asarray(np.asarray(indices, dtype=np.int64))
+    draws = sample_parameters(spec, jax.random.key(seed), idx)
+    valid = np.asarray(parameters_valid(draws))
+    keep = np.flatnonzero(valid)
+    draws = {k: jnp.asarray(np.asarray(v)[keep]) for k, v in draws.items()}
+    batch = eqx.filter_vmap(lambda p: apply_parameters(base, p))(draws)
+    return batch, np.asarray(indices)[keep]
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+class Constants(NamedTuple):
+    """Per-run constants of the loss (arrays, so changing them never recompiles)."""
+
+    mu_max: jax.Array  # () [1/s], upper end of the μ map
+    E0: jax.Array  # () normalizer of the tracking term
+    U0: jax.Array  # () normalizer of the voltage term
+    base_nu0: jax.Array  # (3,) ν̂(0) at the start [V/(rad/s), ...]
+    base_gamma: jax.Array  # (3, 3) Γ of the scenario (used when gamma = "fixed")
+    base_gamma_p: jax.Array  # (3, 3)
+
+
+def _logit(x):
+    return math.log(x / (1.0 - x))
+
+
+def params_to_gains(params: dict, consts: Constants, cfg: TuneConfig, mu_fixed) -> dict:
+    """Raw parameters → user units: μ [1/s], Γ (3, 3), ν̂(0) (3,), Γ_p (3, 3)."""
+    mu = consts.mu_max * jax.nn.sigmoid(params["a_mu"]) if cfg.tune_mu else mu_fixed
+    if cfg.gamma == "diagonal":
+        Gamma = jnp.diag(jnp.exp(params["log_gamma"]))
+    elif cfg.gamma == "scalar":
+        Gamma = jnp.exp(params["log_gamma"]) * jnp.eye(3)
+    else:
+        Gamma = consts.base_gamma
+    nu0 = consts.base_nu0 + cfg.nu0_scale * params["nu0"] if cfg.tune_nu0 else consts.base_nu0
+    Gamma_p = jnp.exp(params["log_gamma_p"]) * jnp.eye(3) if cfg.tune_gamma_p else consts.base_gamma_p
+    return {"mu": mu, "Gamma": Gamma, "nu0": nu0, "Gamma_p": Gamma_p}
+
+
+def apply_gains(sc: Scenario, gains: dict) -> Scenario:
+    # tree_at skips __check_init__, which is what we want under tracing: the map keeps the
+    # values valid (μ > 0, Γ_p ≥ 0) by construction.
+    c = sc.controller
+    return eqx.tree_at(
+        lambda s: (s.controller.mu, s.controller.Gamma, s.controller.nu0, s.controller.Gamma_p),
+        sc,
+        (jnp.asarray(gains["mu"], c.mu.dtype), gains["Gamma"], gains["nu0"], gains["Gamma_p"]),
+    )
+
+
+def gains_to_user(gains: dict) -> dict:
+    G = np.asarray(gains["Gamma"])
+    Gp = np.asarray(gains["Gamma_p"])
+    return {
+        "mu": float(gains["mu"]),
+        "Gamma_diag": np.diag(G).tolist(),
+        "Gamma": G.tolist(),
+        "nu0": np.asarray(gains["nu0"]).tolist(),
+        "Gamma_p_diag": np.diag(Gp).tolist(),
+    }
+
+
+# --------------------------------------------------------------------------- loss
+
+
+def smooth_peak(u, p: float):
+    """max|u|·(mean (|u|/max|u|)^p)^(1/p): a smooth peak (p-norm; ≤ max|u|, → it as p → ∞)."""
+    a = jnp.abs(u)
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.max(a), 1e-300))
+    return m * jnp.mean((a / m) ** p) ** (1.0 / p)
+
+
+class SampleTerms(NamedTuple):
+    E: jax.Array  # tracking term [rad²·s]
+    U: jax.Array  # voltage term [V²·s] or [V]
+    ok: jax.Array  # solve succeeded and terms finite
+
+
+def _objective(cfg: TuneConfig, sc: Scenario) -> str:
+    if cfg.objective is not None:
+        return cfg.objective
+    return "command" if sc.controller.reference == "paper" else "reference"
+
+
+def sample_terms(params, consts, cfg, sc: Scenario) -> tuple[SampleTerms, Metrics, Any]:
+    """Simulate one (unbatched) sample at the given raw parameters."""
+    gains = params_to_gains(params, consts, cfg, sc.controller.mu)
+    sol = simulate(apply_gains(sc, gains))
+    m = compute_metrics(sol)
+    E = m.ise_theta if _objective(cfg, sc) == "command" else m.ise_ref
+    U = m.ise_u if cfg.voltage == "ise_u" else smooth_peak(sol.u, cfg.peak_p)
+    ok = sol.ok & jnp.isfinite(E) & jnp.isfinite(U)
+    return SampleTerms(E=E, U=U, ok=ok), m, sol
+
+
+def _sample_loss(params, consts, cfg, sc):
+    terms, _, _ = sample_terms(params, consts, cfg, sc)
+    J = cfg.w_e * terms.E / consts.E0 + cfg.w_u * terms.U / consts.U0
+    return J, terms
+
+
+def spr_penalty(params, consts, cfg, mu_star, certifiable):
+    """Smooth hinge on the worst relative SPR violation over the batch (see module doc)."""
+    if not cfg.tune_mu:
+        return jnp.zeros(())
+    mu = params_to_gains(params, consts, cfg, None)["mu"]
+    cap = jnp.where(certifiable, mu_star * (1.0 - cfg.spr_margin), jnp.inf)
+    g = jnp.where(certifiable, mu / cap - 1.0, -jnp.inf)
+    tau = cfg.spr_tau
+    worst = tau * jax.nn.logsumexp(g / tau)
+    return tau * jax.nn.softplus(worst / tau)
+
+
+def mu_star_of(sc: Scenario):
+    """μ* = min 2ζ_iω_i and whether the sample is SPR-certifiable at all (stable, all
+    c_{0i}b_{1i} > 0), for one unbatched sample."""
+    cert = spr_certificate(sc.modal(), sc.controller.mu)
+    return cert.mu_star, cert.stable & jnp.all(cert.c0b1 > 0)
+
+
+def combine(J, ok, penalty, cfg):
+    n_ok = jnp.sum(ok)
+    data = jnp.sum(jnp.where(ok, J, 0.0)) / jnp.maximum(n_ok, 1)
+    return data + cfg.w_spr * penalty, data
+
+
+class StepInfo(NamedTuple):
+    loss: jax.Array  # () total loss at the parameters before the update
+    data_loss: jax.Array  # () tracking + voltage part
+    penalty: jax.Array  # () SPR penalty (unweighted)
+    n_failed: jax.Array  # () samples dropped by the mask
+    grad: dict  # gradient of the loss w.r.t. the raw parameters
+    grad_norm: jax.Array  # ()
+    gains: dict  # user-unit gains at the parameters before the update
+
+
+def loss_and_grad(params, consts, cfg, batch):
+    """Ensemble loss and its gradient, with per-sample gradients masked (module doc)."""
+    (J, terms), g = eqx.filter_vmap(
+        lambda sc: jax.value_and_grad(_sample_loss, has_aux=True)(params, consts, cfg, sc)
+    )(batch)
+    g_ok = jax.vmap(lambda gi: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(gi)])))(g)
+    ok = terms.ok & jnp.isfinite(J) & g_ok
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    g_data = jax.tree.map(lambda x: jnp.sum(jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0), axis=0) / n_ok, g)
+    mu_star, certifiable = eqx.filter_vmap(mu_star_of)(batch)
+    pen, g_pen = jax.value_and_grad(spr_penalty)(params, consts, cfg, mu_star, certifiable)
+    grad = jax.tree.map(lambda a, b: a + cfg.w_spr * b, g_data, g_pen)
+    loss, data = combine(J, ok, pen, cfg)
+    gains = params_to_gains(params, consts, cfg, jnp.zeros(()) if cfg.tune_mu else batch.controller.mu[0])
+    gn = optax.global_norm(grad)
+    return StepInfo(loss=loss, data_loss=data, penalty=pen, n_failed=jnp.sum(~ok), grad=grad, grad_norm=gn, gains=gains)
+
+
+def make_optimizer(cfg: TuneConfig) -> optax.GradientTransformation:
+    opt = getattr(optax, cfg.optimizer)(cfg.learning_rate)
+    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), opt) if cfg.clip_norm > 0 else opt
+
+
+# --------------------------------------------------------------------------- the tuner
+
+
+class EnsembleEval(NamedTuple):
+    """Per-sample results of a forward ensemble evaluation (leading axis: samples)."""
+
+    J: jax.Array
+    terms: SampleTerms
+    metrics: Metrics
+    mu_star: jax.Array
+    certifiable: jax.Array
+    t: jax.Array
+    theta: jax.Array
+    u: jax.Array
+
+
+class Tuner:
+    """Holds the jitted step and forward evaluation for one base scenario and `[tune]`.
+
+    `step(params, opt_state, batch)` is `eqx.filter_jit`-ed once; `trace_count` counts how
+    often it has been traced (a Python side effect runs only while tracing), so a test can
+    assert that nothing recompiles between steps.
+    """
+
+    def __init__(self, base: Scenario, cfg: TuneConfig, uncertain: dict | None = None):
+        from ._distributions import parse_uncertain
+
+        self.cfg = cfg
+        self.base = with_tuning_options(base, cfg)
+        table = DEFAULT_UNCERTAIN if uncertain is None else uncertain
+        if cfg.tune_mu and isinstance(table, dict) and "mu" in table:
+            raise ValueError("[uncertain] samples mu, but [tune] tunes it (tune_mu = true): remove one of them")
+        self.spec = parse_uncertain(table, self.base, source="[uncertain]")
+        self.sample_source = "default [uncertain] of jaxfin._tune" if uncertain is None else "[uncertain] of the config"
+        self.optimizer = make_optimizer(cfg)
+        self.trace_count = 0
+        self.forward_trace_count = 0
+
+        def _step(params, opt_state, consts, batch):
+            self.trace_count += 1  # Python side effect: runs once per (re)compilation
+            info = loss_and_grad(params, consts, cfg, batch)
+            updates, opt_state = self.optimizer.update(info.grad, opt_state, params)
+            return optax.apply_updates(params, updates), opt_state, info
+
+        def _forward(params, consts, batch):
+            self.forward_trace_count += 1
+
+            def one(sc):
+                (J, terms) = _sample_loss(params, consts, cfg, sc)
+                _, m, sol = sample_terms(params, consts, cfg, sc)
+                ms, cert = mu_star_of(sc)
+                return J, terms, m, ms, cert, sol.t, sol.theta, sol.u
+
+            return EnsembleEval(*eqx.filter_vmap(one)(batch))
+
+        self._step = eqx.filter_jit(_step)
+        self._forward = eqx.filter_jit(_forward)
+
+    # -- ensembles
+    def samples(self, start: int, n: int) -> Scenario:
+        """`n` valid samples of the sweep's stream from index `start` on (invalid draws,
+        e.g. a normal E_b < 0, are skipped deterministically)."""
+        got, kept, k = [], 0, start
+        while kept < n:
+            want = 2 * (n - kept) + 4
+            b, idx = sample_ensemble(self.base, self.spec, self.cfg.seed, range(k, k + want))
+            got.append(b)
+            kept += idx.size
+            k += want
+            if k - start > 100 * n + 100:
+                raise ValueError("the [uncertain] distributions give almost no valid samples")
+        dyn = [eqx.partition(b, eqx.is_array) for b in got]
+        static = dyn[0][1]
+        cat = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *[d for d, _ in dyn])
+        return eqx.combine(cat, static)
+
+    def train_batch(self, step: int) -> Scenario:
+        n = self.cfg.n_samples
+        return self.samples(step * n if self.cfg.resample else 0, n)
+
+    def val_batch(self) -> Scenario:
+        return self.samples(VAL_OFFSET, self.cfg.n_val)
+
+    # -- parameters
+    def init(self, train: Scenario, *, calib: Scenario | None = None):
+        """Initial raw parameters, constants and optimizer state. μ_max comes from the
+        certifiable samples of `calib` (default: the training batch)."""
+        cfg, c = self.cfg, self.base.controller
+        calib = train if calib is None else calib
+        mu_star, certifiable = eqx.filter_vmap(mu_star_of)(calib)
+        mu_star, certifiable = np.asarray(mu_star), np.asarray(certifiable)
+        if not certifiable.any():
+            raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
+        mu_max = float(mu_star[certifiable].min() * (1.0 - cfg.spr_margin))
+        mu0 = cfg.mu_init if cfg.mu_init is not None else float(c.mu)
+        if cfg.tune_mu and not (0 < mu0 < mu_max):
+            mu0 = 0.9 * mu_max if cfg.mu_init is None else mu0
+            if not (0 < mu0 < mu_max):
+                raise ValueError(f"tune.mu_init = {cfg.mu_init!r} is not in (0, mu_max = {mu_max:.6g}) [1/s]")
+        params: dict = {}
+        if cfg.tune_mu:
+            params["a_mu"] = jnp.asarray(_logit(mu0 / mu_max))
+        G = np.asarray(c.Gamma)
+        if cfg.gamma == "diagonal":
+            d = np.diag(G)
+            if np.any(d <= 0):
+                raise ValueError(f"controller.Gamma diagonal {d.tolist()} must be > 0 to tune log Γ")
+            params["log_gamma"] = jnp.log(jnp.asarray(d))
+        elif cfg.gamma == "scalar":
+            d = float(np.mean(np.diag(G)))
+            if d <= 0:
+                raise ValueError(f"controller.Gamma = {G.tolist()} must have a positive diagonal to tune log Γ")
+            params["log_gamma"] = jnp.asarray(math.log(d))
+        if cfg.tune_nu0:
+            params["nu0"] = jnp.zeros(3)
+        if cfg.tune_gamma_p:
+            gp = float(np.mean(np.diag(np.asarray(c.Gamma_p))))
+            params["log_gamma_p"] = jnp.asarray(math.log(gp if gp > 0 else cfg.gamma_p_init))
+        consts = Constants(
+            mu_max=jnp.asarray(mu_max),
+            E0=jnp.asarray(1.0),
+            U0=jnp.asarray(1.0),
+            base_nu0=c.nu0,
+            base_gamma=c.Gamma,
+            base_gamma_p=c.Gamma_p,
+        )
+        # Strong float64 leaves: a weak-typed leaf would change type after the first update
+        # (or when the normalizers are filled in) and force a second compilation.
+        f64 = lambda t: jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.float64), t)
+        params, consts = f64(params), f64(consts)
+        # Normalizers: the ensemble means of the terms at the start (dimensionless weights).
+        ev = self.forward(params, consts, train)
+        ok = np.asarray(ev.terms.ok)
+        if not ok.any():
+            raise ValueError("every training sample failed to solve at the initial gains")
+        E0 = float(np.mean(np.asarray(ev.terms.E)[ok]))
+        U0 = float(np.mean(np.asarray(ev.terms.U)[ok]))
+        consts = f64(consts._replace(E0=E0 if E0 > 0 else 1.0, U0=U0 if U0 > 0 else 1.0))
+        return params, consts, self.optimizer.init(params)
+
+    def step(self, params, opt_state, consts, batch):
+        return self._step(params, opt_state, consts, batch)
+
+    def forward(self, params, consts, batch) -> EnsembleEval:
+        return self._forward(params, consts, batch)
+
+    def gains(self, params, consts) -> dict:
+        return params_to_gains(params, consts, self.cfg, self.base.controller.mu)
+
+    def loss(self, params, consts, batch) -> float:
+        """The training loss from a forward evaluation (the same formula as the step)."""
+        ev = self.forward(params, consts, batch)
+        pen = spr_penalty(params, consts, self.cfg, ev.mu_star, ev.certifiable)
+        ok = ev.terms.ok & jnp.isfinite(ev.J)
+        return float(combine(ev.J, ok, pen, self.cfg)[0])
+
+    def evaluate(self, params, consts, batch, chunk: int) -> EnsembleEval:
+        """Forward evaluation in chunks of `chunk` samples (the padded last chunk repeats
+        its final sample), so any ensemble size reuses one compilation."""
+        n = batch_size(batch)
+        outs = []
+        for start in range(0, n, chunk):
+            idx = np.minimum(np.arange(start, start + chunk), n - 1)
+            outs.append(self.forward(params, consts, index_batch(batch, jnp.asarray(idx))))
+        cat = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs)
+        return cat
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _summary(ev: EnsembleEval, mu: float) -> dict:
+    ok = np.asarray(ev.terms.ok)
+    m = ev.metrics
+
+    def stats(x):
+        x = np.asarray(x)[ok]
+        if x.size == 0:
+            return {"mean": float("nan"), "p95": float("nan")}
+        return {"mean": float(np.mean(x)), "p95": float(np.percentile(x, 95))}
+
+    mu_star = np.asarray(ev.mu_star)
+    cert = np.asarray(ev.certifiable)
+    margin = mu_star - mu
+    return {
+        "n": int(ok.size),
+        "n_failed": int((~ok).sum()),
+        "loss_terms": {"E": stats(ev.terms.E), "U": stats(ev.terms.U)},
+        "J_mean": float(np.mean(np.asarray(ev.J)[ok])) if ok.any() else float("nan"),
+        "ise_theta": stats(m.ise_theta),
+        "ise_ref": stats(m.ise_ref),
+        "settling_time": stats(m.settling_time),
+        "peak_voltage": stats(m.peak_voltage),
+        "ise_u": stats(m.ise_u),
+        "spr": {
+            "mu": mu,
+            "min_mu_star": float(mu_star.min()),
+            "min_margin": float(margin.min()),
+            "n_spr_ok": int(((margin > 0) & cert).sum()),
+            "n_not_certifiable": int((~cert).sum()),
+        },
+    }
+
+
+class _Progress:
+    """Minimal progress line on stderr (only when stderr is a TTY)."""
+
+    def __init__(self, total: int, enabled: bool | None = None):
+        self.total = total
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.t0 = time.perf_counter()
+
+    def update(self, i: int, loss: float):
+        if not self.enabled:
+            return
+        w = 30
+        k = int(w * i / max(self.total, 1))
+        el = time.perf_counter() - self.t0
+        sys.stderr.write(f"\rtune [{'#' * k}{'.' * (w - k)}] {i}/{self.total} loss {loss:.6g} {el:.0f}s")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _progress(total):
+    try:  # the sweep's progress bar, when it exists
+        from ._progress import Progress  # type: ignore
+
+        return Progress(total=total, desc="tune")
+    except Exception:
+        return _Progress(total)
+
+
+def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
+    """Tune, then evaluate on the held-out validation ensemble. **Returns** a JSON-able dict
+    (also the contents of `tune.json`) plus `_trajectories` for the figure."""
+    cfg = tuner.cfg
+    log = log or (lambda *a: None)
+    train = tuner.train_batch(0)
+    val = tuner.val_batch()
+    calib = train
+    if cfg.resample:  # μ_max from a larger draw; the penalty covers the rest
+        calib = tuner.samples(CALIB_OFFSET, max(64, cfg.n_samples))
+    params0, consts, opt_state = tuner.init(train, calib=calib)
+    chunk = cfg.n_samples
+
+    # Forward cost: one jitted ensemble evaluation of the training batch (compiled in init).
+    t0 = time.perf_counter()
+    jax.block_until_ready(tuner.forward(params0, consts, train))
+    t_forward = time.perf_counter() - t0
+
+    nominal = stack_scenarios([tuner.base] * chunk)
+    gains0 = tuner.gains(params0, consts)
+    scenario_gains = {
+        "mu": tuner.base.controller.mu,
+        "Gamma": tuner.base.controller.Gamma,
+        "nu0": tuner.base.controller.nu0,
+        "Gamma_p": tuner.base.controller.Gamma_p,
+    }
+    log(f"ensemble: {tuner.sample_source}; mu_max = {float(consts.mu_max):.6g} 1/s; evaluating validation before tuning")
+    val_scn = tuner.evaluate(*params_for_gains(cfg, consts, scenario_gains), val, chunk)
+    val0 = tuner.evaluate(params0, consts, val, chunk)
+    nom0 = tuner.evaluate(params0, consts, nominal, chunk)
+
+    losses, penalties, failed, times, gains_hist = [], [], [], [], []
+    params, best = params0, None
+    bar = _progress(cfg.steps) if progress is not False else None
+    t_compile = None
+    for k in range(cfg.steps):
+        batch = train if not cfg.resample else tuner.train_batch(k)
+        t0 = time.perf_counter()
+        new_params, opt_state, info = tuner.step(params, opt_state, consts, batch)
+        jax.block_until_ready((new_params, info.loss))
+        dt = time.perf_counter() - t0
+        if k == 0:
+            t_compile = dt
+        else:
+            times.append(dt)
+        loss = float(info.loss)
+        losses.append(loss)
+        penalties.append(float(info.penalty))
+        failed.append(int(info.n_failed))
+        gains_hist.append(gains_to_user(info.gains))
+        if math.isfinite(loss) and (best is None or loss < best[0]):
+            best = (loss, params)
+        params = new_params
+        if bar is not None:
+            bar.update(k + 1, loss)
+    if bar is not None and hasattr(bar, "close"):
+        bar.close()
+    # The final parameters' loss (the last update is not yet evaluated by a step).
+    final_loss = tuner.loss(params, consts, train) if not cfg.resample else float("nan")
+    if best is not None and math.isfinite(final_loss) and best[0] < final_loss:
+        params = best[1]  # keep the best iterate seen on the training ensemble
+        final_loss = best[0]
+    gains1 = tuner.gains(params, consts)
+    val1 = tuner.evaluate(params, consts, val, chunk)
+    nom1 = tuner.evaluate(params, consts, nominal, chunk)
+    # What the SPR cap costs: the tuned Γ with μ doubled past the cap (a forward probe).
+    probe_gains = dict(gains1, mu=2.0 * consts.mu_max)
+    probe = tuner.evaluate(*params_for_gains(cfg, consts, probe_gains), val, chunk) if cfg.tune_mu else None
+
+    t_step = float(np.mean(times)) if times else float("nan")
+    mu0, mu1 = float(gains0["mu"]), float(gains1["mu"])
+    out = {
+        "config": {k: getattr(cfg, k) for k in TuneConfig.__dataclass_fields__},
+        "objective": _objective(cfg, tuner.base),
+        "reference": tuner.base.controller.reference,
+        "ensemble": tuner.sample_source,
+        "uncertain": tuner.spec.describe(),
+        "mu_max": float(consts.mu_max),
+        "normalizers": {"E0": float(consts.E0), "U0": float(consts.U0)},
+        "scenario_gains": gains_to_user(scenario_gains),
+        "initial": gains_to_user(gains0),
+        "tuned": gains_to_user(gains1),
+        "loss_per_step": losses,
+        "penalty_per_step": penalties,
+        "failed_per_step": failed,
+        "gains_per_step": gains_hist,
+        "final_train_loss": final_loss,
+        "validation": {
+            "scenario_gains": _summary(val_scn, float(scenario_gains["mu"])),
+            "before": _summary(val0, mu0),
+            "after": _summary(val1, mu1),
+            "spr_relaxed_probe": _summary(probe, 2.0 * float(consts.mu_max)) if probe is not None else None,
+        },
+        "timing": {
+            "forward_ensemble_s": t_forward,
+            "step_s": t_step,
+            "first_step_incl_compile_s": t_compile,
+            "gradient_forward_ratio": t_step / t_forward if t_forward > 0 else float("nan"),
+            "n_samples": cfg.n_samples,
+            "step_traces": tuner.trace_count,
+        },
+        "_trajectories": {
+            "t": np.asarray(nom0.t[0]),
+            "theta_before": np.asarray(nom0.theta[0]),
+            "u_before": np.asarray(nom0.u[0]),
+            "theta_after": np.asarray(nom1.theta[0]),
+            "u_after": np.asarray(nom1.u[0]),
+            "theta_cmd": float(tuner.base.controller.theta_cmd),
+        },
+    }
+    for name in ("before", "after"):
+        v = out["validation"][name]
+        v["loss"] = v["J_mean"]
+    return out
+
+
+def params_for_gains(cfg: TuneConfig, consts: Constants, gains: dict) -> tuple[dict, Constants]:
+    """Raw parameters and constants that reproduce given user-unit gains, μ included even
+    beyond μ_max (μ_max' = 2μ, a = 0): used to evaluate the scenario's own gains and the
+    SPR-relaxed probe with the same compiled forward function."""
+    params: dict = {}
+    if cfg.tune_mu:
+        params["a_mu"] = jnp.zeros(())
+        consts = consts._replace(mu_max=2.0 * jnp.asarray(gains["mu"], dtype=jnp.float64))
+    G = jnp.asarray(gains["Gamma"])
+    if cfg.gamma == "diagonal":
+        params["log_gamma"] = jnp.log(jnp.diag(G))
+    elif cfg.gamma == "scalar":
+        params["log_gamma"] = jnp.log(jnp.mean(jnp.diag(G)))
+    if cfg.tune_nu0:
+        params["nu0"] = (jnp.asarray(gains["nu0"]) - consts.base_nu0) / cfg.nu0_scale
+    if cfg.tune_gamma_p:
+        params["log_gamma_p"] = jnp.log(jnp.maximum(jnp.mean(jnp.diag(jnp.asarray(gains["Gamma_p"]))), 1e-300))
+    return params, consts
