@@ -1,0 +1,802 @@
+"""Monte Carlo robustness sweeps: batched, chunked, sharded across devices, resumable.
+
+**The batched path.** Per sample: draw the uncertain parameters (`_distributions`), map
+them into the scenario with `eqx.tree_at`, then FE assembly → modal model → SPR
+certificate → closed-loop solve (`throw=False`) → metrics. That function is `vmap`ped over
+a *microbatch* of `batch_size` samples per device and `shard_map`ped over the sample axis
+of all devices, under one `jit`. Each device runs its own solver loop; there are no
+collectives in the time loop. Only the metrics and coarse θ(t), u(t) (on `n_traj` points)
+leave the device.
+
+**Status per sample** (`STATUS`, column `status`; precedence top to bottom):
+- `invalid_sample`: a drawn value is outside its parameter's valid range (e.g. E_b ≤ 0).
+- `unstable_plant`: some modal ω² ≤ 0 (p_a overwhelms the stiffness).
+- `solver_failed`: the solver returned a failure code (e.g. max_steps exhausted).
+- `nonfinite`: the solve "succeeded" but a metric or the trajectory is not finite.
+- `spr_violated`: the run is fine but the SPR certificate fails (μ ≥ μ*, or some
+  c₀ᵢb₁ᵢ ≤ 0): the adaptive law's stability proof does not cover it.
+- `ok`.
+Invalid and unstable samples are not integrated as drawn: the nominal scenario is
+integrated in their place (so one diverging lane cannot stall its microbatch) and their
+metrics are NaN. The metrics of `solver_failed` / `nonfinite` samples are NaN too. The
+summary statistics skip all of them, so no NaN reaches a percentile.
+
+**Chunks, files and resume.** Samples are processed in chunks of `chunk_size` (the unit
+of checkpointing and of host memory). With `out=DIR`, each finished chunk is written to
+`DIR/chunks/chunk_<k>.bin` atomically (temporary file, fsync, rename) with a SHA-256 of
+its payload in the header. `DIR/manifest.json` records the config hash (scenario,
+`[uncertain]`, seed, N, batch size, coarse grid, jaxfin version), the seed, N and the
+chunk size. `resume=True` verifies every chunk (checksum, config hash, index range),
+keeps the good ones and recomputes missing, partial or corrupt ones; it refuses a
+directory made by a different config. A non-empty `DIR` needs `resume=True` or
+`force=True` (which deletes the previous sweep's files there, nothing else).
+
+**Determinism.** Sample i's parameters depend only on (seed, i). Its computation runs in
+a microbatch of exactly `batch_size` lanes whatever the chunk size and device count, and a
+lane's result does not depend on its neighbours, so the final files — `samples.csv`,
+`summary.json`, `envelope.png`, `histograms.png`, `trajectories.npz` — are byte-identical
+for any chunk size, any number of devices and any interruption/resume (same machine type,
+same `batch_size`; a different `batch_size` changes results only by rounding). They hold
+no timestamps. `manifest.json` and `chunks/` describe how the run was made.
+
+**Devices and hosts.** All of `jax.devices()` are used (or `devices=`). On one host with
+CPUs only, `XLA_FLAGS=--xla_force_host_platform_device_count=K` splits the CPU into K
+devices (one solver loop per core). Across hosts, call `jax.distributed.initialize()`
+(the CLI's `--distributed`) in every process before the sweep, run the same command on
+every host with the same `--out` on a shared filesystem: the mesh spans all processes'
+devices, every process computes its shards, results are all-gathered, and only process 0
+writes files.
+
+**Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
+(≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import time
+import zipfile
+from pathlib import Path
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ._distributions import (
+    UncertainSpec,
+    _draw_one,
+    apply_parameters,
+    nominal_parameters,
+    parameters_valid,
+    parse_uncertain,
+)
+from ._metrics import SCALAR_METRICS, compute_metrics
+from ._modal import spr_certificate
+from ._scenario import Scenario, simulate
+from ._validate import check_int, warn
+
+STATUS = ("ok", "spr_violated", "solver_failed", "nonfinite", "unstable_plant", "invalid_sample")
+OK, SPR_VIOLATED, SOLVER_FAILED, NONFINITE, UNSTABLE, INVALID = range(len(STATUS))
+PERCENTILES = (1, 5, 50, 95, 99)
+HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
+FORMAT = "jaxfin-sweep/1"
+_MAGIC = b"JAXFIN-CHUNK 1 "
+FINAL_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
+
+
+# ---------------------------------------------------------------------------------------
+# The batched computation.
+
+
+def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index) -> dict:
+    """Everything kept of one sample. `index < 0` means the nominal scenario."""
+    nominal = nominal_parameters(scenario, spec.names)
+    drawn = _draw_one(spec, key, jnp.maximum(index, 0))
+    is_nominal = index < 0
+    params = {n: jnp.where(is_nominal, nominal[n], drawn[n]) for n in spec.names}
+    valid = parameters_valid(params)
+    sc = apply_parameters(scenario, params)
+    cert = spr_certificate(sc.modal(), sc.controller.mu)
+    runnable = valid & cert.stable
+    # Integrate the nominal plant in place of an invalid/unstable one: a diverging lane would
+    # otherwise hold its whole microbatch until max_steps.
+    safe = {n: jnp.where(runnable, params[n], nominal[n]) for n in spec.names}
+    sol = simulate(apply_parameters(scenario, safe))
+    m = compute_metrics(sol)
+    metrics = {k: jnp.asarray(getattr(m, k), dtype=jnp.float64) for k in SCALAR_METRICS}
+    t_c = jnp.linspace(sol.t[0], sol.t[-1], n_traj)
+    theta_c = jnp.interp(t_c, sol.t, sol.theta)
+    u_c = jnp.interp(t_c, sol.t, sol.u)
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
+    finite &= jnp.all(jnp.isfinite(theta_c)) & jnp.all(jnp.isfinite(u_c))
+    status = jnp.where(
+        ~valid,
+        INVALID,
+        jnp.where(
+            ~cert.stable,
+            UNSTABLE,
+            jnp.where(~sol.ok, SOLVER_FAILED, jnp.where(~finite, NONFINITE, jnp.where(cert.ok, OK, SPR_VIOLATED))),
+        ),
+    ).astype(jnp.int8)
+    good = status <= SPR_VIOLATED
+    nan = jnp.asarray(jnp.nan, dtype=jnp.float64)
+    return {
+        "params": params,
+        "metrics": {k: jnp.where(good, v, nan) for k, v in metrics.items()},
+        "mu_star": cert.mu_star,
+        "spr_margin": cert.margin,
+        "spr_ok": cert.ok,
+        "status": status,
+        "num_steps": jnp.asarray(sol.num_steps, dtype=jnp.int64),
+        "theta": jnp.where(good, theta_c, nan),
+        "u": jnp.where(good, u_c, nan),
+    }
+
+
+@eqx.filter_jit
+def _run_microbatch(scenario, spec, seed, indices, n_traj, mesh):
+    """One microbatch: `indices` (batch_size·n_devices,) sharded over `mesh`'s axis "s"."""
+    dyn, static = eqx.partition(scenario, eqx.is_array)
+
+    def per_device(dyn, seed, idx):
+        sc = eqx.combine(dyn, static)
+        key = jax.random.key(seed)
+        return jax.vmap(lambda i: _one_sample(sc, spec, key, n_traj, i))(idx)
+
+    f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(), P("s")), out_specs=P("s"), check_vma=False)
+    return f(dyn, seed, indices)
+
+
+@eqx.filter_jit
+def _run_on_one_device(scenario, spec, seed, indices, n_traj):
+    key = jax.random.key(seed)
+    return jax.vmap(lambda i: _one_sample(scenario, spec, key, n_traj, i))(indices)
+
+
+# Which path the engine takes: "shard_map", or "per_device" (one jit dispatch per device,
+# no shard_map) where the solver cannot be traced under shard_map — lineax ≤ 0.1.1 with
+# jax 0.10 fails there with "pytree does not match out_structure" (the eval_shape structure
+# of its operator carries the manual mesh's sharding on one side only). Both give the same
+# numbers: each device runs the same microbatch program on its own slice.
+_BACKEND: dict[str, str] = {}
+
+
+class _Engine:
+    """Runs lists of sample indices through the compiled microbatch, padding with the nominal."""
+
+    def __init__(self, scenario, spec, seed, n_traj, batch_size, devices):
+        self.scenario, self.spec, self.n_traj = scenario, spec, n_traj
+        self.seed = jnp.asarray(seed, dtype=jnp.int64)
+        self.devices = devices
+        self.batch_size = batch_size
+        self.mesh = Mesh(np.asarray(devices), ("s",))
+        self.width = batch_size * len(devices)
+        self.sharding = NamedSharding(self.mesh, P("s"))
+        self._placed: dict = {}
+
+    def _dispatch_shard_map(self, part):
+        arr = jax.make_array_from_callback(part.shape, self.sharding, lambda sl: part[sl])
+        return _run_microbatch(self.scenario, self.spec, self.seed, arr, self.n_traj, self.mesh)
+
+    def _dispatch_per_device(self, part):
+        outs = []
+        for j, d in enumerate(self.devices):
+            if d not in self._placed:
+                dyn, static = eqx.partition(self.scenario, eqx.is_array)
+                self._placed[d] = (eqx.combine(jax.device_put(dyn, d), static), jax.device_put(self.seed, d))
+            sc, seed = self._placed[d]
+            sl = jax.device_put(part[j * self.batch_size : (j + 1) * self.batch_size], d)
+            outs.append(_run_on_one_device(sc, self.spec, seed, sl, self.n_traj))
+        return outs
+
+    def _dispatch(self, part):
+        backend = _BACKEND.get("path", "shard_map")
+        if backend == "shard_map":
+            try:
+                return [self._dispatch_shard_map(part)]
+            except ValueError as e:
+                if "out_structure" not in str(e) or jax.process_count() > 1:
+                    raise
+                _BACKEND["path"] = "per_device"
+        return self._dispatch_per_device(part)
+
+    def run(self, indices: np.ndarray) -> dict:
+        n = indices.shape[0]
+        n_pad = -(-n // self.width) * self.width
+        idx = np.concatenate([indices, np.full(n_pad - n, -1, dtype=np.int64)]).astype(np.int64)
+        outs = []
+        for s in range(0, n_pad, self.width):  # dispatch all, then fetch (async dispatch)
+            outs.extend(self._dispatch(idx[s : s + self.width]))
+        outs = [_to_host(o) for o in outs]
+        flat = jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
+        return _flatten(flat)
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+    return jax.tree.map(np.asarray, tree)
+
+
+def _flatten(out: dict) -> dict[str, np.ndarray]:
+    flat = {f"p:{k}": v for k, v in out["params"].items()}
+    flat.update({f"m:{k}": v for k, v in out["metrics"].items()})
+    flat.update({k: out[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "num_steps", "theta", "u")})
+    return flat
+
+
+# ---------------------------------------------------------------------------------------
+# Results.
+
+
+class SweepResult(eqx.Module):
+    """The sweep table as numpy arrays (one row per sample, sorted by index).
+
+    **Fields:**
+    - `index` (N,) sample indices 0 … N−1.
+    - `params`: `{name: (N,)}` sampled values in the parameters' units (SI; `alpha_deg` deg).
+    - `metrics`: `{name: (N,)}` every scalar metric of `jaxfin.Metrics` (NaN unless the
+      status is `ok` or `spr_violated`).
+    - `mu_star`, `spr_margin` (N,) [1/s]; `spr_ok` (N,) bool.
+    - `status` (N,) int8 codes into `STATUS`; `status_names` gives the words.
+    - `num_steps` (N,) accepted solver steps.
+    - `t` (n_traj,) [s]; `theta` (N, n_traj) [rad]; `u` (N, n_traj) [V]: coarse trajectories.
+    - `nominal`: the same quantities for the nominal scenario (scalars / (n_traj,) arrays).
+    - `config_hash`, `seed`.
+    """
+
+    index: np.ndarray
+    params: dict
+    metrics: dict
+    mu_star: np.ndarray
+    spr_margin: np.ndarray
+    spr_ok: np.ndarray
+    status: np.ndarray
+    num_steps: np.ndarray
+    t: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    nominal: dict
+    config_hash: str = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.index.shape[0])
+
+    @property
+    def status_names(self) -> np.ndarray:
+        return np.asarray(STATUS)[self.status]
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The columns of `samples.csv`, in order."""
+        cols = {"index": self.index}
+        cols.update(self.params)
+        cols.update(self.metrics)
+        cols.update(num_steps=self.num_steps, mu_star=self.mu_star, spr_margin=self.spr_margin, spr_ok=self.spr_ok)
+        cols["status"] = self.status_names
+        return cols
+
+    def summary(self) -> dict:
+        """Counts per status and statistics over the `ok` samples (see `summary.json`)."""
+        return _summary(self)
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    out: dict[str, Any] = {"n": int(x.size)}
+    keys = ["mean", "std", "min", "max"] + [f"p{q}" for q in PERCENTILES]
+    if x.size == 0:
+        return {**out, **{k: None for k in keys}}
+    q = np.percentile(x, PERCENTILES)
+    vals = [x.mean(), x.std(), x.min(), x.max(), *q]
+    return {**out, **{k: float(v) for k, v in zip(keys, vals)}}
+
+
+def _summary(r: SweepResult) -> dict:
+    ok = r.status == OK
+    finished = r.status <= SPR_VIOLATED
+    counts = {name: int(np.sum(r.status == i)) for i, name in enumerate(STATUS)}
+    n = max(r.n_samples, 1)
+    return {
+        "format": FORMAT,
+        "config_hash": r.config_hash,
+        "seed": r.seed,
+        "n_samples": r.n_samples,
+        "status_counts": counts,
+        "status_fractions": {k: v / n for k, v in counts.items()},
+        "spr_violated_fraction": float(np.sum(~r.spr_ok)) / n,
+        "spr_violated_fraction_of_stable": float(np.sum(~r.spr_ok & (r.status < UNSTABLE)))
+        / max(int(np.sum(r.status < UNSTABLE)), 1),
+        "metrics": {k: _stats(v[ok]) for k, v in r.metrics.items()},
+        "metrics_incl_spr_violated": {k: _stats(v[finished]) for k, v in r.metrics.items()},
+        "mu_star": _stats(r.mu_star[r.status < UNSTABLE]),
+        "spr_margin": _stats(r.spr_margin[r.status < UNSTABLE]),
+        "parameters": {k: _stats(v) for k, v in r.params.items()},
+        "nominal": {
+            "params": {k: float(v) for k, v in r.nominal["params"].items()},
+            "metrics": {k: _json_float(v) for k, v in r.nominal["metrics"].items()},
+            "mu_star": float(r.nominal["mu_star"]),
+            "spr_margin": float(r.nominal["spr_margin"]),
+            "spr_ok": bool(r.nominal["spr_ok"]),
+            "status": STATUS[int(r.nominal["status"])],
+        },
+    }
+
+
+def _json_float(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+# ---------------------------------------------------------------------------------------
+# Files.
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A deterministic .npz (sorted names, fixed zip timestamps, no pickles)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.create_system = 3
+            info.external_attr = 0o644 << 16
+            b = io.BytesIO()
+            np.lib.format.write_array(b, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            zf.writestr(info, b.getvalue())
+    return buf.getvalue()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    from ._io import atomic_write_bytes
+
+    atomic_write_bytes(path, data)
+    # Make the rename itself durable.
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def _chunk_path(out: Path, k: int) -> Path:
+    return out / "chunks" / f"chunk_{k:06d}.bin"
+
+
+def _write_chunk(path: Path, arrays: dict[str, np.ndarray], config_hash: str) -> None:
+    payload = _npz_bytes({**arrays, "config_hash": np.asarray(config_hash)})
+    _atomic_write(path, _MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+
+
+def _read_chunk(path: Path, config_hash: str, expected_index: np.ndarray) -> dict[str, np.ndarray] | None:
+    """The chunk's arrays if the file is complete, uncorrupted and belongs to this config."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    head, sep, payload = data.partition(b"\n")
+    if not sep or not head.startswith(_MAGIC) or hashlib.sha256(payload).hexdigest().encode() != head[len(_MAGIC) :]:
+        return None
+    try:
+        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception:  # a valid checksum over a broken archive: treat as corrupt
+        return None
+    if str(arrays.pop("config_hash", "")) != config_hash:
+        return None
+    if not np.array_equal(arrays.get("index"), expected_index):
+        return None
+    return arrays
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (np.bool_, bool)):
+        return "True" if v else "False"
+    if isinstance(v, (np.integer, int)):
+        return str(int(v))
+    if isinstance(v, (np.floating, float)):
+        return repr(float(v))
+    return str(v)
+
+
+def _csv_bytes(r: SweepResult) -> bytes:
+    cols = r.table()
+    names = list(cols)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    arrays = [cols[k] for k in names]
+    for i in range(r.n_samples):
+        w.writerow([_fmt(a[i]) for a in arrays])
+    return buf.getvalue().encode()
+
+
+def _png_bytes(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata={"Software": None})
+    return buf.getvalue()
+
+
+def plot_envelope(r: SweepResult, title: str = "") -> bytes:
+    """θ(t) and u(t) percentile bands over the finished samples, the nominal on top (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._plot import STYLE
+
+    sel = r.status <= SPR_VIOLATED
+    t = r.t
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0), constrained_layout=True)
+        for ax, data, nom, scale, label in (
+            (axes[0], r.theta, r.nominal["theta"], 180.0 / math.pi, "fin angle θ [deg]"),
+            (axes[1], r.u, r.nominal["u"], 1.0, "control voltage u [V]"),
+        ):
+            d = data[sel] * scale
+            if d.shape[0]:
+                q = np.percentile(d, [1, 5, 25, 50, 75, 95, 99], axis=0)
+                ax.fill_between(t, q[0], q[6], color="C0", alpha=0.15, lw=0, label="1–99 %")
+                ax.fill_between(t, q[1], q[5], color="C0", alpha=0.25, lw=0, label="5–95 %")
+                ax.fill_between(t, q[2], q[4], color="C0", alpha=0.4, lw=0, label="25–75 %")
+                ax.plot(t, q[3], color="C0", lw=1.2, label="median")
+            ax.plot(t, np.asarray(nom) * scale, color="k", lw=1.4, ls="--", label="nominal")
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel(label)
+            ax.legend(loc="best")
+        axes[0].set_title(f"fin angle: {int(sel.sum())} of {r.n_samples} samples finished")
+        axes[1].set_title("control input")
+        if title:
+            fig.suptitle(title)
+        data = _png_bytes(fig)
+        plt.close(fig)
+    return data
+
+
+def plot_histograms(r: SweepResult, title: str = "") -> bytes:
+    """Histograms of settling time, peak voltage and ISE; SPR-violating samples stacked in red (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._plot import STYLE
+
+    sel = r.status <= SPR_VIOLATED
+    labels = {"settling_time": "settling time [s]", "peak_voltage": "peak |u| [V]", "ise_theta": "ISE ∫(θ−θ_cmd)² dt [rad²·s]"}
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(1, len(HIST_METRICS), figsize=(12.0, 3.8), constrained_layout=True)
+        for ax, k in zip(axes, HIST_METRICS):
+            x = r.metrics[k]
+            a, b = x[sel & r.spr_ok], x[sel & ~r.spr_ok]
+            both = np.concatenate([a, b])
+            if both.size:
+                lo, hi = float(both.min()), float(both.max())
+                edges = np.linspace(lo, hi if hi > lo else lo + 1.0, 41)
+                ax.hist([a, b], bins=edges, stacked=True, color=["C0", "C3"],
+                        label=[f"SPR ok ({a.size})", f"SPR violated ({b.size})"])
+            nom = float(r.nominal["metrics"][k])
+            if math.isfinite(nom):
+                ax.axvline(nom, color="k", ls="--", lw=1.2, label="nominal")
+            ax.set_xlabel(labels.get(k, k))
+            ax.set_ylabel("samples")
+            ax.legend(loc="best")
+        n_bad = int(np.sum(~sel))
+        fig.suptitle((title + ": " if title else "") + f"{int(sel.sum())} finished samples ({n_bad} excluded: unstable/failed/invalid)")
+        data = _png_bytes(fig)
+        plt.close(fig)
+    return data
+
+
+def _trajectories_bytes(r: SweepResult) -> bytes:
+    return _npz_bytes(
+        {
+            "index": r.index,
+            "t": r.t,
+            "theta": r.theta,
+            "u": r.u,
+            "status": r.status,
+            "nominal_theta": np.asarray(r.nominal["theta"]),
+            "nominal_u": np.asarray(r.nominal["u"]),
+        }
+    )
+
+
+def write_outputs(r: SweepResult, out: str | os.PathLike, *, save_trajectories: bool = False, title: str = "") -> None:
+    """Write samples.csv, summary.json, envelope.png, histograms.png (and trajectories.npz)."""
+    out = Path(out)
+    _atomic_write(out / "samples.csv", _csv_bytes(r))
+    summary = json.dumps(r.summary(), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    _atomic_write(out / "summary.json", summary.encode())
+    _atomic_write(out / "envelope.png", plot_envelope(r, title))
+    _atomic_write(out / "histograms.png", plot_histograms(r, title))
+    if save_trajectories:
+        _atomic_write(out / "trajectories.npz", _trajectories_bytes(r))
+
+
+# ---------------------------------------------------------------------------------------
+# Configuration.
+
+
+def _config_hash(scenario: Scenario, spec: UncertainSpec, *, seed, n_samples, batch_size, n_traj) -> tuple[str, dict]:
+    from . import __version__
+    from ._io import scenario_to_dict, to_jsonable
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(eqx.filter(scenario, eqx.is_array)):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    try:
+        scen = to_jsonable(scenario_to_dict(scenario))
+    except Exception:  # the dict form is informative only; the leaves above are hashed
+        scen = None
+    solver = scenario.options.solver
+    config = {
+        "format": FORMAT,
+        "jaxfin": __version__,
+        "scenario": scen,
+        "scenario_leaves_sha256": h.hexdigest(),
+        "solver": type(solver).__name__ + ":" + type(getattr(solver, "solver", solver)).__name__,
+        "uncertain": spec.describe(),
+        "seed": seed,
+        "n_samples": n_samples,
+        "batch_size": batch_size,
+        "n_traj": n_traj,
+        "metrics": list(SCALAR_METRICS),
+    }
+    text = json.dumps(config, sort_keys=True, allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest(), config
+
+
+def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]:
+    """Read a sweep file (a scenario TOML plus an `[uncertain]` table) and validate both."""
+    from ._io import load_scenario
+
+    scenario, extras = load_scenario(path, extra_tables=("uncertain",))
+    if "uncertain" not in extras:
+        raise ValueError(f"sweep file {str(path)!r} has no [uncertain] table: add one, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
+    return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))
+
+
+def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
+    """Check the output directory's state. Returns the old manifest when resuming."""
+    if resume and force:
+        raise ValueError("--resume and --force exclude each other: resume keeps the finished chunks, force deletes them")
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"output path {str(out)!r} exists and is not a directory")
+    entries = [p for p in out.iterdir()] if out.exists() else []
+    manifest_path = out / "manifest.json"
+    if resume:
+        if not manifest_path.exists():
+            if entries:
+                raise FileExistsError(
+                    f"output directory {str(out)!r} holds no sweep manifest, so there is nothing to resume; "
+                    "use --force to overwrite it or choose another --out"
+                )
+            return None
+        try:
+            return json.loads(manifest_path.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"cannot resume: {str(manifest_path)!r} is unreadable ({e}); use --force to start over") from None
+    if entries and not force:
+        raise FileExistsError(
+            f"output directory {str(out)!r} is not empty: pass --resume to continue the sweep in it "
+            "or --force to overwrite it"
+        )
+    if force:
+        # Delete only what a sweep writes there.
+        chunks = out / "chunks"
+        if chunks.is_dir():
+            for p in chunks.iterdir():
+                if p.name.startswith("chunk_") or p.name.startswith(".chunk_"):
+                    p.unlink()
+        for name in (*FINAL_FILES, "manifest.json"):
+            if (out / name).exists():
+                (out / name).unlink()
+    return None
+
+
+# ---------------------------------------------------------------------------------------
+# The API.
+
+
+def sweep(
+    config: str | os.PathLike | Scenario,
+    uncertain: dict | UncertainSpec | None = None,
+    *,
+    n_samples: int,
+    seed: int = 0,
+    chunk_size: int | None = None,
+    batch_size: int = 8,
+    n_traj: int = 101,
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+    force: bool = False,
+    save_trajectories: bool = False,
+    devices=None,
+    progress: bool | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
+    title: str = "",
+) -> SweepResult:
+    """Run a Monte Carlo sweep and return the table as numpy arrays.
+
+    **Arguments:**
+    - `config`: a sweep TOML file (scenario tables + `[uncertain]`), or a `Scenario`.
+    - `uncertain`: the `[uncertain]` table as a dict (or a parsed `UncertainSpec`); required
+      with a `Scenario`, and overrides the file's table when given with a path.
+    - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²).
+    - `seed`: the one seed all samples derive from (integer ≥ 0).
+    - `chunk_size`: samples per checkpointed chunk (default 256, or the manifest's on resume).
+    - `batch_size`: samples vmapped together per device (fixed per sweep: part of the config).
+    - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2).
+    - `out`: a directory to write chunks and the final files to; `None` keeps all in memory.
+    - `resume`, `force`: see the module docs. `save_trajectories`: also write trajectories.npz.
+    - `devices`: the devices to shard over (default `jax.devices()`).
+    - `progress`: draw a progress bar on stderr (default: when stderr is a terminal).
+    - `on_chunk(k, n_done)`: called after chunk k is finished (and written).
+
+    **Returns:** a `SweepResult`.
+
+    **Raises:** `ValueError` / `TypeError` for bad inputs (before any compilation);
+    `FileExistsError` for a non-empty `out` without `resume`/`force`; `ValueError` when
+    `resume` meets a different config.
+    """
+    from ._progress import Progress
+
+    if isinstance(config, Scenario):
+        if uncertain is None:
+            raise TypeError("sweep(scenario, uncertain): with a Scenario, give the uncertain table as `uncertain=`")
+        scenario = config
+        spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
+    elif isinstance(config, (str, os.PathLike)):
+        if uncertain is None:
+            scenario, spec = load_sweep_config(config)
+        else:
+            from ._io import load_scenario
+
+            scenario, _ = load_scenario(config, extra_tables=("uncertain",))
+            spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
+    else:
+        raise TypeError(f"config = {config!r} is invalid: must be a sweep TOML path or a jaxfin.Scenario")
+    check_int("n_samples", n_samples, low=1, high=2**32 - 1)
+    check_int("seed", seed, low=0, high=2**63 - 1)
+    check_int("batch_size", batch_size, low=1, high=1 << 20)
+    check_int("n_traj", n_traj, low=2, high=100_000)
+    if chunk_size is not None:
+        check_int("chunk_size", chunk_size, low=1)
+    for name, v in (("resume", resume), ("force", force), ("save_trajectories", save_trajectories)):
+        if not isinstance(v, bool):
+            raise TypeError(f"{name} = {v!r} is invalid: must be True or False")
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty: give at least one jax device")
+    config_hash, config_dict = _config_hash(
+        scenario, spec, seed=seed, n_samples=n_samples, batch_size=batch_size, n_traj=n_traj
+    )
+    nominal_cert = scenario.spr()
+    if not bool(nominal_cert.stable):
+        warn("the nominal plant is unstable: unstable samples will be integrated at full cost (no stable stand-in)")
+
+    out_path = Path(out) if out is not None else None
+    writer = jax.process_index() == 0
+    old = None
+    if out_path is not None:
+        old = _prepare_out(out_path, resume=resume, force=force)
+        if old is not None:
+            if old.get("config_hash") != config_hash:
+                raise ValueError(
+                    f"cannot resume in {str(out_path)!r}: it holds a sweep of a different configuration "
+                    f"(config hash {str(old.get('config_hash'))[:12]}… ≠ {config_hash[:12]}…: seed, N, batch size, "
+                    "scenario or [uncertain] differ); use --force to overwrite it or choose another --out"
+                )
+            if chunk_size is not None and chunk_size != old.get("chunk_size"):
+                raise ValueError(
+                    f"chunk_size = {chunk_size} differs from the {old.get('chunk_size')} this sweep was started with; "
+                    "resume with the same --chunk-size (or leave it out)"
+                )
+            chunk_size = int(old["chunk_size"])
+        if writer:
+            from ._io import ensure_writable_dir
+
+            ensure_writable_dir(out_path)
+            ensure_writable_dir(out_path / "chunks")
+    chunk_size = 256 if chunk_size is None else chunk_size
+    n_chunks = -(-n_samples // chunk_size)
+    if out_path is not None and writer and old is None:
+        manifest = {
+            "format": FORMAT,
+            "config_hash": config_hash,
+            "seed": seed,
+            "n_samples": n_samples,
+            "chunk_size": chunk_size,
+            "n_chunks": n_chunks,
+            "batch_size": batch_size,
+            "n_traj": n_traj,
+            "config": config_dict,
+        }
+        _atomic_write(out_path / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+
+    engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
+    chunks: list[dict] = []
+    nominal_row = None
+    n_reused = n_recomputed = n_skipped = 0
+    t_start = time.perf_counter()
+    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress)
+    with bar:
+        for k in range(n_chunks):
+            idx = np.arange(k * chunk_size, min((k + 1) * chunk_size, n_samples), dtype=np.int64)
+            # Chunk 0 also carries the nominal scenario as index −1.
+            expected = np.concatenate([[-1], idx]) if k == 0 else idx
+            arrays = None
+            path = _chunk_path(out_path, k) if out_path is not None else None
+            if path is not None and resume:
+                arrays = _read_chunk(path, config_hash, expected)
+                if arrays is not None:
+                    n_reused += 1
+                    n_skipped += idx.size
+                    bar.skip(idx.size)
+                elif path.exists():
+                    n_recomputed += 1
+            if arrays is None:
+                arrays = {"index": expected, **engine.run(expected)}
+                if path is not None and writer:
+                    _write_chunk(path, arrays, config_hash)
+                bar.update(idx.size)
+            if k == 0:
+                nominal_row = {name: v[0] for name, v in arrays.items()}
+                arrays = {name: v[1:] for name, v in arrays.items()}
+            chunks.append(arrays)
+            if on_chunk is not None:
+                on_chunk(k, int(idx[-1]) + 1)
+    elapsed = time.perf_counter() - t_start
+    table = {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+    t = np.linspace(0.0, float(scenario.options.T), n_traj)
+    split = lambda row, prefix: {name[2:]: row[name] for name in row if name.startswith(prefix)}
+    result = SweepResult(
+        index=table["index"],
+        params=split(table, "p:"),
+        metrics={k: table[f"m:{k}"] for k in SCALAR_METRICS},
+        mu_star=table["mu_star"],
+        spr_margin=table["spr_margin"],
+        spr_ok=table["spr_ok"].astype(bool),
+        status=table["status"].astype(np.int8),
+        num_steps=table["num_steps"],
+        t=t,
+        theta=table["theta"],
+        u=table["u"],
+        nominal={
+            "params": split(nominal_row, "p:"),
+            "metrics": split(nominal_row, "m:"),
+            **{k: nominal_row[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "theta", "u")},
+        },
+        config_hash=config_hash,
+        seed=seed,
+    )
+    if out_path is not None and writer:
+        write_outputs(result, out_path, save_trajectories=save_trajectories, title=title)
+    _LAST_RUN.clear()
+    _LAST_RUN.update(
+        elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused, chunks_recomputed=n_recomputed,
+        n_devices=len(devices),
+    )
+    return result
+
+
+# Timing and resume statistics of the last `sweep` call in this process (for the CLI).
+_LAST_RUN: dict[str, Any] = {}
