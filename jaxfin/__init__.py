@@ -20,5 +20,12 @@ from ._modal import (
 from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOptions, simulate as simulate
 from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
 from ._validate import JaxfinWarning as JaxfinWarning
+from ._distributions import (
+    UncertainSpec as UncertainSpec,
+    apply_parameters as apply_parameters,
+    parse_uncertain as parse_uncertain,
+    sample_parameters as sample_parameters,
+)
+from ._sweep import SweepResult as SweepResult, sweep as sweep
 
 __version__ = "0.1.0"

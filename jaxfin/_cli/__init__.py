@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
-COMMANDS = ("reproduce", "simulate", "modal", "tune")
+COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:

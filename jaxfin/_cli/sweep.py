@@ -1,0 +1,105 @@
+"""`jaxfin sweep`: a Monte Carlo robustness sweep over a scenario's uncertain parameters."""
+
+from __future__ import annotations
+
+import argparse
+
+from ._common import add_config
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v} is invalid: must be an integer >= 1")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} is invalid: must be an integer >= 0")
+    return v
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "sweep",
+        help="Monte Carlo robustness sweep over uncertain parameters",
+        description="Sample the [uncertain] table of a sweep file (a scenario TOML plus [uncertain]), simulate every "
+        "sample (batched, sharded over all devices) and write samples.csv, summary.json, envelope.png, "
+        "histograms.png (and trajectories.npz with --save-trajectories) to --out. Finished chunks are kept on disk: "
+        "after an interruption, rerun with --resume to continue; the final files are identical to an uninterrupted run.",
+    )
+    add_config(p, what="sweep")
+    p.add_argument("--n-samples", type=_positive_int, required=True, metavar="N", help="number of samples")
+    p.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="C",
+                   help="samples per checkpointed chunk (default 256; on --resume, the original)")
+    p.add_argument("--batch-size", type=_positive_int, default=8, metavar="B",
+                   help="samples vmapped together per device (default 8; part of the sweep's identity)")
+    p.add_argument("--n-traj", type=_positive_int, default=101, metavar="K",
+                   help="points of the coarse θ(t), u(t) grid kept per sample (default 101)")
+    p.add_argument("--out", default="jaxfin-sweep", metavar="DIR", help="output directory (default: jaxfin-sweep)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+    g.add_argument("--force", action="store_true", help="overwrite a previous sweep in --out")
+    p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-host; run the same command on every host)")
+    p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                   help="progress bar on stderr (default auto: only on a terminal)")
+    return p
+
+
+def run(args) -> int:
+    if args.n_traj < 2:
+        raise ValueError(f"--n-traj = {args.n_traj} is invalid: must be an integer >= 2")
+    import jax
+
+    if args.distributed:
+        jax.distributed.initialize()
+
+    from .._sweep import _LAST_RUN, load_sweep_config, sweep
+
+    scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    progress = {"auto": None, "always": True, "never": False}[args.progress]
+    r = sweep(
+        scenario,
+        spec,
+        n_samples=args.n_samples,
+        seed=args.seed,
+        chunk_size=args.chunk_size,
+        batch_size=args.batch_size,
+        n_traj=args.n_traj,
+        out=args.out,
+        resume=args.resume,
+        force=args.force,
+        save_trajectories=args.save_trajectories,
+        progress=progress,
+        title=f"jaxfin sweep {args.config}",
+    )
+    if jax.process_index() != 0:
+        return 0
+    s = r.summary()
+    counts = ", ".join(f"{k} {v}" for k, v in s["status_counts"].items() if v)
+    computed = _LAST_RUN.get("samples_computed", 0)
+    el = _LAST_RUN.get("elapsed_s", float("nan"))
+    rate = computed / el if el > 0 else float("nan")
+    mu = float(scenario.controller.mu)
+    print(f"{r.n_samples} samples: {counts}")
+    print(f"SPR violated (mu = {mu:g}) in {s['spr_violated_fraction']:.1%} of the samples")
+    reused = _LAST_RUN.get("chunks_reused", 0)
+    print(
+        f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {_LAST_RUN.get('n_devices', 1)} device(s), "
+        f"compilation included)" + (f"; {reused} finished chunk(s) reused" if reused else "")
+        + (f"; {_LAST_RUN['chunks_recomputed']} corrupt/partial chunk(s) recomputed" if _LAST_RUN.get("chunks_recomputed") else "")
+    )
+    print(f"wrote {args.out}/samples.csv, summary.json, envelope.png, histograms.png"
+          + (", trajectories.npz" if args.save_trajectories else ""))
+    return 0
