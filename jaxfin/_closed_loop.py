@@ -12,8 +12,47 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._control import CGTController, ControlSignals
+from ._aero import AeroPolynomial
+from ._control import CGTController, ControlSignals, check_schedule, piecewise_linear
 from ._modal import ModalModel
+from ._validate import as_float, check_finite
+
+
+class Maneuver(eqx.Module):
+    """A time-varying angle of attack α(t), piecewise linear through (`times`, `alpha_deg`).
+
+    The plant is simulated in the modal basis of the nominal α₀ (`alpha_nominal_deg`, the
+    scenario's `alpha_deg`). The aerodynamic change along the run is a modal force, eq (14)-(15)
+    with K_m held at α₀:
+
+        Δm_a(t, θ) = [m_a0(α(t)) − m_a0(α₀)] + [p_a(α(t)) − p_a(α₀)]·θ,   η̈ += b_a·Δm_a,
+
+    with θ = c₀·η the true fin angle and m_a0, p_a from `poly`. It is exact (not a
+    linearization): the modes of α₀ are a basis, and the stiffness change is the rank-1
+    coupling b_a (p_a(α(t)) − p_a(α₀)) c₀ᵀ. The differences are taken of the polynomial, so a
+    scenario's m_a0 / p_a given directly at α₀ keep their offsets from it.
+
+    **Fields:** `times` [s], `alpha_deg` [deg] (equal lengths, times non-decreasing; equal
+    consecutive times make a step), `alpha_nominal_deg` [deg], `poly` (an `AeroPolynomial`).
+    """
+
+    times: Float[Array, " k"] = eqx.field(converter=as_float)
+    alpha_deg: Float[Array, " k"] = eqx.field(converter=as_float)
+    alpha_nominal_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
+    poly: AeroPolynomial = AeroPolynomial()
+
+    def __check_init__(self):
+        check_schedule("aero.alpha_schedule", self.times, self.alpha_deg)
+        check_finite("aero.alpha_deg", self.alpha_nominal_deg)
+
+    def alpha(self, t):
+        """α(t) [deg]."""
+        return piecewise_linear(t, self.times, self.alpha_deg)
+
+    def delta(self, t):
+        """(Δm_a0(t) [N·m], Δp_a(t) [N·m/rad]) relative to the nominal α₀."""
+        now, nom = self.poly(self.alpha(t)), self.poly(self.alpha_nominal_deg)
+        return now.m_a0 - nom.m_a0, now.p_a - nom.p_a
 
 
 class ClosedLoop(eqx.Module):
@@ -23,11 +62,16 @@ class ClosedLoop(eqx.Module):
     controller to the plant only through the scalar voltage u (times b₁). Structured
     solvers exploit exactly this (see `jaxfin/_solver/README.md`).
 
-    **Fields:** `plant` (a `ModalModel`), `controller` (a `CGTController`).
+    A maneuver α(t) adds one more scalar coupling, the aerodynamic force `aero_force(t, θ)`
+    along the fixed vector b_a (see `Maneuver`); it depends on the plant only through θ.
+
+    **Fields:** `plant` (a `ModalModel`), `controller` (a `CGTController`), `maneuver`
+    (a `Maneuver`, or None for the paper's constant α).
     """
 
     plant: ModalModel
     controller: CGTController
+    maneuver: Maneuver | None = None
 
     @property
     def n_modes(self) -> int:
@@ -51,25 +95,44 @@ class ClosedLoop(eqx.Module):
         theta, theta_dot = self.measure(y)
         return self.controller(t, theta, theta_dot, self.split(y)[2])
 
-    def modal_acceleration(self, eta, eta_dot, u):
-        """η̈ = −2ζω η̇ − ω² η + b₁ u + d, eq (19) with the disturbance d of eq (18)."""
+    def aero_force(self, t, theta):
+        """Scalar aerodynamic moment change Δm_a(t, θ) [N·m] of a maneuver (0 without one).
+
+        It enters the plant as b_a·Δm_a (`modal_acceleration`); θ = c₀·η is the true angle.
+        """
+        if self.maneuver is None:
+            return jnp.zeros(())
+        dm, dp = self.maneuver.delta(t)
+        return dm + dp * theta
+
+    def modal_acceleration(self, eta, eta_dot, u, t=None):
+        """η̈ = −2ζω η̇ − ω² η + b₁ u + d + b_a·Δm_a(t, c₀η), eq (19) with the disturbance d of
+        eq (18) and, for a maneuver, the aerodynamic change (`aero_force`)."""
         p = self.plant
-        return -2.0 * p.zeta * p.omega * eta_dot - p.omega_sq * eta + p.b1 * u + p.d
+        acc = -2.0 * p.zeta * p.omega * eta_dot - p.omega_sq * eta + p.b1 * u + p.d
+        if self.maneuver is not None:
+            if t is None:
+                raise ValueError("modal_acceleration needs t when the closed loop has a maneuver")
+            acc = acc + p.ba * self.aero_force(t, eta @ p.c0)
+        return acc
 
     def __call__(self, t, y):
         eta, eta_dot, _ = self.split(y)
         sig = self.signals(t, y)
-        return jnp.concatenate([eta_dot, self.modal_acceleration(eta, eta_dot, sig.u), sig.z_dot])
+        return jnp.concatenate([eta_dot, self.modal_acceleration(eta, eta_dot, sig.u, t), sig.z_dot])
 
 
 class Solution(eqx.Module):
     """A closed-loop trajectory on the save grid (fixed shapes, no flags).
 
     **Fields:**
-    - `t` (n_t,) [s]; `theta`, `theta_dot` (n_t,) [rad, rad/s]; `u` (n_t,) [V].
+    - `t` (n_t,) [s]; `theta`, `theta_dot` (n_t,) [rad, rad/s] (true, not measured);
+      `u` (n_t,) [V] applied to the plant; `u_cmd` (n_t,) [V] the law's unsaturated voltage;
+      `u_max` [V] the limit (inf: none); `theta_cmd_t` (n_t,) [rad] the command θ_cmd(t);
+      `alpha_deg` (n_t,) [deg] the maneuver's α(t) (NaN without a maneuver: α is constant).
     - `nu` (n_t, 3): ν̂(t); `x_m` (n_t,); `y_m`, `y_tilde` (n_t,) [rad/s].
     - `eta`, `eta_dot` (n_t, 2n): modal coordinates.
-    - `theta_cmd` [rad]: the command; `theta_ref` (n_t,): the reference angle trajectory
+    - `theta_cmd` [rad]: the command (its final value for a schedule); `theta_ref` (n_t,): the reference angle trajectory
       (C_m x_m/μ-scaled in the "paper" reading, C_m x_m in the "angle" reading).
     - `result`: the solver outcome (`diffrax.RESULTS`); `num_steps`, `num_rejected`.
     """
@@ -89,6 +152,10 @@ class Solution(eqx.Module):
     result: diffrax.RESULTS
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
+    u_cmd: Float[Array, " n_t"] = None
+    u_max: Float[Array, ""] = None
+    theta_cmd_t: Float[Array, " n_t"] = None
+    alpha_deg: Float[Array, " n_t"] = None
 
     @property
     def ok(self):
@@ -111,6 +178,10 @@ def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_reject
         theta_ref = ctrl.ref.C_m * x_m / ctrl.mu
     else:
         theta_ref = ctrl.ref.C_m * x_m
+    if closed_loop.maneuver is None:
+        alpha = jnp.full(ts.shape, jnp.nan)
+    else:
+        alpha = jax.vmap(closed_loop.maneuver.alpha)(ts)
     return Solution(
         t=ts,
         theta=theta,
@@ -122,9 +193,13 @@ def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_reject
         x_m=x_m,
         y_m=sig.y_m,
         y_tilde=sig.y_tilde,
-        theta_cmd=ctrl.theta_cmd,
+        theta_cmd=ctrl.theta_cmd if ctrl.cmd_values.size == 0 else ctrl.cmd_values[-1],
         theta_ref=theta_ref,
         result=result,
         num_steps=num_steps,
         num_rejected=num_rejected,
+        u_cmd=sig.u_cmd,
+        u_max=ctrl.u_max,
+        theta_cmd_t=sig.theta_cmd,
+        alpha_deg=alpha,
     )

@@ -1,7 +1,7 @@
 """Scenario files (TOML, stdlib `tomllib`) in; results (JSON, NPZ, CSV) out.
 
-A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]` and
-`[simulation]`; every key is optional with the paper's value as default; SI units except the
+A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]`,
+`[measurement]` and `[simulation]`; every key is optional with the paper's value as default; SI units except the
 `_deg` keys. Unknown tables or keys are errors that name them (with a did-you-mean).
 Commands that take more (a sweep's `[uncertain]`, a tuning's `[tune]`) pass `extra_tables`.
 """
@@ -21,7 +21,8 @@ import numpy as np
 
 from ._aero import AeroPolynomial
 from ._beam import Beam
-from ._control import CGTController, ReferenceModel
+from ._closed_loop import Maneuver
+from ._control import CGTController, Measurement, ReferenceModel
 from ._scenario import Scenario, SimulationOptions
 
 # table -> key -> expected python type(s) (validation of values happens in the modules).
@@ -32,7 +33,8 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "n_elements": int,
         "zeta": (int, float, list),
     },
-    "aero": {"alpha_deg": _NUM, "m_a0": _NUM, "p_a": _NUM, "p_coeffs": list, "m_coeffs": list},
+    # alpha_schedule_deg: [[t_s, alpha_deg], ...], a maneuver α(t) (piecewise linear).
+    "aero": {"alpha_deg": _NUM, "m_a0": _NUM, "p_a": _NUM, "p_coeffs": list, "m_coeffs": list, "alpha_schedule_deg": list},
     "controller": {
         "mu": _NUM,
         "Gamma": (int, float, list),
@@ -41,8 +43,23 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "deadzone": _NUM,
         "deadzone_width": _NUM,
         "reference": str,
+        # Beyond the paper (CGTController docstring): adaptive-law modification, projection,
+        # voltage limit + anti-windup, amplifier lag (amp_tau > 0 switches it on).
+        "modification": str,
+        "sigma": _NUM,
+        "projection": str,
+        "proj_center": (int, float, list),
+        "proj_radius": (int, float, list),
+        "proj_eps": _NUM,
+        "u_max": _NUM,
+        "anti_windup": str,
+        "aw_gain": _NUM,
+        "amp_tau": _NUM,
     },
-    "command": {"theta_cmd_deg": _NUM, "A_m": _NUM, "B_m": _NUM, "C_m": _NUM},
+    # schedule_deg: [[t_s, theta_cmd_deg], ...], θ_cmd(t) piecewise linear (replaces theta_cmd_deg).
+    "command": {"theta_cmd_deg": _NUM, "A_m": _NUM, "B_m": _NUM, "C_m": _NUM, "schedule_deg": list},
+    # Measurement noise (standard deviations, SI) and delay on the measured θ, θ̇ (`Measurement`).
+    "measurement": {"noise_theta": _NUM, "noise_theta_dot": _NUM, "noise_seed": int, "noise_dt": _NUM, "delay": _NUM},
     "simulation": {"T": _NUM, "n_save": int, "rtol": _NUM, "atol": _NUM, "max_steps": int},
 }
 
@@ -66,6 +83,20 @@ def _check_type(name: str, value: Any, types) -> None:
         names = "/".join("number" if t in (int, float) else t.__name__ for t in types)
         names = names.replace("number/number", "number")
         raise TypeError(f"{name} = {value!r} has type {type(value).__name__}: must be a {names}")
+
+
+def _schedule(name: str, value) -> tuple[list[float], list[float]]:
+    """[[t, v], ...] → (times, values), with errors that name the key."""
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"{name} = {value!r} is invalid: must be a non-empty list of [t_s, value] pairs")
+    for i, row in enumerate(value):
+        if (
+            not isinstance(row, list)
+            or len(row) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in row)
+        ):
+            raise ValueError(f"{name}[{i}] = {row!r} is invalid: must be a pair [t_s, value] of numbers")
+    return [float(r[0]) for r in value], [float(r[1]) for r in value]
 
 
 def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source: str = "scenario") -> tuple[Scenario, dict]:
@@ -101,13 +132,38 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
     # m_a0 / p_a given directly override the polynomial's value at alpha (MODEL.md §3).
     point = type(point)(m_a0=aero_t.get("m_a0", point.m_a0), p_a=aero_t.get("p_a", point.p_a))
 
-    ctrl_t = sec["controller"]
+    maneuver = None
+    if "alpha_schedule_deg" in aero_t:
+        times, alphas = _schedule("aero.alpha_schedule_deg", aero_t["alpha_schedule_deg"])
+        maneuver = Maneuver(times=times, alpha_deg=alphas, alpha_nominal_deg=alpha, poly=poly)
+
+    ctrl_t = dict(sec["controller"])
     cmd_t = sec["command"]
     ref = ReferenceModel(**{k: cmd_t[k] for k in ("A_m", "B_m", "C_m") if k in cmd_t})
     theta_cmd = math.radians(cmd_t.get("theta_cmd_deg", 10.0))
-    controller = CGTController(**ctrl_t, theta_cmd=theta_cmd, ref=ref)
+    if "schedule_deg" in cmd_t:
+        times, values = _schedule("command.schedule_deg", cmd_t["schedule_deg"])
+        ctrl_t.update(cmd_times=times, cmd_values=[math.radians(v) for v in values])
+    if "amp_tau" in ctrl_t:
+        tau = ctrl_t["amp_tau"]
+        if not tau >= 0:
+            raise ValueError(f"controller.amp_tau = {tau!r} is invalid: must be >= 0 (0: no amplifier lag)")
+        ctrl_t["amp_lag"] = tau > 0
+        if tau == 0:
+            del ctrl_t["amp_tau"]
     options = SimulationOptions(**{k: (float(v) if k in ("T", "rtol", "atol") else v) for k, v in sec["simulation"].items()})
-    scenario = Scenario(beam=beam, alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options)
+    meas_t = sec["measurement"]
+    if meas_t:
+        kw = {k: meas_t[k] for k in ("noise_theta", "noise_theta_dot", "delay") if k in meas_t}
+        if "noise_seed" in meas_t:
+            kw["seed"] = meas_t["noise_seed"]
+        if "noise_dt" in meas_t:
+            kw["dt"] = float(meas_t["noise_dt"])
+        ctrl_t["measurement"] = Measurement(**kw, horizon=float(options.T))
+    controller = CGTController(**ctrl_t, theta_cmd=theta_cmd, ref=ref)
+    scenario = Scenario(
+        beam=beam, alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options, maneuver=maneuver
+    )
     extras = {t: data[t] for t in extra_tables if t in data}
     return scenario, extras
 
@@ -149,7 +205,7 @@ def scenario_to_dict(sc: Scenario) -> dict:
     """The scenario as a TOML-shaped dict (round-trips through `scenario_from_dict`)."""
     b, c, o = sc.beam, sc.controller, sc.options
     f = lambda a: to_jsonable(a)
-    return {
+    out = {
         "beam": {**{k: f(getattr(b, k)) for k in SCHEMA["beam"] if k != "n_elements"}, "n_elements": b.n_elements},
         "aero": {
             "alpha_deg": f(sc.alpha_deg),
@@ -166,6 +222,16 @@ def scenario_to_dict(sc: Scenario) -> dict:
             "deadzone": f(c.deadzone),
             "deadzone_width": f(c.deadzone_width),
             "reference": c.reference,
+            "modification": c.modification,
+            "sigma": f(c.sigma),
+            "projection": c.projection,
+            "proj_center": f(c.proj_center),
+            "proj_radius": f(c.proj_radius),
+            "proj_eps": f(c.proj_eps),
+            "u_max": f(c.u_max),
+            "anti_windup": c.anti_windup,
+            "aw_gain": f(c.aw_gain),
+            "amp_tau": f(c.amp_tau) if c.amp_lag else 0.0,
         },
         "command": {
             "theta_cmd_deg": math.degrees(float(c.theta_cmd)),
@@ -175,6 +241,22 @@ def scenario_to_dict(sc: Scenario) -> dict:
         },
         "simulation": {"T": o.T, "n_save": o.n_save, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps},
     }
+    if c.cmd_values.size:
+        deg = np.degrees(np.asarray(c.cmd_values))
+        out["command"]["schedule_deg"] = [[float(t), float(v)] for t, v in zip(np.asarray(c.cmd_times), deg)]
+    if sc.maneuver is not None:
+        mv = sc.maneuver
+        out["aero"]["alpha_schedule_deg"] = [[float(t), float(a)] for t, a in zip(np.asarray(mv.times), np.asarray(mv.alpha_deg))]
+    if c.measurement is not None:
+        m = c.measurement
+        out["measurement"] = {
+            "noise_theta": f(m.noise_theta),
+            "noise_theta_dot": f(m.noise_theta_dot),
+            "noise_seed": m.seed,
+            "noise_dt": m.dt,
+            "delay": f(m.delay),
+        }
+    return out
 
 
 def ensure_writable_dir(path: str | os.PathLike) -> Path:

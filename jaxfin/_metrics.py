@@ -27,6 +27,8 @@ class Metrics(eqx.Module):
     - `ise_ref`: ∫(θ − θ_ref)² dt [rad²·s], tracking error of the reference angle trajectory.
     - `ise_y`, `iae_y`: ∫ỹ² dt [rad²/s], ∫|ỹ| dt [rad].
     - `ise_u`: ∫u² dt [V²·s].
+    - `time_saturated`: time the law's voltage is at or past the limit, ∫ 1[|u_cmd| ≥ u_max] dt
+      on the save grid (trapezoidal) [s]; 0 without a limit.
     - `peak_modal` (2n,): max_t |η_i(t)| per mode [modal units].
     """
 
@@ -43,6 +45,7 @@ class Metrics(eqx.Module):
     ise_y: _S
     iae_y: _S
     ise_u: _S
+    time_saturated: _S
     peak_modal: Float[Array, " 2n"]
 
 
@@ -76,6 +79,14 @@ def settling_time(t, theta, theta_cmd, band: float = 0.02):
     return jnp.where(last < 0, t[0], jnp.where(last == t.shape[0] - 1, t[-1], t_exit))
 
 
+def time_saturated(sol: Solution):
+    """∫ 1[|u_cmd| ≥ u_max] dt [s] on the save grid (0 when u_max = inf or u_cmd is absent)."""
+    if sol.u_cmd is None or sol.u_max is None:
+        return jnp.zeros(())
+    sat = (jnp.abs(sol.u_cmd) >= sol.u_max).astype(sol.t.dtype)
+    return _trapz(sat, sol.t)
+
+
 def compute_metrics(sol: Solution) -> Metrics:
     t, th, cmd = sol.t, sol.theta, sol.theta_cmd
     e = th - cmd
@@ -96,6 +107,7 @@ def compute_metrics(sol: Solution) -> Metrics:
         ise_y=_trapz(sol.y_tilde**2, t),
         iae_y=_trapz(jnp.abs(sol.y_tilde), t),
         ise_u=_trapz(sol.u**2, t),
+        time_saturated=time_saturated(sol),
         peak_modal=jnp.max(jnp.abs(sol.eta), axis=0),
     )
 

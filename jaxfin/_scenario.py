@@ -14,7 +14,7 @@ from jaxtyping import Array, Float
 
 from ._aero import AeroPoint, AeroPolynomial
 from ._beam import Beam
-from ._closed_loop import ClosedLoop, Solution, make_solution
+from ._closed_loop import ClosedLoop, Maneuver, Solution, make_solution
 from ._control import CGTController
 from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
 from ._solver import AbstractSolver, DiffraxSolver
@@ -58,7 +58,8 @@ class Scenario(eqx.Module):
     point actually simulated; `Scenario.paper(alpha_deg)` and the scenario files derive it
     from `aero_poly` at `alpha_deg` unless m_a0 / p_a are given directly.
 
-    **Fields:** `beam`, `alpha_deg` [deg], `aero_poly`, `aero`, `controller`, `options`.
+    **Fields:** `beam`, `alpha_deg` [deg], `aero_poly`, `aero`, `controller`, `options`,
+    `maneuver` (a `Maneuver` α(t), simulated in the modal basis of `alpha_deg`; None: constant α).
     """
 
     beam: Beam = Beam()
@@ -67,6 +68,7 @@ class Scenario(eqx.Module):
     aero: AeroPoint = AeroPolynomial()(-10.0)
     controller: CGTController = CGTController()
     options: SimulationOptions = SimulationOptions()
+    maneuver: Maneuver | None = None
 
     def __check_init__(self):
         check_finite("aero.alpha_deg", self.alpha_deg)
@@ -91,7 +93,7 @@ class Scenario(eqx.Module):
         return spr_certificate(self.modal(), self.controller.mu)
 
     def closed_loop(self) -> ClosedLoop:
-        return ClosedLoop(plant=self.modal(), controller=self.controller)
+        return ClosedLoop(plant=self.modal(), controller=self.controller, maneuver=self.maneuver)
 
 
 @eqx.filter_jit
