@@ -19,6 +19,7 @@ from ._modal import (
 )
 from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOptions, simulate as simulate
 from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
+from ._tune import TuneConfig as TuneConfig, Tuner as Tuner, run_tuning as run_tuning
 from ._validate import JaxfinWarning as JaxfinWarning
 from ._distributions import (
     UncertainSpec as UncertainSpec,

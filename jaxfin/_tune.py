@@ -72,7 +72,9 @@ class TuneConfig(eqx.Module):
       `nu0_scale` [V per unit raw]; `gamma_p_init` (used when the scenario's Γ_p is 0).
     - `optimizer` (optax name), `learning_rate`, `clip_norm` (global-norm clipping; 0: off).
     - `steps`, `n_samples` (training), `n_val` (validation), `seed`, `resample` (fresh
-      training samples each step instead of a fixed ensemble).
+      training samples each step instead of a fixed ensemble), `n_calib`: size of an extra
+      draw (disjoint indices, eigenvalues only: cheap) whose lowest μ* also bounds μ_max, so
+      that held-out samples from a bounded distribution are SPR too (0: training only).
     - `T` [s], `n_save`: horizon and save grid for tuning (None: `[simulation]`'s).
     - `solver`: `"scenario"` (the scenario's solver) or a diffrax solver class name
       (e.g. `"Tsit5"`: explicit, several times faster for the coarse meshes used here).
@@ -101,6 +103,7 @@ class TuneConfig(eqx.Module):
     n_val: int = eqx.field(default=8, static=True)
     seed: int = eqx.field(default=0, static=True)
     resample: bool = eqx.field(default=False, static=True)
+    n_calib: int = eqx.field(default=256, static=True)
     T: float | None = eqx.field(default=None, static=True)
     n_save: int | None = eqx.field(default=None, static=True)
     solver: str = eqx.field(default="scenario", static=True)
@@ -120,7 +123,7 @@ class TuneConfig(eqx.Module):
             raise ValueError(f"tune.spr_margin = {self.spr_margin!r}: must be in [0, 1)")
         if not self.peak_p >= 1.0:
             raise ValueError(f"tune.peak_p = {self.peak_p!r}: must be ≥ 1")
-        for name, low in (("steps", 0), ("n_samples", 1), ("n_val", 1)):
+        for name, low in (("steps", 0), ("n_samples", 1), ("n_val", 1), ("n_calib", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"tune.{name} = {v!r}: must be an integer ≥ {low}")
@@ -147,7 +150,7 @@ def _choice(name, value, options):
 
 
 _TUNE_KEYS = {f: (TuneConfig.__dataclass_fields__[f]) for f in TuneConfig.__dataclass_fields__}
-_INT_KEYS = ("steps", "n_samples", "n_val", "seed", "n_save")
+_INT_KEYS = ("steps", "n_samples", "n_val", "seed", "n_save", "n_calib")
 _BOOL_KEYS = ("tune_mu", "tune_nu0", "tune_gamma_p", "resample")
 _STR_KEYS = ("objective", "voltage", "gamma", "optimizer", "solver")
 
@@ -367,6 +370,13 @@ def combine(J, ok, penalty, cfg):
     return data + cfg.w_spr * penalty, data
 
 
+def masked_mean(tree, ok):
+    """Mean over the leading (sample) axis of every leaf, over the samples where `ok`.
+    `where` acts on the values themselves, so a NaN in a dropped sample cannot leak."""
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    return jax.tree.map(lambda x: jnp.sum(jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0), axis=0) / n_ok, tree)
+
+
 class StepInfo(NamedTuple):
     loss: jax.Array  # () total loss at the parameters before the update
     data_loss: jax.Array  # () tracking + voltage part
@@ -384,8 +394,7 @@ def loss_and_grad(params, consts, cfg, batch):
     )(batch)
     g_ok = jax.vmap(lambda gi: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(gi)])))(g)
     ok = terms.ok & jnp.isfinite(J) & g_ok
-    n_ok = jnp.maximum(jnp.sum(ok), 1)
-    g_data = jax.tree.map(lambda x: jnp.sum(jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0), axis=0) / n_ok, g)
+    g_data = masked_mean(g, ok)
     mu_star, certifiable = eqx.filter_vmap(mu_star_of)(batch)
     pen, g_pen = jax.value_and_grad(spr_penalty)(params, consts, cfg, mu_star, certifiable)
     grad = jax.tree.map(lambda a, b: a + cfg.w_spr * b, g_data, g_pen)
@@ -486,11 +495,12 @@ class Tuner:
     # -- parameters
     def init(self, train: Scenario, *, calib: Scenario | None = None):
         """Initial raw parameters, constants and optimizer state. μ_max comes from the
-        certifiable samples of `calib` (default: the training batch)."""
+        certifiable samples of the training batch and of `calib` (if given)."""
         cfg, c = self.cfg, self.base.controller
-        calib = train if calib is None else calib
-        mu_star, certifiable = eqx.filter_vmap(mu_star_of)(calib)
-        mu_star, certifiable = np.asarray(mu_star), np.asarray(certifiable)
+        mu_star, certifiable = (np.asarray(x) for x in eqx.filter_vmap(mu_star_of)(train))
+        if calib is not None:
+            ms_c, cert_c = (np.asarray(x) for x in eqx.filter_vmap(mu_star_of)(calib))
+            mu_star, certifiable = np.concatenate([mu_star, ms_c]), np.concatenate([certifiable, cert_c])
         if not certifiable.any():
             raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
         mu_max = float(mu_star[certifiable].min() * (1.0 - cfg.spr_margin))
@@ -643,9 +653,9 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
     log = log or (lambda *a: None)
     train = tuner.train_batch(0)
     val = tuner.val_batch()
-    calib = train
-    if cfg.resample:  # μ_max from a larger draw; the penalty covers the rest
-        calib = tuner.samples(CALIB_OFFSET, max(64, cfg.n_samples))
+    calib = None
+    if cfg.n_calib > 0:  # μ_max also from a larger draw; the penalty covers the rest
+        calib = tuner.samples(CALIB_OFFSET, cfg.n_calib)
     params0, consts, opt_state = tuner.init(train, calib=calib)
     chunk = cfg.n_samples
 

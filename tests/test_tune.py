@@ -1,0 +1,188 @@
+"""Tuning of μ and Γ (jaxfin._tune): gradients vs finite differences, no recompilation
+between steps, the SPR map and penalty, masking of failed samples, config errors, outputs.
+
+Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, explicit
+Tsit5 at tight tolerances) is compiled once for the module and shared by every test.
+"""
+
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfin import Beam, Scenario, SimulationOptions
+from jaxfin._tune import (
+    Constants,
+    TuneConfig,
+    Tuner,
+    combine,
+    masked_mean,
+    params_to_gains,
+    run_tuning,
+    smooth_peak,
+    spr_penalty,
+    tune_config_from_dict,
+)
+
+UNCERTAIN = {"zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2}, "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1}}
+
+
+@pytest.fixture(scope="module")
+def setup():
+    sc = Scenario.paper()
+    sc = eqx.tree_at(
+        lambda s: (s.beam, s.options), sc, (Beam(n_elements=2), SimulationOptions(rtol=1e-10, atol=1e-12, max_steps=50_000))
+    )
+    cfg = TuneConfig(T=1.0, n_save=101, solver="Tsit5", n_samples=2, n_val=2, steps=3, learning_rate=0.2)
+    tuner = Tuner(sc, cfg, UNCERTAIN)
+    result = run_tuning(tuner, progress=False)
+    return tuner, result
+
+
+def test_step_compiles_once(setup):
+    tuner, result = setup
+    assert result["timing"]["step_traces"] == 1
+    # More steps, with a fresh batch of the same shape and new constants: still one trace.
+    train = tuner.train_batch(0)
+    params, consts, opt = tuner.init(train)
+    other = tuner.samples(100, tuner.cfg.n_samples)
+    for batch in (train, other):
+        params, opt, info = tuner.step(params, opt, consts, batch)
+        jax.block_until_ready(info.loss)
+    assert tuner.trace_count == 1
+    assert tuner.forward_trace_count == 1  # validation chunks and the nominal reuse it too
+
+
+def test_gradient_matches_central_differences(setup):
+    tuner, _ = setup
+    train = tuner.train_batch(0)
+    params, consts, opt = tuner.init(train)
+    _, _, info = tuner.step(params, opt, consts, train)
+    assert int(info.n_failed) == 0
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(info.grad))
+    np.testing.assert_allclose(float(info.loss), tuner.loss(params, consts, train), rtol=1e-12)
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    g = np.asarray(jax.flatten_util.ravel_pytree(info.grad)[0])
+    h = 1e-4
+    fd = []
+    for k in range(flat.size):
+        e = jnp.zeros_like(flat).at[k].set(h)
+        fd.append((tuner.loss(unravel(flat + e), consts, train) - tuner.loss(unravel(flat - e), consts, train)) / (2 * h))
+    fd = np.asarray(fd)
+    rel = np.linalg.norm(g - fd) / np.linalg.norm(fd)
+    print(f"FD check: relative error {rel:.3e}; grad {g}; fd {fd}")
+    assert rel < 1e-4, (g, fd, rel)
+
+
+def test_tuning_reduces_validation_loss_and_stays_spr(setup):
+    _, r = setup
+    assert len(r["loss_per_step"]) == 3
+    assert r["loss_per_step"][-1] < r["loss_per_step"][0]
+    assert r["validation"]["after"]["loss"] < r["validation"]["before"]["loss"]
+    assert r["tuned"]["mu"] < r["mu_max"]
+    spr = r["validation"]["after"]["spr"]
+    assert spr["n_spr_ok"] == r["validation"]["after"]["n"]
+    assert spr["min_margin"] > 0
+    # The paper's μ = 0.5 is on the SPR boundary: some samples of the ensemble violate it.
+    assert r["validation"]["scenario_gains"]["spr"]["mu"] == 0.5
+    assert r["timing"]["gradient_forward_ratio"] > 0
+
+
+def test_outputs(setup, tmp_path):
+    from jaxfin._cli.tune import report, write_outputs
+
+    _, r = setup
+    write_outputs(r, tmp_path)
+    data = json.loads((tmp_path / "tune.json").read_text())
+    for key in ("initial", "tuned", "loss_per_step", "validation", "timing", "mu_max"):
+        assert key in data
+    for name in ("before", "after"):
+        v = data["validation"][name]
+        for m in ("ise_theta", "settling_time", "peak_voltage"):
+            assert set(v[m]) == {"mean", "p95"}
+    assert (tmp_path / "tuning.png").stat().st_size > 10_000
+    assert "gradient/forward" in report(r)
+
+
+def test_mu_map_stays_below_cap():
+    cfg = TuneConfig()
+    c = Constants(*(jnp.asarray(x, dtype=jnp.float64) for x in (0.4, 1.0, 1.0)), jnp.zeros(3), jnp.eye(3), jnp.zeros((3, 3)))
+    for a in (-50.0, 0.0, 50.0):
+        mu = float(params_to_gains({"a_mu": jnp.asarray(a), "log_gamma": jnp.zeros(3)}, c, cfg, None)["mu"])
+        assert 0.0 <= mu <= 0.4
+    g = params_to_gains({"a_mu": jnp.asarray(0.0), "log_gamma": jnp.log(jnp.array([1.0, 2.0, 3.0]))}, c, cfg, None)
+    np.testing.assert_allclose(np.asarray(g["Gamma"]), np.diag([1.0, 2.0, 3.0]))
+
+
+def test_spr_penalty_is_a_hinge_on_the_worst_sample():
+    cfg = TuneConfig(spr_margin=0.0, spr_tau=0.01)
+    c = Constants(*(jnp.asarray(x, dtype=jnp.float64) for x in (1.0, 1.0, 1.0)), jnp.zeros(3), jnp.eye(3), jnp.zeros((3, 3)))
+    p = lambda mu: {"a_mu": jnp.asarray(math.log(mu / (1 - mu))), "log_gamma": jnp.zeros(3)}
+    mu_star = jnp.array([0.6, 0.5, 0.8])
+    cert = jnp.array([True, True, True])
+    inside = float(spr_penalty(p(0.4), c, cfg, mu_star, cert))
+    outside = float(spr_penalty(p(0.55), c, cfg, mu_star, cert))  # violates only sample 1
+    assert inside < 1e-6
+    np.testing.assert_allclose(outside, 0.55 / 0.5 - 1, rtol=0.05)
+    # A sample that cannot be certified at all is excluded from the cap.
+    assert float(spr_penalty(p(0.55), c, cfg, mu_star, jnp.array([True, False, True]))) < 1e-5
+
+
+def test_failed_samples_are_masked():
+    J = jnp.array([1.0, jnp.nan, 3.0])
+    ok = jnp.array([True, False, True])
+    loss, data = combine(J, ok, jnp.zeros(()), TuneConfig())
+    assert float(data) == 2.0 and float(loss) == 2.0
+    g = {"a": jnp.array([1.0, jnp.nan, 3.0]), "b": jnp.array([[1.0, 1.0], [jnp.inf, jnp.nan], [3.0, 5.0]])}
+    m = masked_mean(g, ok)
+    np.testing.assert_allclose(np.asarray(m["a"]), 2.0)
+    np.testing.assert_allclose(np.asarray(m["b"]), [2.0, 3.0])
+    # All samples failed: zeros, not NaN.
+    assert float(masked_mean({"a": jnp.array([jnp.nan])}, jnp.array([False]))["a"]) == 0.0
+
+
+def test_smooth_peak():
+    u = jnp.sin(jnp.linspace(0, 3, 301)) * 1500.0
+    peak = float(jnp.max(jnp.abs(u)))
+    assert float(smooth_peak(u, 8.0)) < peak
+    assert abs(float(smooth_peak(u, 400.0)) - peak) / peak < 0.02
+    assert bool(jnp.isfinite(jax.grad(lambda x: smooth_peak(x, 8.0))(u)).all())
+
+
+def test_config_errors(tmp_path):
+    with pytest.raises(ValueError, match="did you mean 'steps'"):
+        tune_config_from_dict({"stpes": 3})
+    with pytest.raises(TypeError, match="tune.steps"):
+        tune_config_from_dict({"steps": 2.5})
+    with pytest.raises(ValueError, match="tune.objective"):
+        TuneConfig(objective="speed")
+    with pytest.raises(ValueError, match="tune.optimizer"):
+        TuneConfig(optimizer="newton")
+    with pytest.raises(ValueError, match="tune.solver"):
+        TuneConfig(solver="NotASolver")
+    with pytest.raises(ValueError, match="spr_margin"):
+        TuneConfig(spr_margin=1.5)
+    with pytest.raises(ValueError, match="tunes nothing"):
+        TuneConfig(tune_mu=False, gamma="fixed")
+    with pytest.raises(ValueError, match="remove one of them"):
+        Tuner(Scenario.paper(), TuneConfig(), {"mu": {"dist": "uniform", "low": 0.1, "high": 0.2}})
+    assert tune_config_from_dict({"steps": 5}, steps=7, seed=None).steps == 7
+
+
+def test_cli_bad_config_exits_2(tmp_path, capsys):
+    from jaxfin._cli import tune as tune_cli
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[tune]\nlearning_rte = 0.1\n")
+    import argparse
+
+    p = argparse.ArgumentParser()
+    tune_cli.add_parser(p.add_subparsers())
+    args = p.parse_args(["tune", "--config", str(cfg), "--steps", "3", "--n-samples", "2", "--seed", "1", "--out", str(tmp_path)])
+    assert (args.steps, args.n_samples, args.seed) == (3, 2, 1)
+    with pytest.raises(ValueError, match="did you mean 'learning_rate'"):
+        tune_cli.run(args)
