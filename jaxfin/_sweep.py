@@ -396,7 +396,8 @@ def _read_chunk(path: Path, config_hash: str, expected_index: np.ndarray) -> dic
             arrays = {k: z[k] for k in z.files}
     except Exception:  # a valid checksum over a broken archive: treat as corrupt
         return None
-    if str(arrays.pop("config_hash", "")) != config_hash:
+    stored = np.asarray(arrays.pop("config_hash", np.asarray(""))).reshape(-1)
+    if stored.size != 1 or str(stored[0]) != config_hash:
         return None
     if not np.array_equal(arrays.get("index"), expected_index):
         return None
@@ -770,7 +771,7 @@ def sweep(
     split = lambda row, prefix: {name[2:]: row[name] for name in row if name.startswith(prefix)}
     result = SweepResult(
         index=table["index"],
-        params=split(table, "p:"),
+        params={n: table[f"p:{n}"] for n in spec.names},
         metrics={k: table[f"m:{k}"] for k in SCALAR_METRICS},
         mu_star=table["mu_star"],
         spr_margin=table["spr_margin"],
@@ -781,7 +782,7 @@ def sweep(
         theta=table["theta"],
         u=table["u"],
         nominal={
-            "params": split(nominal_row, "p:"),
+            "params": {n: nominal_row[f"p:{n}"] for n in spec.names},
             "metrics": split(nominal_row, "m:"),
             **{k: nominal_row[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "theta", "u")},
         },
