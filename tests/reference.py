@@ -484,8 +484,8 @@ def closed_loop_physical(
     p_a: float,
     ctrl: Mapping[str, Any] | None,
     t_eval,
-    rtol: float = 1e-8,
-    atol: float = 1e-11,
+    rtol: float = 1e-7,
+    atol: float = 1e-10,
     method: str = "Radau",
 ) -> dict[str, Any]:
     """Closed loop of MODEL §6 simulated in PHYSICAL coordinates (q, q_dot).
@@ -493,9 +493,11 @@ def closed_loop_physical(
     Tolerances: the physical form is much worse conditioned than the modal one
     (M^-1 K_m has entries ~1e10 acting on all of q, so the RHS carries rounding
     noise ~1e-16*|M^-1 K_m||q| that is above atol = 1e-12 on the velocities).
-    Radau at rtol=1e-10/atol=1e-12 then needs ~1e6 RHS calls per simulated second.
-    The defaults rtol=1e-8, atol=1e-11 agree with the tight modal solve to ~1e-11
-    rad in theta; rtol=1e-7, atol=1e-10 to ~1e-10 rad.
+    Radau at rtol=1e-10/atol=1e-12 then needs ~1e6 RHS calls per simulated second,
+    and even rtol=1e-8/atol=1e-11 did not finish a 10-s run in 500 s.  The default
+    rtol=1e-7, atol=1e-10 runs 10 s in ~2 s CPU and agrees with the tight
+    (1e-10/1e-12) modal solve to ~1e-10 rad in theta over 1 s (9.310422 deg at 6 s,
+    9.890532 deg at 10 s, identical to 6 digits).
 
     Plant:  M q'' + C q' + K_m q = B0 u + (e*/L) m_a0        (eq 15 + damping)
     with the modal damping matrix C = M V diag(2 zeta_i omega_i) V^T M, which is
