@@ -614,36 +614,21 @@ def _summary(ev: EnsembleEval, mu: float) -> dict:
     }
 
 
-class _Progress:
-    """Minimal progress line on stderr (only when stderr is a TTY)."""
+class _LossBar:
+    """The sweep's progress bar (`jaxfin._progress.Progress`, stderr, only on a TTY) with
+    the current loss in its label."""
 
     def __init__(self, total: int, enabled: bool | None = None):
-        self.total = total
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
-        self.t0 = time.perf_counter()
+        from ._progress import Progress
 
-    def update(self, i: int, loss: float):
-        if not self.enabled:
-            return
-        w = 30
-        k = int(w * i / max(self.total, 1))
-        el = time.perf_counter() - self.t0
-        sys.stderr.write(f"\rtune [{'#' * k}{'.' * (w - k)}] {i}/{self.total} loss {loss:.6g} {el:.0f}s")
-        sys.stderr.flush()
+        self.bar = Progress(total=total, label="tune", unit="steps", enabled=enabled)
 
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+    def update(self, loss: float) -> None:
+        self.bar.label = f"tune loss {loss:.6g}"
+        self.bar.update(1)
 
-
-def _progress(total):
-    try:  # the sweep's progress bar, when it exists
-        from ._progress import Progress  # type: ignore
-
-        return Progress(total=total, desc="tune")
-    except Exception:
-        return _Progress(total)
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
@@ -679,7 +664,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
 
     losses, penalties, failed, times, gains_hist = [], [], [], [], []
     params, best = params0, None
-    bar = _progress(cfg.steps) if progress is not False else None
+    bar = _LossBar(cfg.steps, enabled=progress) if progress is not False else None
     t_compile = None
     for k in range(cfg.steps):
         batch = train if not cfg.resample else tuner.train_batch(k)
@@ -700,8 +685,8 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
             best = (loss, params)
         params = new_params
         if bar is not None:
-            bar.update(k + 1, loss)
-    if bar is not None and hasattr(bar, "close"):
+            bar.update(loss)
+    if bar is not None:
         bar.close()
     # The final parameters' loss (the last update is not yet evaluated by a step).
     final_loss = tuner.loss(params, consts, train) if not cfg.resample else float("nan")
