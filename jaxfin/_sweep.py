@@ -169,6 +169,27 @@ def _run_on_one_device(scenario, spec, seed, indices, n_traj):
 _BACKEND: dict[str, str] = {}
 
 
+def _lineax_works_under_shard_map(mesh) -> bool:
+    """A cheap probe (a traced 2×2 lineax solve in a loop, ~0.1 s) of the incompatibility above."""
+    try:
+        import lineax as lx
+    except ImportError:  # a solver without lineax
+        return True
+
+    def body(x):
+        A = 2.0 * jnp.eye(2) + x[0]
+        step = lambda c: (lx.linear_solve(lx.MatrixLinearOperator(A), c[0]).value, c[1] + 1)
+        y = jax.lax.while_loop(lambda c: c[1] < 2, step, (jnp.ones(2), 0))[0]
+        return x + y[0]
+
+    f = jax.shard_map(body, mesh=mesh, in_specs=P("s"), out_specs=P("s"), check_vma=False)
+    try:
+        jax.jit(f).lower(jnp.zeros(2 * mesh.devices.size))
+    except ValueError:
+        return False
+    return True
+
+
 class _Engine:
     """Runs lists of sample indices through the compiled microbatch, padding with the nominal."""
 
@@ -198,12 +219,13 @@ class _Engine:
         return outs
 
     def _dispatch(self, part):
-        backend = _BACKEND.get("path", "shard_map")
-        if backend == "shard_map":
+        if "path" not in _BACKEND:
+            _BACKEND["path"] = "shard_map" if _lineax_works_under_shard_map(self.mesh) else "per_device"
+        if _BACKEND["path"] == "shard_map":
             try:
                 return [self._dispatch_shard_map(part)]
             except ValueError as e:
-                if "out_structure" not in str(e) or jax.process_count() > 1:
+                if "structure" not in str(e) or jax.process_count() > 1:
                     raise
                 _BACKEND["path"] = "per_device"
         return self._dispatch_per_device(part)
@@ -575,6 +597,23 @@ def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]
     return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))
 
 
+def _remove_stale_temporaries(out: Path) -> None:
+    """Temporary files of writes that a kill interrupted (never renamed into place)."""
+    ours = (*FINAL_FILES, "manifest.json")
+    for folder, names in ((out, ours), (out / "chunks", None)):
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            n = p.name
+            if n.startswith(".") and n.endswith(".tmp") and (
+                names is None and n.startswith(".chunk_") or names is not None and any(n.startswith(f".{f}.") for f in names)
+            ):
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
+
+
 def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
     """Check the output directory's state. Returns the old manifest when resuming."""
     if resume and force:
@@ -591,6 +630,7 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
                     "use --force to overwrite it or choose another --out"
                 )
             return None
+        _remove_stale_temporaries(out)
         try:
             return json.loads(manifest_path.read_text())
         except (OSError, ValueError) as e:
@@ -600,6 +640,7 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
             f"output directory {str(out)!r} is not empty: pass --resume to continue the sweep in it "
             "or --force to overwrite it"
         )
+    _remove_stale_temporaries(out)
     if force:
         # Delete only what a sweep writes there.
         chunks = out / "chunks"

@@ -145,11 +145,28 @@ def test_device_count_invariance(config, reference, tmp_path):
     _same_files(ref_out, out)
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jaxfin", "sweep", *args], capture_output=True, text=True, timeout=300)
+class _Run:
+    def __init__(self, returncode, stderr):
+        self.returncode, self.stderr = returncode, stderr
 
 
-def test_cli_refuses_existing_dir_and_bad_inputs(config, tmp_path):
+@pytest.fixture
+def _cli(capsys):
+    """`jaxfin sweep ARGS` in-process (the same `main` as the console script)."""
+    from jaxfin._cli import main
+
+    def run(*args):
+        capsys.readouterr()
+        try:
+            rc = main(["sweep", *args])
+        except SystemExit as e:  # argparse errors
+            rc = e.code
+        return _Run(rc, capsys.readouterr().err)
+
+    return run
+
+
+def test_cli_refuses_existing_dir_and_bad_inputs(config, tmp_path, _cli):
     out = tmp_path / "busy"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
@@ -168,6 +185,9 @@ def test_cli_refuses_existing_dir_and_bad_inputs(config, tmp_path):
     assert p.returncode == 2 and "no [uncertain] table" in p.stderr
     p = _cli("--config", str(config), "--n-samples", "2", "--resume", "--force")
     assert p.returncode == 2
+    p = _cli("--config", str(tmp_path / "missing.toml"), "--n-samples", "2", "--out", str(tmp_path / "x"))
+    assert p.returncode == 2 and "does not exist" in p.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_api_bad_arguments(config):
