@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from typing import Any, Literal, NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -339,10 +339,13 @@ def sample_terms(params, consts, cfg, sc: Scenario) -> tuple[SampleTerms, Metric
     return SampleTerms(E=E, U=U, ok=ok), m, sol
 
 
+def _weighted(terms: SampleTerms, consts, cfg):
+    return cfg.w_e * terms.E / consts.E0 + cfg.w_u * terms.U / consts.U0
+
+
 def _sample_loss(params, consts, cfg, sc):
     terms, _, _ = sample_terms(params, consts, cfg, sc)
-    J = cfg.w_e * terms.E / consts.E0 + cfg.w_u * terms.U / consts.U0
-    return J, terms
+    return _weighted(terms, consts, cfg), terms
 
 
 def spr_penalty(params, consts, cfg, mu_star, certifiable):
@@ -457,8 +460,8 @@ class Tuner:
             self.forward_trace_count += 1
 
             def one(sc):
-                (J, terms) = _sample_loss(params, consts, cfg, sc)
-                _, m, sol = sample_terms(params, consts, cfg, sc)
+                terms, m, sol = sample_terms(params, consts, cfg, sc)  # one solve per sample
+                J = _weighted(terms, consts, cfg)
                 ms, cert = mu_star_of(sc)
                 return J, terms, m, ms, cert, sol.t, sol.theta, sol.u
 

@@ -186,3 +186,21 @@ def test_cli_bad_config_exits_2(tmp_path, capsys):
     assert (args.steps, args.n_samples, args.seed) == (3, 2, 1)
     with pytest.raises(ValueError, match="did you mean 'learning_rate'"):
         tune_cli.run(args)
+
+
+def test_ensembles_are_deterministic_and_disjoint():
+    sc = eqx.tree_at(lambda s: s.beam, Scenario.paper(), Beam(n_elements=2))
+    fresh = Tuner(sc, TuneConfig(n_samples=3, n_val=3, resample=True), UNCERTAIN)
+    fixed = Tuner(sc, TuneConfig(n_samples=3, n_val=3), UNCERTAIN)
+    z = lambda b: np.asarray(b.beam.zeta).reshape(3, -1)[:, 0]
+    np.testing.assert_array_equal(z(fresh.train_batch(1)), z(fresh.train_batch(1)))
+    assert not np.allclose(z(fresh.train_batch(0)), z(fresh.train_batch(1)))
+    np.testing.assert_array_equal(z(fixed.train_batch(0)), z(fixed.train_batch(5)))
+    np.testing.assert_array_equal(z(fixed.train_batch(0)), z(fresh.train_batch(0)))  # the sweep's first samples
+    assert not set(z(fixed.val_batch()).tolist()) & set(z(fixed.train_batch(0)).tolist())
+    # Same distributions as the sweep: the draws are those of jaxfin._distributions.
+    from jaxfin._distributions import parse_uncertain, sample_parameters
+
+    spec = parse_uncertain(UNCERTAIN, sc)
+    ref = sample_parameters(spec, jax.random.key(0), jnp.arange(3))
+    np.testing.assert_allclose(z(fixed.train_batch(0)), np.asarray(ref["zeta"]))
