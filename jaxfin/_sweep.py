@@ -45,7 +45,10 @@ devices (one solver loop per core). Across hosts, call `jax.distributed.initiali
 (the CLI's `--distributed`) in every process before the sweep, run the same command on
 every host with the same `--out` on a shared filesystem: the mesh spans all processes'
 devices, every process computes its shards, results are all-gathered, and only process 0
-writes files.
+writes files. Where the solver cannot be traced under `shard_map` (the diffrax/lineax
+`Kvaerno5` path with lineax ≤ 0.1.1 on jax 0.10, see `_BACKEND`), a single process falls
+back to one `jit` dispatch per device (same numbers, no collectives either); multi-host
+then needs a shard_map-capable solver such as `RosenbrockSolver`.
 
 **Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
 (≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
@@ -165,29 +168,9 @@ def _run_on_one_device(scenario, spec, seed, indices, n_traj):
 # no shard_map) where the solver cannot be traced under shard_map — lineax ≤ 0.1.1 with
 # jax 0.10 fails there with "pytree does not match out_structure" (the eval_shape structure
 # of its operator carries the manual mesh's sharding on one side only). Both give the same
-# numbers: each device runs the same microbatch program on its own slice.
+# numbers: each device runs the same microbatch program on its own slice. Keyed by solver
+# type; decided by the first microbatch of a process (multi-process runs need shard_map).
 _BACKEND: dict[str, str] = {}
-
-
-def _lineax_works_under_shard_map(mesh) -> bool:
-    """A cheap probe (a traced 2×2 lineax solve in a loop, ~0.1 s) of the incompatibility above."""
-    try:
-        import lineax as lx
-    except ImportError:  # a solver without lineax
-        return True
-
-    def body(x):
-        A = 2.0 * jnp.eye(2) + x[0]
-        step = lambda c: (lx.linear_solve(lx.MatrixLinearOperator(A), c[0]).value, c[1] + 1)
-        y = jax.lax.while_loop(lambda c: c[1] < 2, step, (jnp.ones(2), 0))[0]
-        return x + y[0]
-
-    f = jax.shard_map(body, mesh=mesh, in_specs=P("s"), out_specs=P("s"), check_vma=False)
-    try:
-        jax.jit(f).lower(jnp.zeros(2 * mesh.devices.size))
-    except ValueError:
-        return False
-    return True
 
 
 class _Engine:
@@ -219,15 +202,17 @@ class _Engine:
         return outs
 
     def _dispatch(self, part):
-        if "path" not in _BACKEND:
-            _BACKEND["path"] = "shard_map" if _lineax_works_under_shard_map(self.mesh) else "per_device"
-        if _BACKEND["path"] == "shard_map":
+        # Try shard_map first (a solver that avoids lineax traces fine under it); fall back
+        # once per process on the incompatibility described above.
+        solver = self.scenario.options.solver
+        which = f"{type(solver).__qualname__}:{type(getattr(solver, 'solver', solver)).__qualname__}"
+        if _BACKEND.get(which, "shard_map") == "shard_map":
             try:
                 return [self._dispatch_shard_map(part)]
             except ValueError as e:
                 if "structure" not in str(e) or jax.process_count() > 1:
                     raise
-                _BACKEND["path"] = "per_device"
+                _BACKEND[which] = "per_device"
         return self._dispatch_per_device(part)
 
     def run(self, indices: np.ndarray) -> dict:
@@ -624,6 +609,11 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
     manifest_path = out / "manifest.json"
     if resume:
         if not manifest_path.exists():
+            # A kill before the manifest's rename leaves only an empty chunks/ (and temporaries):
+            # nothing finished, so resuming is starting afresh.
+            _remove_stale_temporaries(out)
+            chunks_dir = out / "chunks"
+            entries = [p for p in out.iterdir() if not (p == chunks_dir and p.is_dir() and not any(p.iterdir()))]
             if entries:
                 raise FileExistsError(
                     f"output directory {str(out)!r} holds no sweep manifest, so there is nothing to resume; "
