@@ -9,8 +9,13 @@ _jax.config.update("jax_enable_x64", True)
 
 from ._aero import AeroPoint as AeroPoint, AeroPolynomial as AeroPolynomial
 from ._beam import Beam as Beam, FEModel as FEModel, SectionProperties as SectionProperties
-from ._closed_loop import ClosedLoop as ClosedLoop, Solution as Solution
-from ._control import CGTController as CGTController, ReferenceModel as ReferenceModel
+from ._closed_loop import ClosedLoop as ClosedLoop, Maneuver as Maneuver, Solution as Solution
+from ._control import (
+    CGTController as CGTController,
+    Measurement as Measurement,
+    ReferenceModel as ReferenceModel,
+    piecewise_linear as piecewise_linear,
+)
 from ._modal import (
     ModalModel as ModalModel,
     SPRCertificate as SPRCertificate,

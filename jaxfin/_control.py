@@ -259,6 +259,9 @@ class CGTController(eqx.Module):
       should approximate the plant's input gain seen through y: |A_m|·(DC gain u → y); for the
       paper's beam ≈ 6 · μ · 1.47e-4 rad/V ≈ 4.4e-4. With no saturation Δu = 0 and e_Δ ≡ 0.
     - *Amplifier lag*: τ_a u̇_a = u_sat − u_a (`amp_tau` = τ_a [s], state u_a); the plant gets u_a.
+      Caution: with the paper's Γ = 5e6 the output feedback ν̂₁·Σc₀ᵢb₁ᵢ reaches ~1e4 1/s, so a
+      lag (or a measurement delay) much above ~1e-4 s destabilizes the loop — a real limit of
+      the paper's design that the ideal model hides; lower Γ or use projection on ν̂₁.
     - *Command schedule*: θ_cmd(t) piecewise linear through (`cmd_times`, `cmd_values`) [s, rad]
       (equal consecutive times make a step); empty → the constant `theta_cmd`.
     - *Measurement*: noise and delay on the measured θ, θ̇ (see `Measurement`).
@@ -336,6 +339,16 @@ class CGTController(eqx.Module):
             check_range("controller.amp_tau", self.amp_tau, low=0.0)
         if self.cmd_times.size or self.cmd_values.size:
             check_schedule("command.schedule", self.cmd_times, self.cmd_values)
+        if not _is_tracer(self.Gamma):
+            # Γ is the adaptation gain (MODEL.md §6): a negative direction makes ν̂ climb the
+            # error instead of descending it, so the stability proof (eq 38) needs Γ ⪰ 0.
+            G = np.asarray(self.Gamma)
+            lam_min = float(np.linalg.eigvalsh(0.5 * (G + G.T)).min())
+            if lam_min < 0:
+                raise ValueError(
+                    f"controller.Gamma = {G.tolist()} is invalid: must be positive semi-definite "
+                    f"(smallest eigenvalue of its symmetric part {lam_min:.6g} < 0)"
+                )
         if self.projection == "box" and not _is_tracer(self.Gamma):
             G = np.asarray(self.Gamma)
             if np.any(G != np.diag(np.diag(G))):

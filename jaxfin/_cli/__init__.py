@@ -12,11 +12,18 @@ import importlib
 import sys
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
-COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep")
+COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare")
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """Bad flags (`--n-samples 0`) exit 2 with one line, like every other input error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="jaxfin",
         description="Differentiable simulator of a piezoelectric smart fin under CGT adaptive control.",
     )
@@ -41,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, OSError) as e:
         if getattr(args, "debug", False):
             raise
-        print(f"jaxfin {args.command}: error: {e}", file=sys.stderr)
+        # One line: the message names the parameter, the value and what is valid.
+        print(f"jaxfin {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 
