@@ -197,3 +197,20 @@ def test_api_bad_arguments(config):
         sweep(config, n_samples=2.5)
     with pytest.raises(TypeError, match="give the uncertain table"):
         sweep(jaxfin.Scenario.paper(), n_samples=2)
+
+
+def test_progress_bar():
+    import io
+
+    from jaxfin._progress import Progress
+
+    buf = io.StringIO()
+    with Progress(10, label="sweep", unit="samples", stream=buf, enabled=True, min_interval=0.0) as bar:
+        bar.skip(2)
+        bar.update(3)
+    text = buf.getvalue()
+    assert "5/10 samples" in text and "samples/s" in text and "ETA" in text and text.endswith("\n")
+    quiet = io.StringIO()  # not a TTY: silent by default
+    with Progress(10, stream=quiet) as bar:
+        bar.update(10)
+    assert quiet.getvalue() == ""
