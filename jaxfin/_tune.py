@@ -648,9 +648,12 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
     chunk = cfg.n_samples
 
     # Forward cost: one jitted ensemble evaluation of the training batch (compiled in init).
-    t0 = time.perf_counter()
-    jax.block_until_ready(tuner.forward(params0, consts, train))
-    t_forward = time.perf_counter() - t0
+    reps = []
+    for _ in range(3):  # median of 3: the machine may be shared
+        t0 = time.perf_counter()
+        jax.block_until_ready(tuner.forward(params0, consts, train))
+        reps.append(time.perf_counter() - t0)
+    t_forward = float(np.median(reps))
 
     nominal = stack_scenarios([tuner.base] * chunk)
     gains0 = tuner.gains(params0, consts)
@@ -703,7 +706,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
     probe_gains = dict(gains1, mu=2.0 * consts.mu_max)
     probe = tuner.evaluate(*params_for_gains(cfg, consts, probe_gains), val, chunk) if cfg.tune_mu else None
 
-    t_step = float(np.mean(times)) if times else float("nan")
+    t_step = float(np.median(times)) if times else float("nan")
     mu0, mu1 = float(gains0["mu"]), float(gains1["mu"])
     out = {
         "config": {k: getattr(cfg, k) for k in TuneConfig.__dataclass_fields__},
@@ -728,8 +731,8 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
             "spr_relaxed_probe": _summary(probe, 2.0 * float(consts.mu_max)) if probe is not None else None,
         },
         "timing": {
-            "forward_ensemble_s": t_forward,
-            "step_s": t_step,
+            "forward_ensemble_s": t_forward,  # median of 3 jitted evaluations of the training batch
+            "step_s": t_step,  # median over steps 2..K (step 1 includes compilation)
             "first_step_incl_compile_s": t_compile,
             "gradient_forward_ratio": t_step / t_forward if t_forward > 0 else float("nan"),
             "n_samples": cfg.n_samples,
