@@ -613,7 +613,7 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
             # nothing finished, so resuming is starting afresh.
             _remove_stale_temporaries(out)
             chunks_dir = out / "chunks"
-            entries = [p for p in out.iterdir() if not (p == chunks_dir and p.is_dir() and not any(p.iterdir()))]
+            entries = [p for p in entries if p.exists() and not (p == chunks_dir and p.is_dir() and not any(p.iterdir()))]
             if entries:
                 raise FileExistsError(
                     f"output directory {str(out)!r} holds no sweep manifest, so there is nothing to resume; "
