@@ -24,6 +24,7 @@ from ._beam import Beam
 from ._closed_loop import Maneuver
 from ._control import CGTController, Measurement, ReferenceModel
 from ._scenario import Scenario, SimulationOptions
+from ._validate import check_finite
 
 # table -> key -> expected python type(s) (validation of values happens in the modules).
 _NUM = (int, float)
@@ -80,9 +81,26 @@ def _check_keys(where: str, given: dict, allowed) -> None:
 def _check_type(name: str, value: Any, types) -> None:
     types = types if isinstance(types, tuple) else (types,)
     if isinstance(value, bool) or not isinstance(value, types):
+        if types == (int,):
+            raise TypeError(f"{name} = {value!r} has type {type(value).__name__}: must be an integer")
         names = "/".join("number" if t in (int, float) else t.__name__ for t in types)
         names = names.replace("number/number", "number")
         raise TypeError(f"{name} = {value!r} has type {type(value).__name__}: must be a {names}")
+    if isinstance(value, list) and name.split(".")[-1] not in _PAIR_LISTS:
+        _check_numeric_list(name, value)
+
+
+# Lists of [t, value] pairs, checked (with their own messages) by `_schedule`.
+_PAIR_LISTS = ("alpha_schedule_deg", "schedule_deg")
+
+
+def _check_numeric_list(name: str, value: list) -> None:
+    """Every leaf of a (nested) list is a number, so the converters never see a string."""
+    for i, v in enumerate(value):
+        if isinstance(v, list):
+            _check_numeric_list(f"{name}[{i}]", v)
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{name}[{i}] = {v!r} has type {type(v).__name__}: must be a number (in {name} = {value!r})")
 
 
 def _schedule(name: str, value) -> tuple[list[float], list[float]]:
@@ -128,6 +146,7 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
     poly_kw = {k: aero_t[k] for k in ("p_coeffs", "m_coeffs") if k in aero_t}
     poly = AeroPolynomial(**poly_kw)
     alpha = float(aero_t.get("alpha_deg", -10.0))
+    check_finite("aero.alpha_deg", alpha)  # before the polynomial, whose m_a0/p_a would be blamed
     point = poly(alpha)
     # m_a0 / p_a given directly override the polynomial's value at alpha (MODEL.md §3).
     point = type(point)(m_a0=aero_t.get("m_a0", point.m_a0), p_a=aero_t.get("p_a", point.p_a))
@@ -262,6 +281,8 @@ def scenario_to_dict(sc: Scenario) -> dict:
 def ensure_writable_dir(path: str | os.PathLike) -> Path:
     """Create `path` if needed and check that files can be written in it."""
     p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"output directory {str(p)!r} cannot be written: it exists and is not a directory")
     try:
         p.mkdir(parents=True, exist_ok=True)
         probe = tempfile.NamedTemporaryFile(dir=p, prefix=".jaxfin-probe-", delete=True)

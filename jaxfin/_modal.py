@@ -98,6 +98,7 @@ class SPRCertificate(eqx.Module):
     - `c0b1`: c_{0i}b_{1i} per mode [rad/(s²·V)].
     - `margin`: μ* − μ [1/s]; positive when μ is inside the SPR range.
     - `stable`: all ω_i² > 0.
+    - `omega_sq`: the modal ω_i² tested [rad²/s²] (so a warning can quote the bad ones).
     - `ok`: the verdict: stable, every c_{0i}b_{1i} > 0 and 0 < μ < μ*.
     """
 
@@ -107,6 +108,7 @@ class SPRCertificate(eqx.Module):
     margin: Float[Array, ""]
     stable: Bool[Array, ""]
     ok: Bool[Array, ""]
+    omega_sq: _Modes
 
 
 def spr_certificate(modal: ModalModel, mu) -> SPRCertificate:
@@ -116,7 +118,9 @@ def spr_certificate(modal: ModalModel, mu) -> SPRCertificate:
     margin = mu_star - mu
     stable = modal.stable
     ok = stable & jnp.all(c0b1 > 0) & (margin > 0) & (mu > 0)
-    return SPRCertificate(mu=mu, mu_star=mu_star, c0b1=c0b1, margin=margin, stable=stable, ok=ok)
+    return SPRCertificate(
+        mu=mu, mu_star=mu_star, c0b1=c0b1, margin=margin, stable=stable, ok=ok, omega_sq=modal.omega_sq
+    )
 
 
 def warn_if_unsafe(cert: SPRCertificate) -> None:
@@ -124,7 +128,12 @@ def warn_if_unsafe(cert: SPRCertificate) -> None:
     if isinstance(cert.ok, jax.core.Tracer):
         return
     if not bool(cert.stable):
-        warn("plant is unstable: a modal ω² is non-positive (the aerodynamic stiffness p_a overwhelms the beam)")
+        w2 = np.asarray(cert.omega_sq)
+        neg = np.flatnonzero(w2 <= 0)
+        warn(
+            f"plant is unstable: modal omega^2 = {np.array2string(w2[neg], precision=4)} rad^2/s^2 <= 0 for modes "
+            f"{neg.tolist()} (the aerodynamic stiffness p_a overwhelms the beam)"
+        )
     bad = np.flatnonzero(np.asarray(cert.c0b1) <= 0)
     if bad.size:
         warn(f"SPR violated: c0_i*b1_i <= 0 for modes {bad.tolist()} (values {np.asarray(cert.c0b1)[bad]})")
