@@ -76,8 +76,9 @@ class TuneConfig(eqx.Module):
       draw (disjoint indices, eigenvalues only: cheap) whose lowest μ* also bounds μ_max, so
       that held-out samples from a bounded distribution are SPR too (0: training only).
     - `T` [s], `n_save`: horizon and save grid for tuning (None: `[simulation]`'s).
-    - `solver`: `"scenario"` (the scenario's solver) or a diffrax solver class name
-      (e.g. `"Tsit5"`: explicit, several times faster for the coarse meshes used here).
+    - `solver`: `"scenario"` (the scenario's solver), `"rosenbrock"` (jaxfin's structured
+      RODAS4) or a diffrax solver class name (e.g. `"Tsit5"`: explicit, several times faster
+      than Kvaerno5 for the coarse meshes used here).
     """
 
     objective: str | None = eqx.field(default=None, static=True)
@@ -135,12 +136,12 @@ class TuneConfig(eqx.Module):
             raise ValueError(f"tune.mu_init = {self.mu_init!r}: must be > 0 [1/s]")
         if not (self.tune_mu or self.gamma != "fixed" or self.tune_nu0 or self.tune_gamma_p):
             raise ValueError("[tune] tunes nothing: set tune_mu, gamma, tune_nu0 or tune_gamma_p")
-        if self.solver != "scenario":
+        if self.solver not in ("scenario", "rosenbrock"):
             import diffrax
 
             cls = getattr(diffrax, self.solver, None)
             if not (isinstance(cls, type) and issubclass(cls, diffrax.AbstractSolver)):
-                raise ValueError(f"tune.solver = {self.solver!r}: must be 'scenario' or a diffrax solver name (e.g. 'Tsit5', 'Kvaerno5')")
+                raise ValueError(f"tune.solver = {self.solver!r}: must be 'scenario', 'rosenbrock' (jaxfin's structured RODAS4) or a diffrax solver name (e.g. 'Tsit5', 'Kvaerno5')")
 
 
 def _choice(name, value, options):
@@ -209,7 +210,11 @@ def with_tuning_options(sc: Scenario, cfg: TuneConfig) -> Scenario:
     """The scenario with the tuning horizon, save grid and solver."""
     o = sc.options
     solver = o.solver
-    if cfg.solver != "scenario":
+    if cfg.solver == "rosenbrock":
+        from ._solver.rosenbrock import RosenbrockSolver
+
+        solver = RosenbrockSolver()
+    elif cfg.solver != "scenario":
         import diffrax
 
         from ._solver import DiffraxSolver
