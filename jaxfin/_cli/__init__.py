@@ -37,9 +37,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warnings(command: str):
+    """Show jaxfin's warnings (legal but dangerous inputs) as one line each on stderr."""
+    import warnings
+
+    from .._validate import JaxfinWarning
+
+    default = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, JaxfinWarning):
+            print(f"jaxfin {command}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.showwarning = show
+    return ctx
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    ctx = _one_line_warnings(args.command)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
@@ -51,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         # One line: the message names the parameter, the value and what is valid.
         print(f"jaxfin {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    finally:
+        ctx.__exit__(None, None, None)
 
 
 if __name__ == "__main__":

@@ -23,12 +23,14 @@ def run(args) -> int:
     import numpy as np
 
     from .._io import load_scenario
+    from .._modal import warn_if_unsafe
     from .._scenario import Scenario
 
     sc = load_scenario(args.config)[0] if args.config else Scenario.paper()
     sec = sc.beam.section()
     modal = sc.modal()
     cert = sc.spr()
+    warn_if_unsafe(cert)  # legal but dangerous: a warning with numbers, then the table
     data = {
         "EI_Nm2": float(sec.EI),
         "rhoA_kg_per_m": float(sec.rhoA),

@@ -1,0 +1,277 @@
+"""Every bad input gets one clean line and exit 2; every injected fault is survived; nothing finished is lost.
+
+The bad inputs (tests/reliability_cases.py, shared with scripts/reliability_report.py) go
+through the in-process `jaxfin._cli.main` (the console script's entry point), a handful through
+real `python -m jaxfin` subprocesses, and the API equivalents through `pytest.raises`.
+Fault injection kills `jaxfin sweep` subprocesses with SIGKILL at a chunk boundary and
+mid-chunk, resumes, and compares the final files byte for byte with an uninterrupted run.
+What tests/test_sweep.py already covers (in-process interruption, a flipped byte and a
+truncated chunk, a different config refused on resume) is not repeated here.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import jaxfin
+from jaxfin._validate import JaxfinWarning
+from reliability_cases import (
+    BAD_INPUTS,
+    FAULT_CHUNK,
+    FAULT_N,
+    FAULT_SWEEP_TOML,
+    argv_for,
+    clean_error,
+    fault_argv,
+    finished_samples,
+    kill_from_outside,
+    kill_inside,
+    run_main,
+    same_files,
+    unwritable_dir,
+)
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=[c[0] for c in BAD_INPUTS])
+def test_bad_input_cli_in_process(case, tmp_path):
+    rc, err = run_main(argv_for(case, tmp_path))
+    ok, why = clean_error(rc, err, case[4])
+    assert ok, why
+    assert not (tmp_path / "out").exists(), "a rejected input must not create the output directory"
+
+
+# A few of the same through the real console entry point (a fresh interpreter each: ~2 s + import).
+_SUBPROCESS_CASES = ["n_save<2", "toml syntax", "--chunk-size -1"]
+
+
+@pytest.mark.parametrize("name", _SUBPROCESS_CASES)
+def test_bad_input_cli_subprocess(name, tmp_path):
+    case = next(c for c in BAD_INPUTS if c[0] == name)
+    p = subprocess.run([sys.executable, "-m", "jaxfin", *argv_for(case, tmp_path)], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    ok, why = clean_error(p.returncode, p.stderr, case[4])
+    assert ok, why
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    case = next(c for c in BAD_INPUTS if c[0] == "n_save<2")
+    argv = argv_for(case, tmp_path)
+    with pytest.raises(ValueError, match=r"simulation\.n_save = 1"):
+        run_main([argv[0], "--debug", *argv[1:]])
+
+
+# ---------------------------------------------------------------------------------------
+# The Python API raises the same messages.
+
+
+def _api_cases():
+    from jaxfin._control import CGTController, Measurement, ReferenceModel
+    from jaxfin._io import ensure_writable_dir, read_toml, scenario_from_dict
+
+    return [
+        (lambda: jaxfin.SimulationOptions(n_save=1), ValueError, r"simulation\.n_save = 1\b"),
+        (lambda: jaxfin.SimulationOptions(n_save=3.0), TypeError, r"simulation\.n_save = 3\.0 is invalid: must be an integer"),
+        (lambda: jaxfin.SimulationOptions(rtol=0.0), ValueError, r"simulation\.rtol = 0\b"),
+        (lambda: jaxfin.SimulationOptions(atol=-1.0), ValueError, r"simulation\.atol = -1\b"),
+        (lambda: jaxfin.SimulationOptions(T=-1.0), ValueError, r"simulation\.T = -1\b"),
+        (lambda: ReferenceModel(A_m=0.0), ValueError, r"command\.A_m = 0\b.*\(-inf, 0\)"),
+        (lambda: ReferenceModel(A_m=2.0), ValueError, r"command\.A_m = 2\b"),
+        (lambda: CGTController(nu0=[1.0, 2.0]), ValueError, r"controller\.nu0 has shape \(2,\): must have shape \(3,\)"),
+        (lambda: CGTController(Gamma=np.eye(2)), ValueError, r"controller\.Gamma has shape \(2, 2\)"),
+        (lambda: CGTController(Gamma=np.diag([1.0, -2.0, 1.0])), ValueError, r"controller\.Gamma = .*positive semi-definite .*-2"),
+        (lambda: CGTController(mu=0.0), ValueError, r"controller\.mu = 0\b"),
+        (lambda: CGTController(mu="0.5"), TypeError, r"expected a number, got '0\.5'"),
+        (lambda: CGTController(reference="angel"), ValueError, r"controller\.reference = 'angel'"),
+        (lambda: Measurement(noise_theta=-1.0), ValueError, r"measurement\.noise_theta = -1\b"),
+        (lambda: jaxfin.Beam(E_b=0.0), ValueError, r"beam\.E_b = 0\b"),
+        (lambda: jaxfin.Beam(zeta=1.0), ValueError, r"beam\.zeta = 1\b.*\(0, 1\)"),
+        (lambda: jaxfin.Beam(n_elements=0), ValueError, r"beam\.n_elements = 0\b"),
+        (lambda: jaxfin.Beam(n_elements=2.0), TypeError, r"beam\.n_elements = 2\.0 is invalid: must be an integer"),
+        (lambda: jaxfin.Beam(n_elements=2, zeta=[0.01] * 3), ValueError, r"beam\.zeta has shape \(3,\)"),
+        (lambda: jaxfin.Beam(L=float("nan")), ValueError, r"beam\.L = nan"),
+        (lambda: scenario_from_dict({"beam": {"Eb": 1.0}}), ValueError, r"unknown key 'Eb'.*did you mean 'E_b'"),
+        (lambda: scenario_from_dict({"simulaton": {}}), ValueError, r"unknown table \[simulaton\].*did you mean 'simulation'"),
+        (lambda: scenario_from_dict({"controller": {"nu0": [0, "x", 0]}}), TypeError, r"controller\.nu0\[1\] = 'x'"),
+        (lambda: scenario_from_dict({"aero": {"alpha_deg": math.inf}}), ValueError, r"aero\.alpha_deg = inf"),
+        (lambda: read_toml("/nonexistent/jaxfin.toml"), FileNotFoundError, r"'/nonexistent/jaxfin\.toml' does not exist"),
+        (lambda: ensure_writable_dir(__file__), NotADirectoryError, r"cannot be written: it exists and is not a directory"),
+    ]
+
+
+@pytest.mark.parametrize("i", range(len(_api_cases())))
+def test_bad_input_api(i):
+    make, exc, pattern = _api_cases()[i]
+    with pytest.raises(exc, match=pattern):
+        make()
+
+
+def test_toml_syntax_error_names_the_line(tmp_path):
+    from jaxfin._io import read_toml
+
+    p = tmp_path / "s.toml"
+    p.write_text("[beam]\nL = 0.14\n\n[controller\nmu = 0.4\n")
+    with pytest.raises(ValueError, match=r"TOML syntax error in '.*s\.toml'.*line 4"):
+        read_toml(p)
+
+
+def test_unreadable_config(tmp_path):
+    if os.geteuid() == 0:
+        pytest.skip("root reads any file")
+    p = tmp_path / "s.toml"
+    p.write_text("[beam]\n")
+    p.chmod(0)
+    rc, err = run_main(["modal", "--config", str(p)])
+    ok, why = clean_error(rc, err, r"config file '.*s\.toml' is not readable")
+    assert ok, why
+
+
+# ---------------------------------------------------------------------------------------
+# Legal but dangerous: warn with numbers, carry on.
+
+
+def test_dangerous_conditions_warn_with_numbers():
+    from jaxfin._modal import ModalModel, spr_certificate, warn_if_unsafe
+
+    m = jaxfin.Scenario.paper(-10.0).modal()
+    # c0_i b1_i <= 0 (a flipped actuator), with ω² of mode 1 pushed negative.
+    bad = ModalModel(omega_sq=m.omega_sq.at[0].set(-4.0), zeta=m.zeta, b1=-m.b1, c0=m.c0, ba=m.ba, m_a0=m.m_a0, V=m.V)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        warn_if_unsafe(spr_certificate(bad, 0.5))
+    msgs = [str(x.message) for x in w if issubclass(x.category, JaxfinWarning)]
+    assert any("omega^2 = [-4.]" in s and "modes [0]" in s for s in msgs), msgs
+    assert any("c0_i*b1_i <= 0" in s and "values [" in s for s in msgs), msgs
+    assert any("mu = 0.5 >= mu* =" in s and "margin" in s for s in msgs), msgs
+
+
+def test_spr_violation_through_the_cli_warns_and_exits_0(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[controller]\nmu = 0.9\n")
+    rc, err = run_main(["modal", "--config", str(cfg)])
+    assert rc == 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxfin modal: warning: SPR violated: mu = 0.9 >= mu* = min 2*zeta_i*omega_i = 0.50"), err
+
+
+# ---------------------------------------------------------------------------------------
+# Output directories.
+
+
+def test_unwritable_out_dir_exits_2(tmp_path):
+    ro = unwritable_dir(tmp_path)
+    if ro is None:
+        pytest.skip("no unwritable directory available")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[simulation]\nT = 0.1\nn_save = 3\n")
+    rc, err = run_main(["simulate", "--config", str(cfg), "--out", str(ro / "out")])
+    ok, why = clean_error(rc, err, r"output directory '.*out' cannot be written")
+    assert ok, why
+
+
+def test_sweep_into_unwritable_or_existing_dir_subprocess(tmp_path):
+    """Real `python -m jaxfin sweep`: exit 2, one line, and the user's files are untouched."""
+    cfg = tmp_path / "sw.toml"
+    cfg.write_text(FAULT_SWEEP_TOML)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    code = "import json, sys; from jaxfin._cli import main; sys.exit(max(main(a) for a in json.loads(sys.argv[1])))"
+    runs = [["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(busy)]]
+    ro = unwritable_dir(tmp_path)
+    if ro is not None:
+        runs.append(["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(ro / "sw")])
+    p = subprocess.run([sys.executable, "-c", code, json.dumps(runs)], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("jaxfin sweep: error:")]
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert len(lines) == len(runs), p.stderr
+    assert "not empty" in lines[0] and "--resume" in lines[0] and "--force" in lines[0]
+    if ro is not None:
+        assert "cannot be written" in lines[1]
+    assert (busy / "notes.txt").read_text() == "mine" and sorted(os.listdir(busy)) == ["notes.txt"]
+
+
+# ---------------------------------------------------------------------------------------
+# kill -9, then --resume: the same bytes as an uninterrupted run.
+
+
+@pytest.fixture(scope="module")
+def fault_config(tmp_path_factory):
+    p = tmp_path_factory.mktemp("faultcfg") / "sweep.toml"
+    p.write_text(FAULT_SWEEP_TOML)
+    return p
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(fault_config, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "out"
+    rc, err = run_main(fault_argv(fault_config, out))
+    assert rc == 0, err
+    return out
+
+
+def _resume_and_compare(config, out, reference):
+    before = finished_samples(out)
+    rc, err = run_main(fault_argv(config, out, resume=True))
+    assert rc == 0, err
+    assert same_files(reference, out) == []
+    assert finished_samples(out) == FAULT_N >= before
+    leftovers = [p.name for p in (out / "chunks").iterdir() if p.name.endswith(".tmp")]
+    assert leftovers == []
+
+
+def test_kill9_at_chunk_boundary_then_resume(fault_config, uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    rc = kill_inside("after_chunk", "chunk_000001.bin", fault_argv(fault_config, out))
+    assert rc == -9
+    assert finished_samples(out) == 2 * FAULT_CHUNK and not (out / "samples.csv").exists()
+    rc, err = run_main(fault_argv(fault_config, out))  # neither --resume nor --force: refused
+    assert rc == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
+    _resume_and_compare(fault_config, out, uninterrupted)
+
+
+def test_kill9_mid_chunk_from_outside_then_resume(fault_config, uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    rc = kill_from_outside(fault_argv(fault_config, out), out, after="chunk_000002.bin")
+    assert rc in (-9, 0)
+    if rc == -9:
+        assert finished_samples(out) >= 3 * FAULT_CHUNK
+    _resume_and_compare(fault_config, out, uninterrupted)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target", ["manifest.json", "chunk_000003.bin", "summary.json"])
+def test_kill9_before_rename_then_resume(fault_config, uninterrupted, tmp_path, target):
+    """Killed with a fully written temporary not yet renamed: the manifest (nothing done yet),
+    a chunk, and a final output file."""
+    out = tmp_path / "out"
+    assert kill_inside("before_rename", target, fault_argv(fault_config, out)) == -9
+    if target == "manifest.json":
+        assert not (out / "manifest.json").exists()
+        rc, err = run_main(fault_argv(fault_config, out, resume=True))
+        assert rc == 0, err
+        assert same_files(uninterrupted, out) == []
+        return
+    _resume_and_compare(fault_config, out, uninterrupted)
+
+
+def test_report_smoke(tmp_path):
+    """scripts/reliability_report.py in its small form: bad inputs only, in-process."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "reliability_report.py"
+    spec = importlib.util.spec_from_file_location("reliability_report", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "report.json"
+    assert mod.main(["--no-faults", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["bad_inputs_tried"] == len(BAD_INPUTS) and r["clean_errors"] == r["bad_inputs_tried"]
+    assert r["finished_samples_lost"] == 0
