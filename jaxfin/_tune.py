@@ -128,8 +128,8 @@ class TuneConfig(eqx.Module):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"tune.{name} = {v!r}: must be an integer ≥ {low}")
-        if self.T is not None and not (self.T > 0):
-            raise ValueError(f"tune.T = {self.T!r}: must be > 0 [s]")
+        if self.T is not None and not (self.T > 0 and math.isfinite(self.T)):
+            raise ValueError(f"tune.T = {self.T!r}: must be finite and > 0 [s]")
         if self.n_save is not None and (isinstance(self.n_save, bool) or self.n_save < 2):
             raise ValueError(f"tune.n_save = {self.n_save!r}: must be an integer ≥ 2")
         if self.mu_init is not None and not (self.mu_init > 0):
