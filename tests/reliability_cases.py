@@ -83,6 +83,7 @@ BAD_INPUTS: list[tuple[str, str, str | None, tuple[str, ...], str]] = [
     ("tune unknown key", "tune", "[tune]\nstepz = 3\n", (), r"unknown key 'stepz' in \[tune\].*did you mean 'steps'"),
     ("tune lr<0", "tune", "[tune]\nlearning_rate = -0.1\n", (), r"tune\.learning_rate = -0\.1"),
     ("tune T=0", "tune", "[tune]\nT = 0.0\n", (), r"tune\.T = 0"),
+    ("tune T=inf", "tune", "[tune]\nT = inf\n", (), r"tune\.T = inf"),
     ("tune margin", "tune", "[tune]\nspr_margin = 1.5\n", (), r"tune\.spr_margin = 1\.5"),
     ("tune objective", "tune", '[tune]\nobjective = "speed"\n', (), r"tune\.objective = 'speed'"),
     ("tune steps str", "tune", '[tune]\nsteps = "many"\n', (), r"tune\.steps = 'many'"),

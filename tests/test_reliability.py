@@ -249,7 +249,11 @@ def test_kill9_mid_chunk_from_outside_then_resume(fault_config, uninterrupted, t
 @pytest.mark.parametrize("target", ["manifest.json", "chunk_000003.bin", "summary.json"])
 def test_kill9_before_rename_then_resume(fault_config, uninterrupted, tmp_path, target):
     """Killed with a fully written temporary not yet renamed: the manifest (nothing done yet),
-    a chunk, and a final output file."""
+    a chunk, and a final output file. Each kill is a fresh process that compiles the sweep
+    (~25 s of CPU), so the default suite leaves these to scripts/reliability_report.py, which
+    injects them all; JAXFIN_FULL_FAULTS=1 runs them here."""
+    if not os.environ.get("JAXFIN_FULL_FAULTS"):
+        pytest.skip("set JAXFIN_FULL_FAULTS=1 (scripts/reliability_report.py injects these faults)")
     out = tmp_path / "out"
     assert kill_inside("before_rename", target, fault_argv(fault_config, out)) == -9
     if target == "manifest.json":
