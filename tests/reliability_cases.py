@@ -89,6 +89,9 @@ BAD_INPUTS: list[tuple[str, str, str | None, tuple[str, ...], str]] = [
     ("tune steps str", "tune", '[tune]\nsteps = "many"\n', (), r"tune\.steps = 'many'"),
     ("tune --n-samples -1", "tune", "[tune]\n", ("--n-samples", "-1"), r"tune\.n_samples = -1"),
     # command-line flags
+    ("--alpha nan", "reproduce", None, ("--alpha", "-10", "nan"), r"--alpha = nan \(in \[-10\.\s+nan\]\) is invalid"),
+    ("--alpha x", "reproduce", None, ("--alpha", "x"), r"--alpha: invalid float value: 'x'"),
+    ("compare unknown key", "compare", "[compare]\nsigmaa = 1.0\n", (), r"unknown key 'sigmaa' in \[compare\].*did you mean 'sigma'"),
     ("--n-samples 0", "sweep", GOOD_SWEEP, ("--n-samples", "0"), r"--n-samples: 0 is invalid"),
     ("--n-samples x", "sweep", GOOD_SWEEP, ("--n-samples", "x"), r"--n-samples: 'x' is not an integer"),
     ("--chunk-size -1", "sweep", GOOD_SWEEP, ("--n-samples", "2", "--chunk-size", "-1"), r"--chunk-size: -1 is invalid"),
@@ -100,7 +103,7 @@ BAD_INPUTS: list[tuple[str, str, str | None, tuple[str, ...], str]] = [
 ]
 
 # Commands that take --out (modal does not).
-_TAKES_OUT = ("sweep", "tune", "simulate", "reproduce")
+_TAKES_OUT = ("sweep", "tune", "simulate", "reproduce", "compare")
 
 
 def argv_for(case, folder: Path) -> list[str]:
@@ -109,7 +112,7 @@ def argv_for(case, folder: Path) -> list[str]:
     cfg = folder / ("missing.toml" if toml is None else "case.toml")
     if toml is not None:
         cfg.write_text(toml)
-    argv = [command, "--config", str(cfg)]
+    argv = [command] if command == "reproduce" else [command, "--config", str(cfg)]
     if command in _TAKES_OUT:
         argv += ["--out", str(folder / "out")]
     return argv + list(extra)

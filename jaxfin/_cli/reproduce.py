@@ -31,6 +31,9 @@ def run(args) -> int:
     from .._plot import plot_case
     from .._scenario import Scenario, simulate
 
+    from .._validate import check_finite
+
+    check_finite("--alpha", np.asarray(args.alpha, dtype=float))  # before the output directory is made
     out = out_dir(args.out)
     cases, rows, status = [], [], 0
     for alpha in args.alpha:
