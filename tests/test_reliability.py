@@ -226,7 +226,8 @@ def _resume_and_compare(config, out, reference):
     assert leftovers == []
 
 
-def test_kill9_at_chunk_boundary_then_resume(fault_config, uninterrupted, tmp_path):
+def test_kill9_at_chunk_boundary_and_mid_chunk_then_resume(fault_config, uninterrupted, tmp_path):
+    """One test, so that under pytest-xdist the uninterrupted reference compiles once."""
     out = tmp_path / "out"
     rc = kill_inside("after_chunk", "chunk_000001.bin", fault_argv(fault_config, out))
     assert rc == -9
@@ -235,9 +236,8 @@ def test_kill9_at_chunk_boundary_then_resume(fault_config, uninterrupted, tmp_pa
     assert rc == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
     _resume_and_compare(fault_config, out, uninterrupted)
 
-
-def test_kill9_mid_chunk_from_outside_then_resume(fault_config, uninterrupted, tmp_path):
-    out = tmp_path / "out"
+    # `kill -9` from outside, shortly after chunk 2 appeared: mid-way through chunk 3.
+    out = tmp_path / "out2"
     rc = kill_from_outside(fault_argv(fault_config, out), out, after="chunk_000002.bin")
     assert rc in (-9, 0)
     if rc == -9:
@@ -246,14 +246,14 @@ def test_kill9_mid_chunk_from_outside_then_resume(fault_config, uninterrupted, t
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("JAXFIN_FULL_FAULTS"),
+                    reason="set JAXFIN_FULL_FAULTS=1 (scripts/reliability_report.py injects these faults)")
 @pytest.mark.parametrize("target", ["manifest.json", "chunk_000003.bin", "summary.json"])
 def test_kill9_before_rename_then_resume(fault_config, uninterrupted, tmp_path, target):
     """Killed with a fully written temporary not yet renamed: the manifest (nothing done yet),
     a chunk, and a final output file. Each kill is a fresh process that compiles the sweep
     (~25 s of CPU), so the default suite leaves these to scripts/reliability_report.py, which
     injects them all; JAXFIN_FULL_FAULTS=1 runs them here."""
-    if not os.environ.get("JAXFIN_FULL_FAULTS"):
-        pytest.skip("set JAXFIN_FULL_FAULTS=1 (scripts/reliability_report.py injects these faults)")
     out = tmp_path / "out"
     assert kill_inside("before_rename", target, fault_argv(fault_config, out)) == -9
     if target == "manifest.json":
