@@ -52,6 +52,9 @@ def add_parser(sub):
     p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; run the same command on every host)")
+    p.add_argument("--solver", choices=("default", "diffrax", "rosenbrock"), default="default",
+                   help="time integrator: the scenario's default, diffrax Kvaerno5, or the structured RODAS4 "
+                   "(RosenbrockSolver, much faster under vmap); part of the sweep's identity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                    help="progress bar on stderr (default auto: only on a terminal)")
     return p
@@ -68,6 +71,14 @@ def run(args) -> int:
     from .._sweep import _LAST_RUN, load_sweep_config, sweep
 
     scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    if args.solver != "default":
+        import equinox as eqx
+
+        from .._solver import DiffraxSolver
+        from .._solver.rosenbrock import RosenbrockSolver
+
+        solver = RosenbrockSolver() if args.solver == "rosenbrock" else DiffraxSolver()
+        scenario = eqx.tree_at(lambda s: s.options.solver, scenario, solver)
     progress = {"auto": None, "always": True, "never": False}[args.progress]
     r = sweep(
         scenario,
