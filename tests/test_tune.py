@@ -2,7 +2,9 @@
 between steps, the SPR map and penalty, masking of failed samples, config errors, outputs.
 
 Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, explicit
-Tsit5 at tight tolerances) is compiled once for the module and shared by every test.
+Tsit5 at tight tolerances) is compiled once and shared by the checks that need a solve.
+Those checks run inside one test function, so that `pytest -n 2` (xdist distributes tests,
+not fixtures) never compiles the tuner twice; each check is a separate helper.
 """
 
 import json
@@ -32,8 +34,7 @@ from jaxfin._tune import (
 UNCERTAIN = {"zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2}, "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1}}
 
 
-@pytest.fixture(scope="module")
-def setup():
+def _setup():
     sc = Scenario.paper()
     sc = eqx.tree_at(
         lambda s: (s.beam, s.options), sc, (Beam(n_elements=2), SimulationOptions(rtol=1e-10, atol=1e-12, max_steps=50_000))
@@ -44,7 +45,7 @@ def setup():
     return tuner, result
 
 
-def test_step_compiles_once(setup):
+def _step_compiles_once(setup):
     tuner, result = setup
     assert result["timing"]["step_traces"] == 1
     # More steps, with a fresh batch of the same shape and new constants: still one trace.
@@ -58,7 +59,7 @@ def test_step_compiles_once(setup):
     assert tuner.forward_trace_count == 1  # validation chunks and the nominal reuse it too
 
 
-def test_gradient_matches_central_differences(setup):
+def _gradient_matches_central_differences(setup):
     tuner, _ = setup
     train = tuner.train_batch(0)
     params, consts, opt = tuner.init(train)
@@ -79,7 +80,7 @@ def test_gradient_matches_central_differences(setup):
     assert rel < 1e-4, (g, fd, rel)
 
 
-def test_tuning_reduces_validation_loss_and_stays_spr(setup):
+def _tuning_reduces_validation_loss_and_stays_spr(setup):
     _, r = setup
     assert len(r["loss_per_step"]) == 3
     assert r["loss_per_step"][-1] < r["loss_per_step"][0]
@@ -93,7 +94,7 @@ def test_tuning_reduces_validation_loss_and_stays_spr(setup):
     assert r["timing"]["gradient_forward_ratio"] > 0
 
 
-def test_outputs(setup, tmp_path):
+def _outputs(setup, tmp_path):
     from jaxfin._cli.tune import report, write_outputs
 
     _, r = setup
@@ -107,6 +108,14 @@ def test_outputs(setup, tmp_path):
             assert set(v[m]) == {"mean", "p95"}
     assert (tmp_path / "tuning.png").stat().st_size > 10_000
     assert "gradient/forward" in report(r)
+
+
+def test_tuning_end_to_end(tmp_path):
+    setup = _setup()
+    _tuning_reduces_validation_loss_and_stays_spr(setup)
+    _outputs(setup, tmp_path)
+    _gradient_matches_central_differences(setup)
+    _step_compiles_once(setup)
 
 
 def test_mu_map_stays_below_cap():
