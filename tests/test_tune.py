@@ -214,3 +214,15 @@ def test_ensembles_are_deterministic_and_disjoint():
     spec = parse_uncertain(UNCERTAIN, sc)
     ref = sample_parameters(spec, jax.random.key(0), jnp.arange(3))
     np.testing.assert_allclose(z(fixed.train_batch(0)), np.asarray(ref["zeta"]))
+
+
+def test_params_for_gains_round_trip_with_nu0_and_gamma_p():
+    from jaxfin._tune import params_for_gains
+
+    cfg = TuneConfig(gamma="scalar", tune_nu0=True, tune_gamma_p=True)
+    c = Constants(*(jnp.asarray(x, dtype=jnp.float64) for x in (0.4, 1.0, 1.0)), jnp.array([-10.0, 0.0, 0.0]), jnp.eye(3), jnp.zeros((3, 3)))
+    gains = {"mu": jnp.asarray(0.7), "Gamma": 3e6 * jnp.eye(3), "nu0": jnp.array([-12.0, 1.0, 2.0]), "Gamma_p": 5e3 * jnp.eye(3)}
+    p, c2 = params_for_gains(cfg, c, gains)
+    back = params_to_gains(p, c2, cfg, None)
+    for k in gains:
+        np.testing.assert_allclose(np.asarray(back[k]), np.asarray(gains[k]), rtol=1e-12)
