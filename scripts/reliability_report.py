@@ -167,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-faults", action="store_true", help="skip fault injection (bad inputs only; seconds)")
     ap.add_argument("--no-subprocess", action="store_true", help="bad inputs in-process only")
     a = ap.parse_args(argv)
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
     t0 = time.perf_counter()
     r = bad_inputs(subproc=not (a.no_subprocess or a.no_faults))
     if a.no_faults:

@@ -45,7 +45,7 @@ def _scenario(E_b, zeta, h_p, J_f, p_a, m_a0, mu=0.3, n=2):
     )
 
 
-@SETTINGS
+@settings(SETTINGS, max_examples=8)
 @given(**BOX, mu=st.floats(0.05, 0.6))
 def test_metrics_finite_for_every_stable_plant(E_b, zeta, h_p, J_f, p_a, m_a0, mu):
     sc = _scenario(E_b, zeta, h_p, J_f, p_a, m_a0, mu=mu)

@@ -47,7 +47,8 @@ def test_bad_input_cli_in_process(case, tmp_path):
 
 
 # A few of the same through the real console entry point (a fresh interpreter each: ~2 s + import).
-_SUBPROCESS_CASES = ["n_save<2", "toml syntax", "--chunk-size -1"]
+# One here (scripts/reliability_report.py runs four): the in-process cases run the same `main`.
+_SUBPROCESS_CASES = ["n_save<2"]
 
 
 @pytest.mark.parametrize("name", _SUBPROCESS_CASES)
@@ -174,27 +175,22 @@ def test_unwritable_out_dir_exits_2(tmp_path):
     assert ok, why
 
 
-def test_sweep_into_unwritable_or_existing_dir_subprocess(tmp_path):
-    """Real `python -m jaxfin sweep`: exit 2, one line, and the user's files are untouched."""
+def test_sweep_into_unwritable_or_existing_dir(tmp_path):
+    """exit 2, one line, and the user's files are untouched (in-process: the same `main`)."""
     cfg = tmp_path / "sw.toml"
     cfg.write_text(FAULT_SWEEP_TOML)
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "notes.txt").write_text("mine")
-    code = "import json, sys; from jaxfin._cli import main; sys.exit(max(main(a) for a in json.loads(sys.argv[1])))"
-    runs = [["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(busy)]]
+    rc, err = run_main(["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(busy)])
+    ok, why = clean_error(rc, err, r"output directory '.*busy' is not empty: pass --resume .* or --force")
+    assert ok, why
+    assert sorted(os.listdir(busy)) == ["notes.txt"] and (busy / "notes.txt").read_text() == "mine"
     ro = unwritable_dir(tmp_path)
     if ro is not None:
-        runs.append(["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(ro / "sw")])
-    p = subprocess.run([sys.executable, "-c", code, json.dumps(runs)], capture_output=True, text=True,
-                       timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    lines = [ln for ln in p.stderr.splitlines() if ln.startswith("jaxfin sweep: error:")]
-    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-    assert len(lines) == len(runs), p.stderr
-    assert "not empty" in lines[0] and "--resume" in lines[0] and "--force" in lines[0]
-    if ro is not None:
-        assert "cannot be written" in lines[1]
-    assert (busy / "notes.txt").read_text() == "mine" and sorted(os.listdir(busy)) == ["notes.txt"]
+        rc, err = run_main(["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(ro / "sw")])
+        ok, why = clean_error(rc, err, r"output directory '.*sw' cannot be written")
+        assert ok, why
 
 
 # ---------------------------------------------------------------------------------------
