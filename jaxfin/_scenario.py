@@ -17,7 +17,7 @@ from ._beam import Beam
 from ._closed_loop import ClosedLoop, Maneuver, Solution, make_solution
 from ._control import CGTController
 from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
-from ._solver import AbstractSolver, DiffraxSolver
+from ._solver import AbstractSolver, DiffraxSolver, RosenbrockSolver
 from ._validate import as_float, check_finite, check_int, check_range
 
 
@@ -37,7 +37,7 @@ class SimulationOptions(eqx.Module):
     rtol: float = eqx.field(default=1e-7, static=True)
     atol: float = eqx.field(default=1e-9, static=True)
     max_steps: int = eqx.field(default=100_000, static=True)
-    solver: AbstractSolver = DiffraxSolver()
+    solver: AbstractSolver = RosenbrockSolver()
 
     def __check_init__(self):
         check_range("simulation.T", self.T, low=0.0)

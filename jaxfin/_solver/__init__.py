@@ -2,3 +2,4 @@
 
 from .base import AbstractSolver as AbstractSolver, RawSolution as RawSolution
 from .diffrax_solver import DiffraxSolver as DiffraxSolver
+from .rosenbrock import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4

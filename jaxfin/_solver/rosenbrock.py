@@ -32,8 +32,10 @@ from typing import ClassVar
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array
 
 from .base import AbstractSolver, RawSolution
@@ -262,73 +264,195 @@ class StructuredRodas4(diffrax.AbstractAdaptiveSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
-        closed_loop = args
-        h = t1 - t0
-        f = lambda t, y: terms.vf(t, y, args)
-        lin = _linearize(closed_loop, t0, y0)
-        fac = _factor(closed_loop, lin, _GAMMA * h)
-        g = fac.g
-
-        def solve_E(r):  # (1/(γh) I − J)⁻¹ r = γh (I − γhJ)⁻¹ r
-            return fac.solve(g * r)
-
-        inv_h = 1.0 / h
-        ks = []
-        y_stage = y0
-        for i in range(6):
-            if i == 0:
-                fi = lin.f0
-            else:
-                y_stage = y0 + _lincomb(_A[i], ks)
-                fi = f(t0 + _C[i] * h, y_stage)
-            r = fi
-            if _D[i] != 0.0:
-                r = r + (h * _D[i]) * lin.f_t
-            if i > 0:
-                r = r + inv_h * _lincomb(_CC[i], ks)
-            ks.append(solve_E(r))
-        y1 = y_stage + ks[5]
-        k2 = _lincomb(_D2, ks[:5])
-        k3 = _lincomb(_D3, ks[:5])
+        y1, err, k2, k3 = rodas4_step(lambda t, y: terms.vf(t, y, args), args, t0, t1 - t0, y0)
         dense_info = dict(y0=y0, y1=y1, k2=k2, k3=k3)
-        return y1, ks[5], dense_info, None, diffrax.RESULTS.successful
+        return y1, err, dense_info, None, diffrax.RESULTS.successful
+
+
+def rodas4_step(f, closed_loop, t0, h, y0):
+    """One RODAS4 step of size h from (t0, y0).
+
+    **Returns:** `(y1, err, k2, k3)`: the order-4 solution, the error estimate (order-4
+    minus order-3 solution) and the two dense-output coefficient vectors.
+    """
+    lin = _linearize(closed_loop, t0, y0)
+    fac = _factor(closed_loop, lin, _GAMMA * h)
+    g = fac.g
+    inv_h = 1.0 / h
+    ks = []
+    y_stage = y0
+    for i in range(6):
+        if i == 0:
+            fi = lin.f0
+        else:
+            y_stage = y0 + _lincomb(_A[i], ks)
+            fi = f(t0 + _C[i] * h, y_stage)
+        r = fi
+        if _D[i] != 0.0:
+            r = r + (h * _D[i]) * lin.f_t
+        if i > 0:
+            r = r + inv_h * _lincomb(_CC[i], ks)
+        # (1/(γh) I − J)⁻¹ r = γh (I − γhJ)⁻¹ r
+        ks.append(fac.solve(g * r))
+    y1 = y_stage + ks[5]
+    k2 = _lincomb(_D2, ks[:5])
+    k3 = _lincomb(_D3, ks[:5])
+    return y1, ks[5], k2, k3
+
+
+def _dense(y0, y1, k2, k3, s):
+    s1 = 1.0 - s
+    return s1 * y0 + s * (y1 + s1 * (k2 + s * k3))
+
+
+class _Carry(eqx.Module):
+    t: Array
+    y: Array
+    h: Array  # proposed next step [s]
+    n_acc: Array
+    n_rej: Array
+    steps: Array  # (capacity, 1 + 3 n_state) accepted steps (t₁, y₁, k2, k3): an eqxi buffer
+
+
+def integrate(closed_loop, y0, ts, *, rtol, atol, max_steps, capacity, dt0, h_max, checkpoints, safety, fac_min, fac_max):
+    """Adaptive RODAS4 from ts[0] to ts[-1]; y at every ts from the dense output.
+
+    One loop iteration attempts one step and, if accepted, writes one row (t₁, y₁, k2, k3)
+    into a step buffer of `capacity` rows. After the loop every save time is located among
+    the accepted steps (`searchsorted`) and the dense output is evaluated there, all at once.
+    So the loop has no inner loop and no cap on the step from the save grid, and under `vmap`
+    only its termination test is batched. The loop is
+    `equinox.internal.while_loop(kind="checkpointed")`: reverse-mode differentiable with
+    `checkpoints` stored carries (the buffer is not checkpointed).
+    """
+    f = lambda t, y: closed_loop(t, y)
+    n_state = y0.shape[0]
+    t0, t_end = ts[0], ts[-1]
+    width = 1 + 3 * n_state
+    init = _Carry(
+        t=t0,
+        y=y0,
+        h=jnp.asarray(dt0, dtype=y0.dtype),
+        n_acc=jnp.asarray(0),
+        n_rej=jnp.asarray(0),
+        steps=jnp.zeros((capacity, width), dtype=y0.dtype),
+    )
+
+    def cond(c):
+        return (c.t < t_end) & (c.n_acc + c.n_rej < max_steps) & (c.n_acc < capacity)
+
+    def body(c):
+        # Under vmap, finished samples keep running (masked) until the last one ends: give
+        # them a harmless step, since h = 0 would put 1/h = inf into the reverse pass.
+        active = c.t < t_end
+        t1 = jnp.minimum(c.t + c.h, t_end)
+        h = jnp.where(active, t1 - c.t, dt0)
+        t1 = c.t + h
+        y1, err, k2, k3 = rodas4_step(f, closed_loop, c.t, h, c.y)
+        scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y1))
+        e = lax.stop_gradient(err / scale)
+        en = jnp.sqrt(_msum(e * e) / n_state)
+        ok = jnp.isfinite(en)
+        accept = active & ok & (en <= 1.0)
+        # Elementary (I-)controller, error order 4; safety and growth limits as rodas.f.
+        en_safe = jnp.where(ok, jnp.maximum(en, 1e-10), 1.0)
+        fac = jnp.where(ok, safety * en_safe ** (-0.25), fac_min)
+        fac = jnp.clip(fac, fac_min, jnp.where(accept, fac_max, 1.0))
+        h_new = lax.stop_gradient(jnp.minimum(h * fac, h_max))
+        # Rejected (possibly non-finite) attempts must not poison reverse mode: 0 · inf = nan.
+        y1 = jnp.where(accept, y1, c.y)
+        k2 = jnp.where(accept, k2, 0.0)
+        k3 = jnp.where(accept, k3, 0.0)
+        row = jnp.concatenate([t1[None], y1, k2, k3])
+        steps = c.steps.at[jnp.minimum(c.n_acc, capacity - 1)].set(row, pred=accept)
+        return _Carry(
+            t=jnp.where(accept, t1, c.t),
+            y=y1,
+            h=h_new,
+            n_acc=c.n_acc + accept.astype(c.n_acc.dtype),
+            n_rej=c.n_rej + (~accept).astype(c.n_rej.dtype),
+            steps=steps,
+        )
+
+    final = eqxi.while_loop(
+        cond,
+        body,
+        init,
+        max_steps=max_steps,
+        buffers=lambda c: c.steps,
+        kind="checkpointed",
+        checkpoints=checkpoints,
+    )
+    # Dense output at the save times: step k covers (t_{k-1}, t_k], with t_{-1} = t0, y_{-1} = y0.
+    steps = final.steps
+    t_hi = jnp.where(jnp.arange(capacity) < final.n_acc, steps[:, 0], jnp.inf)
+    k = jnp.clip(jnp.searchsorted(t_hi, ts, side="left"), 0, capacity - 1)
+    row = steps[k]
+    prev = steps[jnp.maximum(k - 1, 0)]
+    t_lo = jnp.where(k > 0, prev[:, 0], t0)
+    y_lo = jnp.where((k > 0)[:, None], prev[:, 1 : 1 + n_state], y0[None, :])
+    y_hi = row[:, 1 : 1 + n_state]
+    k2 = row[:, 1 + n_state : 1 + 2 * n_state]
+    k3 = row[:, 1 + 2 * n_state :]
+    dt = row[:, 0] - t_lo
+    s = jnp.where(dt > 0, (ts - t_lo) / jnp.where(dt > 0, dt, 1.0), 0.0)
+    ys = _dense(y_lo, y_hi, k2, k3, s[:, None])
+    ys = ys.at[0].set(y0)
+    done = final.t >= t_end
+    ys = jnp.where(done, ys, jnp.inf)
+    result = diffrax.RESULTS.where(done, diffrax.RESULTS.successful, diffrax.RESULTS.max_steps_reached)
+    return ys, result, final.n_acc, final.n_rej
 
 
 class RosenbrockSolver(AbstractSolver):
-    """The default solver: `StructuredRodas4` under `diffrax.diffeqsolve`.
+    """The default solver: structured RODAS4 in a loop of its own (`integrate`).
 
     Linearly implicit (no Newton iterations), L-stable, with O(n) stage solves through the
     modal block structure plus a low-rank plant↔controller coupling (`_solver/README.md`).
+    Reverse-mode gradients through a checkpointed loop. `DiffraxSolver(StructuredRodas4())`
+    runs the same method under `diffrax.diffeqsolve` (slower under `vmap`: see README.md).
 
     **Fields:**
-    - `adjoint`: a diffrax adjoint (default: recursive checkpointing, reverse-mode exact).
-    - `dt0`: first step [s].
-    - `pcoeff`, `icoeff`: PID step-size controller coefficients (0, 1: plain I-control).
+    - `rtol`, `atol`: this solver's tolerances, which replace `SimulationOptions.rtol/atol`
+      unless None. The defaults (1e-4, 1e-8) meet the accuracy standard of
+      `benchmarks/README.md` (θ within 1e-4°, u within 1e-5·max|u| + 1e-3 V of a tight
+      reference) on the whole benchmark ensemble; `SimulationOptions`' defaults are tuned for
+      `DiffraxSolver`'s Kvaerno5 and would cost this method ~3× the steps for no need.
+    - `dt0`: first trial step [s].
+    - `h_max`: largest step [s]. The third-order dense output, not the error estimate,
+      limits the late, slow part of a run: steps over ~0.5 s miss the accuracy standard at
+      the save points in between.
+    - `capacity`: most accepted steps one solve may take (rows of the step buffer that the
+      dense output is evaluated from); more is reported as `RESULTS.max_steps_reached`.
+    - `checkpoints`: stored loop carries for reverse mode (≥ the steps taken: each step is
+      recomputed once; fewer: treeverse recomputation, less memory).
+    - `safety`, `fac_min`, `fac_max`: step-size controller constants (as in `rodas.f`).
     """
 
-    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint()
+    rtol: float | None = eqx.field(default=1e-4, static=True)
+    atol: float | None = eqx.field(default=1e-8, static=True)
     dt0: float = eqx.field(default=1e-6, static=True)
-    pcoeff: float = eqx.field(default=0.0, static=True)
-    icoeff: float = eqx.field(default=1.0, static=True)
+    h_max: float = eqx.field(default=0.25, static=True)
+    capacity: int = eqx.field(default=384, static=True)
+    checkpoints: int = eqx.field(default=512, static=True)
+    safety: float = eqx.field(default=0.9, static=True)
+    fac_min: float = eqx.field(default=0.2, static=True)
+    fac_max: float = eqx.field(default=6.0, static=True)
 
     def solve(self, closed_loop, y0, ts, *, rtol, atol, max_steps) -> RawSolution:
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(lambda t, y, cl: cl(t, y)),
-            StructuredRodas4(),
-            t0=ts[0],
-            t1=ts[-1],
-            dt0=self.dt0,
-            y0=y0,
-            args=closed_loop,
-            saveat=diffrax.SaveAt(ts=ts),
-            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=self.pcoeff, icoeff=self.icoeff),
-            adjoint=self.adjoint,
+        ys, result, n_acc, n_rej = integrate(
+            closed_loop,
+            y0,
+            ts,
+            rtol=rtol if self.rtol is None else self.rtol,
+            atol=atol if self.atol is None else self.atol,
             max_steps=max_steps,
-            throw=False,
+            dt0=self.dt0,
+            h_max=self.h_max,
+            capacity=min(self.capacity, max_steps),
+            checkpoints=min(self.checkpoints, max_steps),
+            safety=self.safety,
+            fac_min=self.fac_min,
+            fac_max=self.fac_max,
         )
-        return RawSolution(
-            ys=sol.ys,
-            result=sol.result,
-            num_steps=sol.stats["num_accepted_steps"],
-            num_rejected=sol.stats["num_rejected_steps"],
-        )
+        return RawSolution(ys=ys, result=result, num_steps=n_acc, num_rejected=n_rej)
