@@ -1,0 +1,57 @@
+"""Per-sample cost vs batch size N and vs n_elements (model size), peak RSS.
+
+Each configuration runs in a fresh subprocess so that peak RSS is its own.
+Usage: python benchmarks/scaling.py [--smoke] [--ns 1,16,256,4096] [--elements 2,5,10,20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import _common as C
+
+
+def one(N, n_el, T, n_save, rep):
+    import equinox as eqx
+
+    sc = C.nominal(T=T, n_save=n_save)
+    sc = eqx.tree_at(lambda s: s.beam.n_elements, sc, n_el)
+    comp, t, out = C.time_call(C.batched_simulate(sc, outputs=("theta",)), C.sample_params(N), repeats=rep)
+    return dict(N=N, n_elements=n_el, n_state=4 * n_el + 4, compile_s=comp, batch_s=t, per_sample_ms=t / N * 1e3,
+                samples_per_s=N / t, steps_max=int(np.max(out["num_steps"])), steps_mean=float(np.mean(out["num_steps"])),
+                ok=bool(np.all(out["result"] == 0)), peak_rss_mib=C.peak_rss_mib())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--ns", default="1,16,256,4096")
+    ap.add_argument("--elements", default="2,5,10,20")
+    ap.add_argument("--n-for-elements", type=int, default=256)
+    ap.add_argument("--child", default=None)
+    a = ap.parse_args(argv)
+    T, n_save, rep = (0.5, 51, 1) if a.smoke else (10.0, 1001, 1)
+    if a.child:
+        N, n_el = map(int, a.child.split(","))
+        print("RESULT" + json.dumps(one(N, n_el, T, n_save, rep)))
+        return
+    ns = [1, 4] if a.smoke else [int(x) for x in a.ns.split(",")]
+    els = [2] if a.smoke else [int(x) for x in a.elements.split(",")]
+    Ne = 2 if a.smoke else a.n_for_elements
+    cfgs = [(n, 5) for n in ns] + [(Ne, e) for e in els if e != 5 or Ne not in ns]
+    rows = []
+    for N, e in cfgs:
+        cmd = [sys.executable, __file__, "--child", f"{N},{e}"] + (["--smoke"] if a.smoke else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        rows.append(json.loads([l for l in res.stdout.splitlines() if l.startswith("RESULT")][0][6:]))
+    C.print_table(rows, ["N", "n_elements", "n_state", "per_sample_ms", "samples_per_s", "steps_mean", "compile_s", "peak_rss_mib", "ok"])
+    print("wrote", C.write_json("scaling", dict(T=T, n_save=n_save, rows=rows), a.smoke))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""The structured RODAS4 solver (jaxfin/_solver/rosenbrock.py): the stage solve against a
+dense one, accuracy against tight Kvaerno5, gradient against finite differences, vmap
+against a loop, the max-steps result code, and smoke runs of the benchmarks.
+
+Short horizons (T ≤ 0.5 s, which holds the stiff initial transient where most steps go)
+keep the file fast; the full 10-s ensemble is benchmarks/vs_scipy.py's job.
+"""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfin
+from jaxfin._solver.rosenbrock import _factor, _linearize
+
+ROOT = Path(__file__).resolve().parent.parent
+T_SHORT = 0.5
+
+
+def _perturbed(i, **options):
+    rng = np.random.default_rng(100 + i)
+    sc = jaxfin.Scenario.paper(-10.0, **options)
+    u = rng.uniform(size=4)
+    return eqx.tree_at(
+        lambda s: (s.beam.zeta, s.aero.p_a, s.aero.m_a0, s.beam.E_b),
+        sc,
+        (
+            jnp.asarray(0.003 + 0.005 * u[0]),
+            sc.aero.p_a * (0.8 + 0.4 * u[1]),
+            sc.aero.m_a0 * (0.8 + 0.4 * u[2]),
+            sc.beam.E_b * (0.95 + 0.1 * u[3]),
+        ),
+    )
+
+
+def test_default_solver_is_structured():
+    assert isinstance(jaxfin.SimulationOptions().solver, jaxfin.RosenbrockSolver)
+
+
+@pytest.mark.parametrize("g", [1e-7, 1e-4, 1e-2, 1.0])
+def test_structured_stage_solve_matches_dense(g):
+    cl = jaxfin.Scenario.paper(-10.0).closed_loop()
+    key = jax.random.PRNGKey(0)
+    scale = jnp.concatenate([jnp.full(2 * cl.n_modes, 1e-4), jnp.array([100.0, 1e3, 1e3, 0.05])])
+    y = cl.init() + scale * jax.random.normal(key, cl.init().shape)
+    t = 0.3
+    J = jax.jacfwd(lambda y: cl(t, y))(y)
+    fac = _factor(cl, _linearize(cl, t, y), g)
+    b = jax.random.normal(jax.random.PRNGKey(1), y.shape)
+    k = fac.solve(b)
+    k_dense = jnp.linalg.solve(jnp.eye(y.shape[0]) - g * J, b)
+    assert float(jnp.max(jnp.abs(k - k_dense)) / jnp.max(jnp.abs(k_dense))) < 1e-9
+
+
+@pytest.mark.parametrize("i", [0, 1, 2])
+def test_accuracy_against_tight_kvaerno5(i):
+    """The accuracy standard: θ within 1e-4°, u within 1e-5·max|u| + 1e-3 V."""
+    fast = jaxfin.simulate(_perturbed(i, T=T_SHORT, n_save=101))
+    tight = jaxfin.simulate(
+        _perturbed(i, T=T_SHORT, n_save=101, rtol=1e-10, atol=1e-13, solver=jaxfin.DiffraxSolver())
+    )
+    assert bool(fast.ok) and bool(tight.ok)
+    th_err = math.degrees(float(jnp.max(jnp.abs(fast.theta - tight.theta))))
+    u_err = float(jnp.max(jnp.abs(fast.u - tight.u)))
+    u_tol = 1e-5 * float(jnp.max(jnp.abs(tight.u))) + 1e-3
+    assert th_err < 1e-4
+    assert u_err < u_tol
+
+
+def _metric(mu, sc):
+    s = eqx.tree_at(lambda s: s.controller.mu, sc, mu)
+    sol = jaxfin.simulate(s)
+    e = (sol.theta - sol.theta_cmd) ** 2
+    return jnp.sum(0.5 * (e[1:] + e[:-1]) * jnp.diff(sol.t))
+
+
+def test_gradient_matches_finite_differences():
+    sc = jaxfin.Scenario.paper(-10.0, T=0.2, n_save=21)
+    mu = jnp.asarray(0.5)
+    g = jax.jit(jax.grad(_metric))(mu, sc)
+    f = jax.jit(_metric)
+    eps = 1e-4
+    fd = (f(mu + eps, sc) - f(mu - eps, sc)) / (2 * eps)
+    assert jnp.isfinite(g)
+    assert float(jnp.abs(g - fd)) <= 1e-4 * float(jnp.abs(fd)) + 1e-12
+
+
+def test_vmap_equals_loop_and_grad_under_vmap_is_finite():
+    scs = [_perturbed(i, T=0.05, n_save=11) for i in range(3)]
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *scs)
+    sim = jax.jit(jax.vmap(jaxfin.simulate))
+    out = sim(batched)
+    for i, sc in enumerate(scs):
+        one = jaxfin.simulate(sc)
+        np.testing.assert_allclose(np.asarray(out.theta[i]), np.asarray(one.theta), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(out.u[i]), np.asarray(one.u), rtol=1e-12, atol=1e-9)
+        assert int(out.num_steps[i]) == int(one.num_steps)
+    # finished samples keep running masked under vmap; they must not put nan into reverse mode
+    g = jax.jit(jax.grad(lambda mu: jnp.sum(jax.vmap(lambda s: _metric(mu, s))(batched))))(jnp.asarray(0.5))
+    assert jnp.isfinite(g)
+
+
+def test_max_steps_is_a_result_code():
+    sc = jaxfin.Scenario.paper(-10.0, T=0.5, n_save=11, max_steps=20)
+    sol = jaxfin.simulate(sc)
+    assert not bool(sol.ok)
+    assert sol.result == diffrax.RESULTS.max_steps_reached
+    ok = jaxfin.simulate(jaxfin.Scenario.paper(-10.0, T=0.05, n_save=11))
+    assert bool(ok.ok)
+
+
+def test_diffrax_path_of_the_same_method():
+    """StructuredRodas4 also runs under diffeqsolve (args = the closed loop)."""
+    cl = jaxfin.Scenario.paper(-10.0).closed_loop()
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, c: c(t, y)), jaxfin.StructuredRodas4(), 0.0, 0.05, 1e-6, cl.init(), args=cl,
+        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-10), max_steps=10_000,
+    )
+    ref = jaxfin.simulate(jaxfin.Scenario.paper(-10.0, T=0.05, n_save=2))
+    np.testing.assert_allclose(np.asarray(sol.ys[-1][:4]), np.asarray(ref.eta[-1][:4]), rtol=1e-3, atol=1e-7)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["vs_scipy.py", "vs_diffrax.py", "scaling.py", "gradient.py"])
+def test_benchmark_smoke(script):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), "--smoke"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (ROOT / "benchmarks" / "results" / (script.replace(".py", "") + "_smoke.json")).exists()
