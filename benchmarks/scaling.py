@@ -19,8 +19,10 @@ import _common as C
 def one(N, n_el, T, n_save, rep):
     import equinox as eqx
 
+    import jaxfin
+
     sc = C.nominal(T=T, n_save=n_save)
-    sc = eqx.tree_at(lambda s: s.beam.n_elements, sc, n_el)
+    sc = eqx.tree_at(lambda s: s.beam, sc, jaxfin.Beam(n_elements=n_el))
     comp, t, out = C.time_call(C.batched_simulate(sc, outputs=("theta",)), C.sample_params(N), repeats=rep)
     return dict(N=N, n_elements=n_el, n_state=4 * n_el + 4, compile_s=comp, batch_s=t, per_sample_ms=t / N * 1e3,
                 samples_per_s=N / t, steps_max=int(np.max(out["num_steps"])), steps_mean=float(np.mean(out["num_steps"])),
@@ -47,7 +49,9 @@ def main(argv=None):
     rows = []
     for N, e in cfgs:
         cmd = [sys.executable, __file__, "--child", f"{N},{e}"] + (["--smoke"] if a.smoke else [])
-        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode:
+            raise RuntimeError(res.stderr[-3000:])
         rows.append(json.loads([l for l in res.stdout.splitlines() if l.startswith("RESULT")][0][6:]))
     C.print_table(rows, ["N", "n_elements", "n_state", "per_sample_ms", "samples_per_s", "steps_mean", "compile_s", "peak_rss_mib", "ok"])
     print("wrote", C.write_json("scaling", dict(T=T, n_save=n_save, rows=rows), a.smoke))
