@@ -63,12 +63,28 @@ def main(argv=None):
         rows.append(dict(side=f"scipy {method} rtol={rtol:g} (loop)", per_sample_ms=per * 1e3, speedup=per / per_jax,
                          max_theta_err_deg=float(es_th.max()), max_u_err_V=float(es_u.max()),
                          accuracy_ok=C.accuracy_ok(es_th, es_u, umax)))
+    # Every sample of the ensemble: against the same solver at tight tolerances (itself checked
+    # against the scipy tight reference on the first M samples above).
+    import jaxfin
+
+    tight_sc = C.nominal(T=T, n_save=n_save, solver=jaxfin.RosenbrockSolver(rtol=1e-9, atol=1e-13, capacity=4096),
+                         max_steps=20_000)
+    tight = C.batched_simulate(tight_sc)(p)
+    et_th, et_u, _ = C.errors(tight["theta"][:M], tight["u"][:M], th_ref, u_ref)
+    ea_th, ea_u, a_umax = C.errors(out["theta"], out["u"], tight["theta"], tight["u"])
+    ensemble = dict(N=N, tight_vs_scipy_theta_deg=float(et_th.max()), tight_vs_scipy_u_V=float(et_u.max()),
+                    max_theta_err_deg=float(ea_th.max()), max_u_err_V=float(ea_u.max()),
+                    worst_u_err_over_tol=float(np.max(ea_u / (1e-5 * a_umax + 1e-3))),
+                    worst_theta_err_over_tol=float(np.max(ea_th / 1e-4)),
+                    accuracy_ok=C.accuracy_ok(ea_th, ea_u, a_umax), tight_ok=bool(np.all(tight["result"] == 0)))
+    print("whole ensemble vs tight RODAS4 (rtol 1e-9):", ensemble)
     best = min(r["per_sample_ms"] for r in rows[1:])
     rows[0]["speedup"] = 1.0
     C.print_table(rows, ["side", "per_sample_ms", "speedup", "max_theta_err_deg", "max_u_err_V", "accuracy_ok"])
     print(f"compile (first call) {compile_s:.1f} s; N = {N}; speed-up vs the best scipy loop: {best / (per_jax * 1e3):.1f}x")
     path = C.write_json("vs_scipy", dict(N=N, n_scipy=M, T=T, n_save=n_save, compile_s=compile_s, batch_s=jax_s,
-                                         rows=rows, speedup_vs_best_scipy=best / (per_jax * 1e3)), a.smoke)
+                                         rows=rows, ensemble_accuracy=ensemble,
+                                         speedup_vs_best_scipy=best / (per_jax * 1e3)), a.smoke)
     print("wrote", path)
 
 
