@@ -67,8 +67,8 @@ def main(argv=None):
     # against the scipy tight reference on the first M samples above).
     import jaxfin
 
-    tight_sc = C.nominal(T=T, n_save=n_save, solver=jaxfin.RosenbrockSolver(rtol=1e-9, atol=1e-13, capacity=4096),
-                         max_steps=20_000)
+    tight_sc = C.nominal(T=T, n_save=n_save, solver=jaxfin.RosenbrockSolver(rtol=1e-8, atol=1e-11, capacity=8192),
+                         max_steps=40_000)
     tight = C.batched_simulate(tight_sc)(p)
     et_th, et_u, _ = C.errors(tight["theta"][:M], tight["u"][:M], th_ref, u_ref)
     ea_th, ea_u, a_umax = C.errors(out["theta"], out["u"], tight["theta"], tight["u"])
@@ -77,7 +77,7 @@ def main(argv=None):
                     worst_u_err_over_tol=float(np.max(ea_u / (1e-5 * a_umax + 1e-3))),
                     worst_theta_err_over_tol=float(np.max(ea_th / 1e-4)),
                     accuracy_ok=C.accuracy_ok(ea_th, ea_u, a_umax), tight_ok=bool(np.all(tight["result"] == 0)))
-    print("whole ensemble vs tight RODAS4 (rtol 1e-9):", ensemble)
+    print("whole ensemble vs tight RODAS4 (rtol 1e-8, atol 1e-11):", ensemble)
     best = min(r["per_sample_ms"] for r in rows[1:])
     rows[0]["speedup"] = 1.0
     C.print_table(rows, ["side", "per_sample_ms", "speedup", "max_theta_err_deg", "max_u_err_V", "accuracy_ok"])
