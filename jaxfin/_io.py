@@ -258,7 +258,13 @@ def scenario_to_dict(sc: Scenario) -> dict:
             "B_m": f(c.ref.B_m),
             "C_m": f(c.ref.C_m),
         },
-        "simulation": {"T": o.T, "n_save": o.n_save, "rtol": o.rtol, "atol": o.atol, "max_steps": o.max_steps},
+        "simulation": {
+            "T": o.T,
+            "n_save": o.n_save,
+            **({"rtol": o.rtol} if o.rtol is not None else {}),
+            **({"atol": o.atol} if o.atol is not None else {}),
+            "max_steps": o.max_steps,
+        },
     }
     if c.cmd_values.size:
         deg = np.degrees(np.asarray(c.cmd_values))

@@ -27,24 +27,35 @@ class SimulationOptions(eqx.Module):
     **Fields:**
     - `T`: horizon [s] (paper: 10).
     - `n_save`: number of saved instants on the uniform grid [0, T] (≥ 2).
-    - `rtol`, `atol`: step-size controller tolerances (atol in the mixed state units).
+    - `rtol`, `atol`: step-size controller tolerances (atol in the mixed state units);
+      None (default): the solver's own defaults, chosen to meet the accuracy standard.
     - `max_steps`: step budget; exhausting it is a per-solve result code, not an exception.
     - `solver`: the time integrator (the seam of `jaxfin/_solver`).
     """
 
     T: float = eqx.field(default=10.0, static=True)
     n_save: int = eqx.field(default=1001, static=True)
-    rtol: float = eqx.field(default=1e-7, static=True)
-    atol: float = eqx.field(default=1e-9, static=True)
+    rtol: float | None = eqx.field(default=None, static=True)
+    atol: float | None = eqx.field(default=None, static=True)
     max_steps: int = eqx.field(default=100_000, static=True)
     solver: AbstractSolver = RosenbrockSolver()
 
     def __check_init__(self):
         check_range("simulation.T", self.T, low=0.0)
         check_int("simulation.n_save", self.n_save, low=2)
-        check_range("simulation.rtol", self.rtol, low=0.0, high=1.0)
-        check_range("simulation.atol", self.atol, low=0.0)
+        if self.rtol is not None:
+            check_range("simulation.rtol", self.rtol, low=0.0, high=1.0)
+        if self.atol is not None:
+            check_range("simulation.atol", self.atol, low=0.0)
         check_int("simulation.max_steps", self.max_steps, low=1)
+
+    @property
+    def tolerances(self) -> tuple[float, float]:
+        """(rtol, atol): the values given here, else the solver's own defaults (each solver
+        knows what meets the accuracy standard for its method)."""
+        rtol = self.solver.rtol if self.rtol is None else self.rtol
+        atol = self.solver.atol if self.atol is None else self.atol
+        return rtol, atol
 
     @property
     def ts(self) -> Float[Array, " n_save"]:
@@ -110,5 +121,6 @@ def simulate(scenario: Scenario) -> Solution:
     cl = scenario.closed_loop()
     opts = scenario.options
     ts = opts.ts
-    raw = opts.solver.solve(cl, cl.init(), ts, rtol=opts.rtol, atol=opts.atol, max_steps=opts.max_steps)
+    rtol, atol = opts.tolerances
+    raw = opts.solver.solve(cl, cl.init(), ts, rtol=rtol, atol=atol, max_steps=opts.max_steps)
     return make_solution(cl, ts, raw.ys, raw.result, raw.num_steps, raw.num_rejected)

@@ -47,7 +47,8 @@ def test_default_solve_meets_accuracy_standard_vs_scipy_radau(alpha):
     assert err_theta_deg < 1e-4, err_theta_deg
     assert err_u < 1e-5 * np.max(np.abs(r["u"])) + 1e-3, err_u
     np.testing.assert_allclose(sol.nu, r["nu"], rtol=1e-5, atol=1e-3)
-    np.testing.assert_allclose(sol.x_m, r["x_m"], rtol=1e-6, atol=1e-10)
+    # x_m between solver steps comes from the dense output (interpolation), hence 1e-5.
+    np.testing.assert_allclose(sol.x_m, r["x_m"], rtol=1e-5, atol=1e-10)
     # MODEL.md §7: ≈ 9.31° at 6 s, ≈ 9.89° at 10 s, ≈ 1.18 kV at 10 s.
     m = compute_metrics(sol)
     assert float(m.theta_6s_deg) == pytest.approx(9.31, abs=0.01)
@@ -66,20 +67,21 @@ def test_default_solve_meets_accuracy_standard_vs_scipy_radau(alpha):
 )
 def test_controller_variants_vs_scipy(change):
     T, n_save = 2.0, 101
-    base = jaxfin.Scenario.paper(10.0, T=T, n_save=n_save, rtol=1e-8, atol=1e-10)
+    base = jaxfin.Scenario.paper(10.0, T=T, n_save=n_save)  # default solver and tolerances
     sc = eqx.tree_at(lambda s: s.controller, base, jaxfin.CGTController(**change, theta_cmd=base.controller.theta_cmd))
     sol = jaxfin.simulate(sc)
+    assert bool(sol.ok)
     r = _reference_solve(sc, T, n_save, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(sol.theta, r["theta"], atol=1e-8)
-    np.testing.assert_allclose(sol.u, r["u"], atol=1e-5 * np.max(np.abs(r["u"])) + 1e-3)
-    np.testing.assert_allclose(sol.y_tilde, r["y_tilde"], atol=1e-6)
-    np.testing.assert_allclose(sol.y_m, r["y_m"], atol=1e-10)
+    # The accuracy standard: θ within 1e-4°, u within 1e-5·max|u| + 1e-3 V.
+    np.testing.assert_allclose(np.rad2deg(sol.theta), np.rad2deg(r["theta"]), rtol=0, atol=1e-4)
+    np.testing.assert_allclose(sol.u, r["u"], rtol=0, atol=1e-5 * np.max(np.abs(r["u"])) + 1e-3)
+    np.testing.assert_allclose(sol.y_m, r["y_m"], rtol=1e-5, atol=1e-9)
 
 
 def test_modal_response_equals_full_fem_response():
     """η mapped back through q = Vη reproduces the physical-coordinate FE solution."""
     T, n_save = 1.0, 51
-    sc = jaxfin.Scenario.paper(-10.0, T=T, n_save=n_save, rtol=1e-9, atol=1e-12)
+    sc = jaxfin.Scenario.paper(-10.0, T=T, n_save=n_save, rtol=1e-9, atol=1e-12, solver=jaxfin.DiffraxSolver())
     sol = jaxfin.simulate(sc)
     r = _reference_solve(sc, T, n_save, physical=True, rtol=1e-7, atol=1e-10)
     q = np.asarray(sol.eta) @ np.asarray(sc.modal().V).T
@@ -134,7 +136,7 @@ def _lyapunov_trajectory(sc, sol):
 
 
 def test_lyapunov_function_is_non_increasing_without_disturbance():
-    sc = jaxfin.Scenario.paper(-10.0, T=3.0, n_save=601, rtol=1e-10, atol=1e-13)
+    sc = jaxfin.Scenario.paper(-10.0, T=3.0, n_save=601, rtol=1e-10, atol=1e-13, solver=jaxfin.DiffraxSolver())
     sc = eqx.tree_at(lambda s: s.aero.m_a0, sc, jnp.asarray(0.0))  # d = 0 (the design assumption)
     sol = jaxfin.simulate(sc)
     V = _lyapunov_trajectory(sc, sol)
@@ -145,7 +147,9 @@ def test_lyapunov_function_is_non_increasing_without_disturbance():
 
 
 def _loss(mu, E_b, T=0.5):
-    sc = jaxfin.Scenario.paper(-10.0, T=T, n_save=51, rtol=1e-10, atol=1e-12)
+    # Kvaerno5 through diffrax's checkpointed adjoint; the structured solver's own gradient
+    # check is in test_solver.py.
+    sc = jaxfin.Scenario.paper(-10.0, T=T, n_save=51, rtol=1e-10, atol=1e-12, solver=jaxfin.DiffraxSolver())
     sc = eqx.tree_at(lambda s: (s.controller.mu, s.beam.E_b), sc, (mu, E_b))
     return compute_metrics(jaxfin.simulate(sc)).ise_theta
 

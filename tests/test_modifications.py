@@ -170,11 +170,16 @@ def scipy_modal(md, o: Opts, t_eval, *, maneuver=None, physical=None, rtol=1e-10
 
 
 def _scenario(n_elements, controller, T, n_save, *, maneuver=None, rtol=1e-8, atol=1e-10, max_steps=100_000):
+    # Tight tolerances: the Kvaerno5 path (the structured Rosenbrock solver's fixed step
+    # buffer is sized for its default tolerances; it is checked on these options in
+    # test_default_solver_handles_all_options below).
     beam = jaxfin.Beam(n_elements=n_elements)
     return jaxfin.Scenario(
         beam=beam,
         controller=controller,
-        options=jaxfin.SimulationOptions(T=T, n_save=n_save, rtol=rtol, atol=atol, max_steps=max_steps),
+        options=jaxfin.SimulationOptions(
+            T=T, n_save=n_save, rtol=rtol, atol=atol, max_steps=max_steps, solver=jaxfin.DiffraxSolver()
+        ),
         maneuver=maneuver,
     )
 
@@ -487,3 +492,16 @@ def test_controller_options_vmap_and_grad():
     np.testing.assert_allclose(batched, [u_of(p) for p in P], rtol=1e-12)
     g = jax.grad(u_of)(P[0])
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+
+
+@pytest.mark.parametrize("run", ["kitchen_sink", "maneuver_run"])
+def test_default_solver_handles_all_options(run, request):
+    """The structured Rosenbrock solver (the default) on the same modified laws, at its
+    default tolerances, against the independent scipy solves above."""
+    sc, _, ref = request.getfixturevalue(run)
+    fast = eqx.tree_at(lambda s: s.options, sc, jaxfin.SimulationOptions(T=sc.options.T, n_save=sc.options.n_save))
+    assert isinstance(fast.options.solver, jaxfin.RosenbrockSolver)
+    sol = jaxfin.simulate(fast)
+    assert bool(sol.ok)
+    assert _rel(sol.theta, ref["theta"]) < 1e-4
+    assert _rel(sol.u, ref["u"]) < 1e-3

@@ -26,7 +26,14 @@ class RawSolution(eqx.Module):
 
 
 class AbstractSolver(eqx.Module):
-    """Integrates a closed loop on a save grid. Subclasses: `DiffraxSolver`, …"""
+    """Integrates a closed loop on a save grid. Subclasses: `RosenbrockSolver`, `DiffraxSolver`.
+
+    `rtol`, `atol` are the solver's default tolerances, used when `SimulationOptions` gives
+    none: each method knows which tolerances meet the accuracy standard for it.
+    """
+
+    rtol: eqx.AbstractVar[float]
+    atol: eqx.AbstractVar[float]
 
     @abc.abstractmethod
     def solve(

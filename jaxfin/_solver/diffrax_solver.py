@@ -16,12 +16,15 @@ class DiffraxSolver(AbstractSolver):
     Gradients use diffrax's recursive checkpoint adjoint.
 
     **Fields:** `solver` (a diffrax solver), `adjoint` (a diffrax adjoint),
-    `dt0` initial step [s].
+    `dt0` initial step [s], `rtol`/`atol` default tolerances (Kvaerno5 meets the accuracy
+    standard at 1e-7/1e-9 with margin).
     """
 
     solver: diffrax.AbstractSolver = diffrax.Kvaerno5()
     adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint()
     dt0: float = eqx.field(default=1e-6, static=True)
+    rtol: float = eqx.field(default=1e-7, static=True)
+    atol: float = eqx.field(default=1e-9, static=True)
 
     def solve(self, closed_loop, y0, ts, *, rtol, atol, max_steps) -> RawSolution:
         sol = diffrax.diffeqsolve(

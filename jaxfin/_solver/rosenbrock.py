@@ -413,8 +413,8 @@ class RosenbrockSolver(AbstractSolver):
     runs the same method under `diffrax.diffeqsolve` (slower under `vmap`: see README.md).
 
     **Fields:**
-    - `rtol`, `atol`: this solver's tolerances, which replace `SimulationOptions.rtol/atol`
-      unless None. The defaults (1e-4, 1e-8) meet the accuracy standard of
+    - `rtol`, `atol`: default tolerances, used when `SimulationOptions.rtol/atol` are None
+      (the default). The defaults (1e-4, 1e-8) meet the accuracy standard of
       `benchmarks/README.md` (θ within 1e-4°, u within 1e-5·max|u| + 1e-3 V of a tight
       reference) on the whole benchmark ensemble; `SimulationOptions`' defaults are tuned for
       `DiffraxSolver`'s Kvaerno5 and would cost this method ~3× the steps for no need.
@@ -429,12 +429,12 @@ class RosenbrockSolver(AbstractSolver):
     - `safety`, `fac_min`, `fac_max`: step-size controller constants (as in `rodas.f`).
     """
 
-    rtol: float | None = eqx.field(default=1e-4, static=True)
-    atol: float | None = eqx.field(default=1e-8, static=True)
+    rtol: float = eqx.field(default=1e-4, static=True)
+    atol: float = eqx.field(default=1e-8, static=True)
     dt0: float = eqx.field(default=1e-6, static=True)
     h_max: float = eqx.field(default=0.25, static=True)
-    capacity: int = eqx.field(default=384, static=True)
-    checkpoints: int = eqx.field(default=512, static=True)
+    capacity: int = eqx.field(default=1024, static=True)
+    checkpoints: int = eqx.field(default=1024, static=True)
     safety: float = eqx.field(default=0.9, static=True)
     fac_min: float = eqx.field(default=0.2, static=True)
     fac_max: float = eqx.field(default=6.0, static=True)
@@ -444,8 +444,8 @@ class RosenbrockSolver(AbstractSolver):
             closed_loop,
             y0,
             ts,
-            rtol=rtol if self.rtol is None else self.rtol,
-            atol=atol if self.atol is None else self.atol,
+            rtol=rtol,
+            atol=atol,
             max_steps=max_steps,
             dt0=self.dt0,
             h_max=self.h_max,
