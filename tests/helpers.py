@@ -1,7 +1,6 @@
 """Shared test helpers."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -12,6 +11,3 @@ def tree_allclose(a, b, *, rtol=1e-10, atol=1e-12) -> bool:
         return False
     return all(np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol, equal_nan=True) for x, y in zip(la, lb))
 
-
-def stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)

@@ -74,20 +74,25 @@ def test_static_tip_moment_deflection_is_exact():
     assert q[-1] == pytest.approx(ref.static_tip_slope_moment(M_tip, EI, 0.14), rel=1e-12)
 
 
-def test_beam_is_vmappable_and_differentiable_over_leaves():
+def _omega1(**leaves):
+    beam = jaxfin.Beam(**leaves)
+    return jaxfin.modal_model(beam.assemble(), jaxfin.AeroPoint(0.0, 0.0), 0.005).omega[0]
 
+
+def test_beam_is_vmappable_over_leaves():
     E = jnp.array([60e9, 70e9, 80e9])
-    freqs = jax.vmap(lambda e: jaxfin.modal_model(jaxfin.Beam(E_b=e).assemble(), jaxfin.AeroPoint(0.0, 0.0), 0.005).omega[0])(E)
-    loop = [float(jaxfin.modal_model(jaxfin.Beam(E_b=float(e)).assemble(), jaxfin.AeroPoint(0.0, 0.0), 0.005).omega[0]) for e in E]
-    np.testing.assert_allclose(freqs, loop, rtol=1e-11)
-    g = jax.grad(lambda e: jaxfin.modal_model(jaxfin.Beam(E_b=e).assemble(), jaxfin.AeroPoint(0.0, 0.0), 0.005).omega[0])(70e9)
-    h = 1e6
-    fd = (loop_f(70e9 + h) - loop_f(70e9 - h)) / (2 * h)
+    batched = jax.vmap(lambda e: _omega1(E_b=e))(E)
+    loop = [float(_omega1(E_b=float(e))) for e in E]
+    np.testing.assert_allclose(batched, loop, rtol=1e-11)
+
+
+@pytest.mark.parametrize("name, x0", [("E_b", 70e9), ("E_p", 63e9), ("rho_b", 8300.0), ("h_p", 0.127e-3), ("J_f", 2e-4)])
+def test_beam_gradient_matches_finite_differences(name, x0):
+    g = jax.grad(lambda x: _omega1(**{name: x}))(x0)
+    h = 1e-4 * x0
+    fd = (float(_omega1(**{name: x0 + h})) - float(_omega1(**{name: x0 - h}))) / (2 * h)
     assert float(g) == pytest.approx(fd, rel=1e-6)
-
-
-def loop_f(e):
-    return float(jaxfin.modal_model(jaxfin.Beam(E_b=e).assemble(), jaxfin.AeroPoint(0.0, 0.0), 0.005).omega[0])
+    assert float(g) != 0
 
 
 @pytest.mark.parametrize(
