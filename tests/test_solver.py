@@ -83,20 +83,27 @@ def _metric(mu, sc):
     return jnp.sum(0.5 * (e[1:] + e[:-1]) * jnp.diff(sol.t))
 
 
-def test_gradient_matches_finite_differences():
-    sc = jaxfin.Scenario.paper(-10.0, T=0.2, n_save=21)
+def _stack(scs):
+    return jax.tree.map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *scs)
+
+
+def test_gradient_matches_finite_differences_under_vmap():
+    # An ensemble loss, as tuning uses it. Under vmap, finished samples keep running masked:
+    # they must not put nan into reverse mode (samples differ in their step counts).
+    batched = _stack([_perturbed(i, T=0.2, n_save=21) for i in range(3)])
+    loss = lambda mu: jnp.sum(jax.vmap(lambda s: _metric(mu, s))(batched))  # noqa: E731
     mu = jnp.asarray(0.5)
-    g = jax.jit(jax.grad(_metric))(mu, sc)
-    f = jax.jit(_metric)
+    g = jax.jit(jax.grad(loss))(mu)
+    f = jax.jit(loss)
     eps = 1e-4
-    fd = (f(mu + eps, sc) - f(mu - eps, sc)) / (2 * eps)
+    fd = (f(mu + eps) - f(mu - eps)) / (2 * eps)
     assert jnp.isfinite(g)
     assert float(jnp.abs(g - fd)) <= 1e-4 * float(jnp.abs(fd)) + 1e-12
 
 
-def test_vmap_equals_loop_and_grad_under_vmap_is_finite():
+def test_vmap_equals_loop():
     scs = [_perturbed(i, T=0.05, n_save=11) for i in range(3)]
-    batched = jax.tree.map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *scs)
+    batched = _stack(scs)
     sim = jax.jit(jax.vmap(jaxfin.simulate))
     out = sim(batched)
     for i, sc in enumerate(scs):
@@ -104,9 +111,6 @@ def test_vmap_equals_loop_and_grad_under_vmap_is_finite():
         np.testing.assert_allclose(np.asarray(out.theta[i]), np.asarray(one.theta), rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(np.asarray(out.u[i]), np.asarray(one.u), rtol=1e-12, atol=1e-9)
         assert int(out.num_steps[i]) == int(one.num_steps)
-    # finished samples keep running masked under vmap; they must not put nan into reverse mode
-    g = jax.jit(jax.grad(lambda mu: jnp.sum(jax.vmap(lambda s: _metric(mu, s))(batched))))(jnp.asarray(0.5))
-    assert jnp.isfinite(g)
 
 
 def test_max_steps_is_a_result_code():
