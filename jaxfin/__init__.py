@@ -16,6 +16,7 @@ from ._control import (
     ReferenceModel as ReferenceModel,
     piecewise_linear as piecewise_linear,
 )
+from ._metrics import Metrics as Metrics, compute_metrics as compute_metrics
 from ._modal import (
     ModalModel as ModalModel,
     SPRCertificate as SPRCertificate,
