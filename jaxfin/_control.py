@@ -219,8 +219,6 @@ def _check_positive_or_inf(name, x):
             raise ValueError(f"{name} = {v:.6g} is invalid: must be in (0, inf] (inf: no limit)")
 
 
-
-
 class CGTController(eqx.Module):
     """u = ν̂ᵀΦ + ν_pᵀΦ, ν_p = Γ_p Φ ỹ, ν̂̇ = Γ Φ ỹ (eqs 34, 38, 39, with Γ as gain: MODEL.md §6).
 
