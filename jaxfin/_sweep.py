@@ -99,19 +99,26 @@ FINAL_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", 
 # The batched computation.
 
 
-def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index) -> dict:
-    """Everything kept of one sample. `index < 0` means the nominal scenario."""
-    nominal = nominal_parameters(scenario, spec.names)
-    drawn = _draw_one(spec, key, jnp.maximum(index, 0))
-    is_nominal = index < 0
-    params = {n: jnp.where(is_nominal, nominal[n], drawn[n]) for n in spec.names}
+def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
+    """Everything kept of one parameter point (the per-sample unit of every ensemble).
+
+    `params` maps uncertain-parameter names (`_distributions.PARAMETERS`) to scalars; the
+    point is checked (`parameters_valid`), mapped into `scenario`, certified (SPR) and, when
+    runnable, integrated; otherwise the nominal scenario is integrated in its place and the
+    metrics are NaN. Jittable and vmappable; used by `sweep` and by the sensitivity and
+    worst-case studies. **Returns** a dict: `params`, `metrics` {name: scalar},
+    `mu_star`, `spr_margin`, `spr_ok`, `status` (int8, `STATUS`), `num_steps`, and the
+    coarse `theta`, `u` on `n_traj` points.
+    """
+    names = tuple(params)
+    nominal = nominal_parameters(scenario, names)
     valid = parameters_valid(params)
     sc = apply_parameters(scenario, params)
     cert = spr_certificate(sc.modal(), sc.controller.mu)
     runnable = valid & cert.stable
     # Integrate the nominal plant in place of an invalid/unstable one: a diverging lane would
     # otherwise hold its whole microbatch until max_steps.
-    safe = {n: jnp.where(runnable, params[n], nominal[n]) for n in spec.names}
+    safe = {n: jnp.where(runnable, params[n], nominal[n]) for n in names}
     sol = simulate(apply_parameters(scenario, safe))
     m = compute_metrics(sol)
     metrics = {k: jnp.asarray(getattr(m, k), dtype=jnp.float64) for k in SCALAR_METRICS}
@@ -142,6 +149,15 @@ def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index
         "theta": jnp.where(good, theta_c, nan),
         "u": jnp.where(good, u_c, nan),
     }
+
+
+def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index) -> dict:
+    """Sample `index` of the sweep (`index < 0`: the nominal scenario), evaluated."""
+    nominal = nominal_parameters(scenario, spec.names)
+    drawn = _draw_one(spec, key, jnp.maximum(index, 0))
+    is_nominal = index < 0
+    params = {n: jnp.where(is_nominal, nominal[n], drawn[n]) for n in spec.names}
+    return evaluate_params(scenario, params, n_traj)
 
 
 @eqx.filter_jit
