@@ -15,6 +15,7 @@ from jaxtyping import Array, Float, Int
 from ._aero import AeroPolynomial
 from ._control import CGTController, ControlSignals, check_schedule, piecewise_linear
 from ._modal import ModalModel
+from ._small import msum
 from ._validate import as_float, check_finite
 
 
@@ -89,7 +90,18 @@ class ClosedLoop(eqx.Module):
     def measure(self, y):
         """(θ, θ̇) = (C₀η, C₀η̇), eq (19) and below."""
         eta, eta_dot, _ = self.split(y)
-        return eta @ self.plant.c0, eta_dot @ self.plant.c0
+        c0 = self.plant.c0
+        c0 = jnp.broadcast_to(c0, eta.shape)
+        return msum(jnp.moveaxis(eta * c0, -1, 0)), msum(jnp.moveaxis(eta_dot * c0, -1, 0))
+
+    def reference_angle(self, z):
+        """θ_ref, the angle the reference model asks for, from the controller state z: C_m x_m/μ
+        in the "paper" reading (y_m = C_m x_m → μθ at steady state), C_m x_m in "angle"."""
+        ctrl = self.controller
+        x_m = z[..., 3]
+        if ctrl.reference == "paper":
+            return ctrl.ref.C_m * x_m / ctrl.mu
+        return ctrl.ref.C_m * x_m
 
     def signals(self, t, y) -> ControlSignals:
         theta, theta_dot = self.measure(y)
@@ -109,17 +121,34 @@ class ClosedLoop(eqx.Module):
         """η̈ = −2ζω η̇ − ω² η + b₁ u + d + b_a·Δm_a(t, c₀η), eq (19) with the disturbance d of
         eq (18) and, for a maneuver, the aerodynamic change (`aero_force`)."""
         p = self.plant
-        acc = -2.0 * p.zeta * p.omega * eta_dot - p.omega_sq * eta + p.b1 * u + p.d
+        acc = -p.damping * eta_dot - p.omega_sq * eta + p.b1 * u + p.d
         if self.maneuver is not None:
             if t is None:
                 raise ValueError("modal_acceleration needs t when the closed loop has a maneuver")
-            acc = acc + p.ba * self.aero_force(t, eta @ p.c0)
+            acc = acc + p.ba * self.aero_force(t, msum(eta * p.c0))
         return acc
 
+    def inputs(self, t, theta, theta_dot, z):
+        """(u, Δm_a, ż): all that the plant's modal force and the controller's dynamics depend
+        on, as a function of (t, θ, θ̇, z) only. The plant force is b₁u + d + b_a·Δm_a
+        (`modal_acceleration`); the structured solver linearizes this function, not the whole
+        vector field (`jaxfin/_solver/README.md`)."""
+        sig = self.controller(t, theta, theta_dot, z)
+        return sig.u, self.aero_force(t, theta), sig.z_dot
+
+    def assemble(self, eta, eta_dot, u, dm, z_dot):
+        """The vector field from the plant state and `inputs`: (η̇, η̈, ż), eq (19)."""
+        p = self.plant
+        acc = -p.damping * eta_dot - p.omega_sq * eta + p.b1 * u + p.d
+        if self.maneuver is not None:
+            acc = acc + p.ba * dm
+        return jnp.concatenate([eta_dot, acc, z_dot])
+
     def __call__(self, t, y):
-        eta, eta_dot, _ = self.split(y)
-        sig = self.signals(t, y)
-        return jnp.concatenate([eta_dot, self.modal_acceleration(eta, eta_dot, sig.u, t), sig.z_dot])
+        eta, eta_dot, z = self.split(y)
+        theta, theta_dot = msum(eta * self.plant.c0), msum(eta_dot * self.plant.c0)
+        u, dm, z_dot = self.inputs(t, theta, theta_dot, z)
+        return self.assemble(eta, eta_dot, u, dm, z_dot)
 
 
 class Solution(eqx.Module):
@@ -173,11 +202,7 @@ def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_reject
     theta, theta_dot = closed_loop.measure(ys)
     ctrl = closed_loop.controller
     x_m = z[:, 3]
-    if ctrl.reference == "paper":
-        # y_m = C_m x_m → μθ at steady state, so the angle it asks for is C_m x_m / μ.
-        theta_ref = ctrl.ref.C_m * x_m / ctrl.mu
-    else:
-        theta_ref = ctrl.ref.C_m * x_m
+    theta_ref = closed_loop.reference_angle(z)
     if closed_loop.maneuver is None:
         alpha = jnp.full(ts.shape, jnp.nan)
     else:
@@ -193,7 +218,7 @@ def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_reject
         x_m=x_m,
         y_m=sig.y_m,
         y_tilde=sig.y_tilde,
-        theta_cmd=ctrl.theta_cmd if ctrl.cmd_values.size == 0 else ctrl.cmd_values[-1],
+        theta_cmd=ctrl.final_command,
         theta_ref=theta_ref,
         result=result,
         num_steps=num_steps,

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._small import dot, matvec
 from ._validate import as_float, check_choice, check_finite, check_range, check_shape
 
 REFERENCES = ("paper", "angle")
@@ -396,6 +397,11 @@ class CGTController(eqx.Module):
             return self.theta_cmd
         return piecewise_linear(t, self.cmd_times, self.cmd_values)
 
+    @property
+    def final_command(self):
+        """θ_cmd,f [rad]: the schedule's last value, or the constant `theta_cmd`."""
+        return self.theta_cmd if self.cmd_values.size == 0 else self.cmd_values[-1]
+
     # -- pieces of the law ---------------------------------------------------------------
     def _deadzone_gate(self, y_tilde):
         # Eq (41): adaptation off inside |ỹ| ≤ δ. With δ = 0 the gate is 1 everywhere.
@@ -421,9 +427,9 @@ class CGTController(eqx.Module):
         if self.projection == "ellipsoid":
             f = ((1.0 + e) * jnp.sum(r**2) - 1.0) / e
             grad = (1.0 + e) / e * 2.0 * r / self.proj_radius
-            gv = grad @ v
-            Gg = self.Gamma @ grad
-            denom = grad @ Gg
+            gv = dot(grad, v)
+            Gg = matvec(self.Gamma, grad)
+            denom = dot(grad, Gg)
             active = (f > 0) & (gv > 0)
             corr = f * Gg * gv / jnp.where(active, denom, 1.0)
             return jnp.where(active, v - corr, v)
@@ -450,8 +456,8 @@ class CGTController(eqx.Module):
         y = theta_dot + self.mu * theta  # eq (26)
         y_tilde = y_m - y
         phi = jnp.stack([y_tilde, x_m, u_m])
-        nu_p = self.Gamma_p @ phi * y_tilde  # eq (39)
-        u_cmd = (nu_hat + nu_p) @ phi  # eq (34)
+        nu_p = matvec(self.Gamma_p, phi) * y_tilde  # eq (39)
+        u_cmd = dot(nu_hat + nu_p, phi)  # eq (34)
         u_sat = jnp.clip(u_cmd, -self.u_max, self.u_max)
         extra = []
         if self.anti_windup == "augmented":
@@ -466,7 +472,7 @@ class CGTController(eqx.Module):
             extra.append(((u_sat - u_a) / self.amp_tau)[None])
         else:
             u = u_sat
-        v = self.Gamma @ (phi * eps - self._leakage(nu_hat, eps))
+        v = matvec(self.Gamma, phi * eps - self._leakage(nu_hat, eps))
         nu_hat_dot = self._deadzone_gate(eps) * self._project(nu_hat, v)  # eq (38) with Γ as the gain
         x_m_dot = A_m * x_m + B_m * u_m  # eq (20)
         z_dot = jnp.concatenate([nu_hat_dot, x_m_dot[None], *extra, w_dot])

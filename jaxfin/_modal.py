@@ -50,6 +50,11 @@ class ModalModel(eqx.Module):
         return jnp.sqrt(jnp.clip(self.omega_sq, 0.0))
 
     @property
+    def damping(self) -> _Modes:
+        """Modal damping coefficients 2ζ_iω_i [1/s] (eq 19); also μ*'s modes (eq 28)."""
+        return 2.0 * self.zeta * self.omega
+
+    @property
     def d(self) -> _Modes:
         """Aerodynamic disturbance d = Vᵀ B_a m_a0 of eq (18)."""
         return self.ba * self.m_a0
@@ -113,7 +118,7 @@ class SPRCertificate(eqx.Module):
 
 def spr_certificate(modal: ModalModel, mu) -> SPRCertificate:
     mu = jnp.asarray(mu, dtype=jnp.float64)
-    mu_star = jnp.min(2.0 * modal.zeta * modal.omega)
+    mu_star = jnp.min(modal.damping)
     c0b1 = modal.c0 * modal.b1
     margin = mu_star - mu
     stable = modal.stable

@@ -10,6 +10,7 @@ import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._aero import AeroPoint, AeroPolynomial
@@ -58,8 +59,9 @@ class SimulationOptions(eqx.Module):
         return rtol, atol
 
     @property
-    def ts(self) -> Float[Array, " n_save"]:
-        return jnp.linspace(0.0, self.T, self.n_save)
+    def ts(self) -> np.ndarray:
+        """The save grid, uniform on [0, T] (concrete numpy: solvers size their work by it)."""
+        return np.linspace(0.0, self.T, self.n_save)
 
 
 class Scenario(eqx.Module):
@@ -123,4 +125,4 @@ def simulate(scenario: Scenario) -> Solution:
     ts = opts.ts
     rtol, atol = opts.tolerances
     raw = opts.solver.solve(cl, cl.init(), ts, rtol=rtol, atol=atol, max_steps=opts.max_steps)
-    return make_solution(cl, ts, raw.ys, raw.result, raw.num_steps, raw.num_rejected)
+    return make_solution(cl, jnp.asarray(ts), raw.ys, raw.result, raw.num_steps, raw.num_rejected)

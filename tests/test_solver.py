@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import jaxfin
-from jaxfin._solver.rosenbrock import _factor, _linearize
+from jaxfin._solver.rodas4 import _factor, _linearize, _linearize_blackbox
 
 ROOT = Path(__file__).resolve().parent.parent
 T_SHORT = 0.5

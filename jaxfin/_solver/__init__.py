@@ -2,4 +2,5 @@
 
 from .base import AbstractSolver as AbstractSolver, RawSolution as RawSolution
 from .diffrax_solver import DiffraxSolver as DiffraxSolver
+from .loop import AbstractObserver as AbstractObserver, SaveGrid as SaveGrid, Step as Step
 from .rosenbrock import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4

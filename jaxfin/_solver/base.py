@@ -9,6 +9,7 @@ batch under `vmap` carries one code per sample.
 from __future__ import annotations
 
 import abc
+from typing import ClassVar
 
 import diffrax
 import equinox as eqx
@@ -34,6 +35,8 @@ class AbstractSolver(eqx.Module):
 
     rtol: eqx.AbstractVar[float]
     atol: eqx.AbstractVar[float]
+    # Whether `observe(closed_loop, y0, t0, t1, observer, ...)` exists (online metrics).
+    supports_observers: ClassVar[bool] = False
 
     @abc.abstractmethod
     def solve(

@@ -1,0 +1,336 @@
+"""Metrics computed inside the time loop, from each accepted step's dense output.
+
+`simulate_metrics(scenario)` is the path of sweeps and tuning: it returns the `Metrics` of
+`compute_metrics` (same definitions, see `_metrics.py`) and θ(t), u(t) on a coarse grid,
+without ever storing the trajectory, so its cost and memory do not depend on the step count.
+
+Per accepted step [t₀, t₁] (`MetricsObserver.update`), with s ∈ [0, 1] the step's fraction:
+- θ(s) = c₀·η(s) is RODAS4's cubic dense output (exact within the method's interpolant);
+- the controller signals (u, ỹ, u_cmd, θ_cmd(t), θ_ref) are evaluated at the 5 Gauss–Lobatto
+  nodes s = 0, (1 ∓ √(3/7))/2, 1/2, 1 (the s = 0 values are the previous step's s = 1);
+- integrals (ISE, IAE, ∫u², time saturated) use the 5-point Lobatto rule (exact for
+  polynomials of degree 7, so ∫(θ − θ_cmd)² is exact for a constant command);
+- peaks (|u|, overshoot, |η_i|) are maxima over the nodes;
+- the settling time is the last exit from the band |θ − θ_cmd,f| ≤ 0.02|θ_cmd,f|, the
+  rise-time crossings the first times θ reaches 10 % / 90 % of θ_cmd,f, each located inside
+  its step by bisection of the cubic θ(s) between the bracketing nodes;
+- θ(6 s) is read from the step that contains t = 6 s; the coarse θ, u grid from the steps
+  that contain its times (θ exactly, u by the quartic through the 5 node values).
+"""
+
+from __future__ import annotations
+
+import math
+
+import diffrax
+import equinox as eqx
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._closed_loop import ClosedLoop
+from ._metrics import Metrics, compute_metrics
+from ._scenario import Scenario, simulate
+from ._solver import AbstractObserver
+from ._solver.rodas4 import _msum
+
+# Gauss–Lobatto 5-point rule on [0, 1].
+_R = math.sqrt(3.0 / 7.0)
+_NODES = (0.0, 0.5 * (1.0 - _R), 0.5, 0.5 * (1.0 + _R), 1.0)
+_WEIGHTS = (1.0 / 20.0, 49.0 / 180.0, 16.0 / 45.0, 49.0 / 180.0, 1.0 / 20.0)
+_BISECTIONS = 16  # bracket / 2¹⁶ (≤ 4e-6 s for a 0.25-s step), then a secant step
+BAND = 0.02  # settling band, fraction of |θ_cmd|
+T_THETA_6S = 6.0  # [s] the paper's "converges in less than 6 s"
+
+
+class _Node(eqx.Module):
+    """The integrands at one instant."""
+
+    e: Array  # θ − θ_cmd(t) [rad]
+    e_ref: Array  # θ − θ_ref [rad]
+    y_tilde: Array  # [rad/s]
+    u: Array  # [V]
+    sat: Array  # 1 if |u_cmd| ≥ u_max
+    frac: Array  # sgn(θ_cmd,f)·θ/|θ_cmd,f|, progress toward the final command
+    eta_abs: Array  # |η| (2n,)
+
+
+def _node(cl: ClosedLoop, frac_scale, t, y) -> _Node:
+    sig = cl.signals(t, y)
+    theta = _msum(cl.split(y)[0] * cl.plant.c0)
+    return _Node(
+        e=theta - sig.theta_cmd,
+        e_ref=theta - cl.reference_angle(cl.split(y)[2]),
+        y_tilde=sig.y_tilde,
+        u=sig.u,
+        sat=(jnp.abs(sig.u_cmd) >= cl.controller.u_max).astype(y.dtype),
+        frac=frac_scale * theta,
+        eta_abs=jnp.abs(cl.split(y)[0]),
+    )
+
+
+class MetricsState(eqx.Module):
+    """The running metrics (see the module docs), plus the coarse-grid buffers."""
+
+    first: _Node  # the integrands at the current step's start
+    ise_theta: Array
+    iae_theta: Array
+    ise_ref: Array
+    ise_y: Array
+    iae_y: Array
+    ise_u: Array
+    time_saturated: Array
+    peak_voltage: Array
+    frac_max: Array
+    peak_modal: Array
+    outside_end: Array  # θ outside the band at the current time
+    t_exit: Array  # last exit from the band so far [s]
+    t_rise10: Array  # NaN until reached [s]
+    t_rise90: Array
+    theta_6s: Array
+    theta_c: Array  # buffer (n_traj,)
+    u_c: Array  # buffer (n_traj,)
+
+
+def _gap(lo):
+    """The distance from Lobatto node `lo` to the next one (lo may be traced)."""
+    gap = _NODES[1] - _NODES[0]
+    for a in range(1, 4):
+        gap = jnp.where(lo == _NODES[a], _NODES[a + 1] - _NODES[a], gap)
+    return gap
+
+
+def _bisect(g, lo, hi):
+    """A root of g in [lo, hi] with g(lo) > 0 ≥ g(hi): bisection, then one secant step on
+    the final bracket."""
+    g_lo, g_hi = g(lo), g(hi)
+    for _ in range(_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        g_mid = g(mid)
+        pos = g_mid > 0
+        lo, hi = jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
+        g_lo, g_hi = jnp.where(pos, g_mid, g_lo), jnp.where(pos, g_hi, g_mid)
+    w = g_lo / jnp.where(g_lo != g_hi, g_lo - g_hi, 1.0)
+    return lo + jnp.clip(w, 0.0, 1.0) * (hi - lo)
+
+
+class MetricsObserver(AbstractObserver):
+    """Accumulates `Metrics` and the coarse θ, u grid over the accepted steps.
+
+    **Fields:** `cmd_final` θ_cmd,f [rad] (the final command, that settling, rise and
+    overshoot refer to), `t_end` T [s], `ts` (n_traj,) the coarse grid [s], `per_step` the
+    most coarse points one step can cover (static).
+    """
+
+    cmd_final: Float[Array, ""]
+    t_end: Float[Array, ""]
+    ts: Float[Array, " n_traj"]
+    per_step: int = eqx.field(static=True)
+
+    @property
+    def _frac_scale(self):
+        c = self.cmd_final
+        return jnp.where(c >= 0, 1.0, -1.0) / jnp.where(c != 0, jnp.abs(c), 1.0)
+
+    def _err_band(self, theta):
+        return jnp.abs(theta - self.cmd_final) - BAND * jnp.abs(self.cmd_final)
+
+    def init(self, cl, t0, y0):
+        nd = _node(cl, self._frac_scale, t0, y0)
+        z = jnp.zeros((), dtype=y0.dtype)
+        nan = jnp.full((), jnp.nan, dtype=y0.dtype)
+        theta0 = _msum(cl.split(y0)[0] * cl.plant.c0)
+        return MetricsState(
+            first=nd,
+            ise_theta=z,
+            iae_theta=z,
+            ise_ref=z,
+            ise_y=z,
+            iae_y=z,
+            ise_u=z,
+            time_saturated=z,
+            peak_voltage=jnp.abs(nd.u),
+            frac_max=nd.frac,
+            peak_modal=nd.eta_abs,
+            outside_end=self._err_band(theta0) > 0,
+            t_exit=t0,
+            t_rise10=jnp.where(nd.frac >= 0.1, t0, nan),
+            t_rise90=jnp.where(nd.frac >= 0.9, t0, nan),
+            theta_6s=theta0,
+            theta_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(theta0),
+            u_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(nd.u),
+        )
+
+    def buffers(self, state):
+        return (state.theta_c, state.u_c)
+
+    def update(self, cl, st: MetricsState, step, accept):
+        h = step.t1 - step.t0
+        nodes = [st.first]
+        for s in _NODES[1:-1]:
+            nodes.append(_node(cl, self._frac_scale, step.t0 + s * h, step.at(s)))
+        last = _node(cl, self._frac_scale, step.t1, step.y1)
+        nodes.append(last)
+        quad = lambda fn: h * sum(w * fn(nd) for w, nd in zip(_WEIGHTS, nodes))
+        peak = lambda fn: jnp.max(jnp.stack([fn(nd) for nd in nodes]), axis=0)
+        theta = step.linear(jnp.concatenate([cl.plant.c0, jnp.zeros(step.y0.shape[0] - cl.plant.c0.shape[0])]))
+
+        # Settling: the last exit from the band (MetricsState.t_exit), located in this step
+        # between the last node outside and the next one.
+        g_band = lambda s: self._err_band(theta(s))
+        out = [st.outside_end] + [self._err_band(theta(s)) > 0 for s in _NODES[1:]]
+        lo, exits = _NODES[0], out[0]
+        for a in range(1, 4):
+            lo = jnp.where(out[a], _NODES[a], lo)
+            exits = exits | out[a]
+        t_exit = jnp.where(exits, step.t0 + _bisect(g_band, lo, lo + _gap(lo)) * h, st.t_exit)
+        t_exit = jnp.where(out[4], step.t1, t_exit)
+
+        # Rise: first crossings of 10 % and 90 % of the final command, between the first
+        # node at or above the level and the node before it.
+        def crossing(t_prev, level):
+            lo, hit = _NODES[3], jnp.zeros((), dtype=bool)
+            for b in range(4, 0, -1):
+                at_b = (nodes[b].frac >= level) & (nodes[b - 1].frac < level)
+                lo = jnp.where(at_b, _NODES[b - 1], lo)
+                hit = hit | at_b
+            g = lambda s: level - self._frac_scale * theta(s)  # > 0 below the level
+            t_new = jnp.where(hit, step.t0 + _bisect(g, lo, lo + _gap(lo)) * h, t_prev)
+            return jnp.where(jnp.isnan(t_prev), t_new, t_prev)
+
+        # θ(6 s), when this step contains it.
+        s6 = jnp.clip((T_THETA_6S - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
+        has6 = (step.t0 < T_THETA_6S) & (T_THETA_6S <= step.t1)
+        theta_6s = jnp.where(has6, theta(s6), jnp.where(self.t_end < T_THETA_6S, theta(1.0), st.theta_6s))
+
+        new = MetricsState(
+            first=last,
+            ise_theta=st.ise_theta + quad(lambda n: n.e**2),
+            iae_theta=st.iae_theta + quad(lambda n: jnp.abs(n.e)),
+            ise_ref=st.ise_ref + quad(lambda n: n.e_ref**2),
+            ise_y=st.ise_y + quad(lambda n: n.y_tilde**2),
+            iae_y=st.iae_y + quad(lambda n: jnp.abs(n.y_tilde)),
+            ise_u=st.ise_u + quad(lambda n: n.u**2),
+            time_saturated=st.time_saturated + quad(lambda n: n.sat),
+            peak_voltage=jnp.maximum(st.peak_voltage, peak(lambda n: jnp.abs(n.u))),
+            frac_max=jnp.maximum(st.frac_max, peak(lambda n: n.frac)),
+            peak_modal=jnp.maximum(st.peak_modal, peak(lambda n: n.eta_abs)),
+            outside_end=out[4],
+            t_exit=t_exit,
+            t_rise10=crossing(st.t_rise10, 0.1),
+            t_rise90=crossing(st.t_rise90, 0.9),
+            theta_6s=theta_6s,
+            theta_c=st.theta_c,
+            u_c=st.u_c,
+        )
+        new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, st)
+
+        # The coarse grid: θ exactly (cubic), u by the quartic through the node values.
+        n = self.ts.shape[0]
+        k0 = jnp.searchsorted(self.ts, step.t0, side="right")
+        theta_c, u_c = st.theta_c, st.u_c
+        for j in range(self.per_step):
+            k = k0 + j
+            kc = jnp.minimum(k, n - 1)
+            inside = (k < n) & (self.ts[kc] <= step.t1) & accept
+            s = jnp.clip((self.ts[kc] - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
+            u_s = sum(_lagrange(i, s) * nd.u for i, nd in enumerate(nodes))
+            theta_c = eqxi.buffer_at_set(theta_c, kc, theta(s), pred=inside)
+            u_c = eqxi.buffer_at_set(u_c, kc, u_s, pred=inside)
+        return eqx.tree_at(lambda m: (m.theta_c, m.u_c), new, (theta_c, u_c))
+
+    def metrics(self, st: MetricsState, theta_final) -> Metrics:
+        settled = ~st.outside_end
+        return Metrics(
+            settling_time=jnp.where(settled, st.t_exit, jnp.nan),
+            rise_time=st.t_rise90 - st.t_rise10,
+            overshoot=jnp.maximum(st.frac_max - 1.0, 0.0) * 100.0,
+            theta_6s_deg=jnp.rad2deg(st.theta_6s),
+            theta_final_deg=jnp.rad2deg(theta_final),
+            peak_voltage=st.peak_voltage,
+            final_voltage=st.first.u,
+            ise_theta=st.ise_theta,
+            iae_theta=st.iae_theta,
+            ise_ref=st.ise_ref,
+            ise_y=st.ise_y,
+            iae_y=st.iae_y,
+            ise_u=st.ise_u,
+            time_saturated=st.time_saturated,
+            peak_modal=st.peak_modal,
+        )
+
+
+def _lagrange(i, s):
+    """The i-th Lagrange basis polynomial of the Lobatto nodes, at s."""
+    out = 1.0
+    for m, xm in enumerate(_NODES):
+        if m != i:
+            out = out * (s - xm) / (_NODES[i] - xm)
+    return out
+
+
+class OnlineResult(eqx.Module):
+    """`simulate_metrics`' output.
+
+    **Fields:** `metrics` (`Metrics`), `t` (n_traj,) [s], `theta` [rad] and `u` [V] on it,
+    `result` (`diffrax.RESULTS`), `num_steps`, `num_rejected`.
+    """
+
+    metrics: Metrics
+    t: Float[Array, " n_traj"]
+    theta: Float[Array, " n_traj"]
+    u: Float[Array, " n_traj"]
+    result: object
+    num_steps: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+
+    @property
+    def ok(self):
+        return self.result == diffrax.RESULTS.successful
+
+
+def simulate_metrics(scenario: Scenario, n_traj: int = 101) -> OnlineResult:
+    """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
+
+    Pure, jittable and vmappable like `simulate`; differentiable in the solver's adjoint mode
+    (`RosenbrockSolver(adjoint="forward")` for `jax.jvp`/`jacfwd`). Solvers without observers
+    (`DiffraxSolver`) fall back to `compute_metrics(simulate(scenario))` on the save grid.
+    """
+    opts = scenario.options
+    solver = opts.solver
+    T = float(opts.T)
+    ts_c = np.linspace(0.0, T, n_traj)
+    if not solver.supports_observers:
+        sol = simulate(scenario)
+        return OnlineResult(
+            metrics=compute_metrics(sol),
+            t=jnp.asarray(ts_c),
+            theta=jnp.interp(ts_c, sol.t, sol.theta),
+            u=jnp.interp(ts_c, sol.t, sol.u),
+            result=sol.result,
+            num_steps=sol.num_steps,
+            num_rejected=sol.num_rejected,
+        )
+    cl = scenario.closed_loop()
+    dt_c = T / (n_traj - 1)
+    per_step = int(min(n_traj, math.floor(solver.h_max / dt_c) + 2))
+    obs = MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c), per_step=per_step)
+    rtol, atol = opts.tolerances
+    y0 = cl.init()
+    st, result, n_acc, n_rej = solver.observe(cl, y0, 0.0, T, obs, rtol=rtol, atol=atol, max_steps=opts.max_steps)
+    done = result == diffrax.RESULTS.successful
+    theta_f = jnp.where(done, st.theta_c[-1], jnp.nan)
+    m = obs.metrics(st, theta_f)
+    # A failed solve has no metrics: NaN everywhere (the result code says why).
+    m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), m)
+    return OnlineResult(
+        metrics=m,
+        t=jnp.asarray(ts_c),
+        theta=jnp.where(done, st.theta_c, jnp.nan),
+        u=jnp.where(done, st.u_c, jnp.nan),
+        result=result,
+        num_steps=n_acc,
+        num_rejected=n_rej,
+    )
