@@ -291,12 +291,19 @@ class OnlineResult(eqx.Module):
         return self.result == diffrax.RESULTS.successful
 
 
-def simulate_metrics(scenario: Scenario, n_traj: int = 101) -> OnlineResult:
+def forward_mode(scenario: Scenario) -> Scenario:
+    """The scenario with its solver in forward mode (`AbstractSolver.forward_mode`): what sweeps
+    (no derivatives) and forward-mode derivatives (`jvp`, `jacfwd`) run."""
+    return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
+
+
+def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> OnlineResult:
     """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
 
     Pure, jittable and vmappable like `simulate`; differentiable in the solver's adjoint mode
     (`RosenbrockSolver(adjoint="forward")` for `jax.jvp`/`jacfwd`). Solvers without observers
     (`DiffraxSolver`) fall back to `compute_metrics(simulate(scenario))` on the save grid.
+    `plant`: the scenario's `modal()`, when the caller has it already (one eigensolve per sample).
     """
     opts = scenario.options
     solver = opts.solver
@@ -313,7 +320,7 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101) -> OnlineResult:
             num_steps=sol.num_steps,
             num_rejected=sol.num_rejected,
         )
-    cl = scenario.closed_loop()
+    cl = scenario.closed_loop(plant)
     dt_c = T / (n_traj - 1)
     per_step = int(min(n_traj, math.floor(solver.h_max / dt_c) + 2))
     obs = MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c), per_step=per_step)

@@ -105,13 +105,14 @@ class Scenario(eqx.Module):
     def spr(self) -> SPRCertificate:
         return spr_certificate(self.modal(), self.controller.mu)
 
-    def closed_loop(self) -> ClosedLoop:
+    def closed_loop(self, plant: ModalModel | None = None) -> ClosedLoop:
+        """The closed loop; `plant` is this scenario's `modal()` when already computed."""
         maneuver = self.maneuver
         if maneuver is not None:
             # The modal basis is that of `alpha_deg` (also when a sweep changed it), so the
             # maneuver's Δm_a0, Δp_a are taken from there (see `Maneuver`).
             maneuver = eqx.tree_at(lambda m: (m.alpha_nominal_deg, m.poly), maneuver, (self.alpha_deg, self.aero_poly))
-        return ClosedLoop(plant=self.modal(), controller=self.controller, maneuver=maneuver)
+        return ClosedLoop(plant=self.modal() if plant is None else plant, controller=self.controller, maneuver=maneuver)
 
 
 @eqx.filter_jit

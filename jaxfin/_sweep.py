@@ -81,14 +81,16 @@ from ._distributions import (
     parameters_valid,
     parse_uncertain,
 )
-from ._metrics import SCALAR_METRICS, compute_metrics
+from ._metrics import SCALAR_METRICS
 from ._modal import spr_certificate
-from ._scenario import Scenario, simulate
+from ._online import forward_mode, simulate_metrics
+from ._scenario import Scenario
 from ._validate import check_int, warn
 
 STATUS = ("ok", "spr_violated", "solver_failed", "nonfinite", "unstable_plant", "invalid_sample")
 OK, SPR_VIOLATED, SOLVER_FAILED, NONFINITE, UNSTABLE, INVALID = range(len(STATUS))
 PERCENTILES = (1, 5, 50, 95, 99)
+NOT_REACHED_NAN = ("settling_time", "rise_time")  # NaN: the level is never reached
 HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
 FORMAT = "jaxfin-sweep/1"
 _MAGIC = b"JAXFIN-CHUNK 1 "
@@ -113,19 +115,20 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
     names = tuple(params)
     nominal = nominal_parameters(scenario, names)
     valid = parameters_valid(params)
-    sc = apply_parameters(scenario, params)
-    cert = spr_certificate(sc.modal(), sc.controller.mu)
+    plant = apply_parameters(scenario, params).modal()
+    cert = spr_certificate(plant, apply_parameters(scenario, params).controller.mu)
     runnable = valid & cert.stable
     # Integrate the nominal plant in place of an invalid/unstable one: a diverging lane would
-    # otherwise hold its whole microbatch until max_steps.
+    # otherwise hold its whole microbatch until max_steps. The nominal plant does not depend
+    # on the sample (one eigensolve per batch); the drawn one is reused (one per sample).
     safe = {n: jnp.where(runnable, params[n], nominal[n]) for n in names}
-    sol = simulate(apply_parameters(scenario, safe))
-    m = compute_metrics(sol)
-    metrics = {k: jnp.asarray(getattr(m, k), dtype=jnp.float64) for k in SCALAR_METRICS}
-    t_c = jnp.linspace(sol.t[0], sol.t[-1], n_traj)
-    theta_c = jnp.interp(t_c, sol.t, sol.theta)
-    u_c = jnp.interp(t_c, sol.t, sol.u)
-    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
+    nominal_plant = apply_parameters(scenario, nominal).modal()
+    plant = jax.tree.map(lambda a, b: jnp.where(runnable, a, b), plant, nominal_plant)
+    run = simulate_metrics(forward_mode(apply_parameters(scenario, safe)), n_traj, plant=plant)
+    metrics = {k: jnp.asarray(getattr(run.metrics, k), dtype=jnp.float64) for k in SCALAR_METRICS}
+    theta_c, u_c = run.theta, run.u
+    # NaN settling/rise times mean "never reached" (`Metrics`), not a numerical failure.
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for k, v in metrics.items() if k not in NOT_REACHED_NAN]))
     finite &= jnp.all(jnp.isfinite(theta_c)) & jnp.all(jnp.isfinite(u_c))
     status = jnp.where(
         ~valid,
@@ -133,7 +136,7 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
         jnp.where(
             ~cert.stable,
             UNSTABLE,
-            jnp.where(~sol.ok, SOLVER_FAILED, jnp.where(~finite, NONFINITE, jnp.where(cert.ok, OK, SPR_VIOLATED))),
+            jnp.where(~run.ok, SOLVER_FAILED, jnp.where(~finite, NONFINITE, jnp.where(cert.ok, OK, SPR_VIOLATED))),
         ),
     ).astype(jnp.int8)
     good = status <= SPR_VIOLATED
@@ -145,7 +148,7 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
         "spr_margin": cert.margin,
         "spr_ok": cert.ok,
         "status": status,
-        "num_steps": jnp.asarray(sol.num_steps, dtype=jnp.int64),
+        "num_steps": jnp.asarray(run.num_steps, dtype=jnp.int64),
         "theta": jnp.where(good, theta_c, nan),
         "u": jnp.where(good, u_c, nan),
     }

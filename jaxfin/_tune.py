@@ -43,10 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
-from ._metrics import Metrics, compute_metrics
+from ._metrics import Metrics
+from ._online import forward_mode, simulate_metrics
 from ._modal import spr_certificate
-from ._scenario import Scenario, SimulationOptions, simulate
+from ._scenario import Scenario, SimulationOptions
 
 OBJECTIVES = ("command", "reference")
 VOLTAGE_TERMS = ("ise_u", "peak")
@@ -333,24 +335,41 @@ def _objective(cfg: TuneConfig, sc: Scenario) -> str:
     return "command" if sc.controller.reference == "paper" else "reference"
 
 
-def sample_terms(params, consts, cfg, sc: Scenario) -> tuple[SampleTerms, Metrics, Any]:
-    """Simulate one (unbatched) sample at the given raw parameters."""
+def sample_terms(params, consts, cfg, sc: Scenario, plant=None) -> tuple[SampleTerms, Metrics, Any]:
+    """Simulate one (unbatched) sample at the given raw parameters, metrics online
+    (`simulate_metrics`; `plant` = `sc.modal()` when the caller has it: the gains do not
+    change the plant). The smooth peak is taken over the run's θ/u grid of `n_save` points."""
     gains = params_to_gains(params, consts, cfg, sc.controller.mu)
-    sol = simulate(apply_gains(sc, gains))
-    m = compute_metrics(sol)
+    n_grid = sc.options.n_save if cfg.voltage == "peak" else 2
+    run = simulate_metrics(forward_mode(apply_gains(sc, gains)), n_grid, plant=plant)
+    m = run.metrics
     E = m.ise_theta if _objective(cfg, sc) == "command" else m.ise_ref
-    U = m.ise_u if cfg.voltage == "ise_u" else smooth_peak(sol.u, cfg.peak_p)
-    ok = sol.ok & jnp.isfinite(E) & jnp.isfinite(U)
-    return SampleTerms(E=E, U=U, ok=ok), m, sol
+    U = m.ise_u if cfg.voltage == "ise_u" else smooth_peak(run.u, cfg.peak_p)
+    ok = run.ok & jnp.isfinite(E) & jnp.isfinite(U)
+    return SampleTerms(E=E, U=U, ok=ok), m, run
 
 
 def _weighted(terms: SampleTerms, consts, cfg):
     return cfg.w_e * terms.E / consts.E0 + cfg.w_u * terms.U / consts.U0
 
 
-def _sample_loss(params, consts, cfg, sc):
-    terms, _, _ = sample_terms(params, consts, cfg, sc)
+def _sample_loss(params, consts, cfg, sc, plant=None):
+    terms, _, _ = sample_terms(params, consts, cfg, sc, plant)
     return _weighted(terms, consts, cfg), terms
+
+
+def value_and_jacfwd(f, params):
+    """(f(params), ∂f/∂params, aux) for scalar f with aux, in forward mode: one `jax.jvp` per
+    raw parameter, batched with `vmap` (the primal is shared). For the few tuned gains this is
+    several times cheaper than reverse mode through the checkpointed loop
+    (`benchmarks/README.md`)."""
+    flat, unravel = ravel_pytree(params)
+
+    def jvp(v):
+        return jax.jvp(lambda x: f(unravel(x)), (flat,), (v,), has_aux=True)
+
+    value, tangents, aux = jax.vmap(jvp, out_axes=(None, 0, None))(jnp.eye(flat.shape[0], dtype=flat.dtype))
+    return value, unravel(tangents), aux
 
 
 def spr_penalty(params, consts, cfg, mu_star, certifiable):
@@ -365,10 +384,10 @@ def spr_penalty(params, consts, cfg, mu_star, certifiable):
     return tau * jax.nn.softplus(worst / tau)
 
 
-def mu_star_of(sc: Scenario):
+def mu_star_of(sc: Scenario, plant=None):
     """μ* = min 2ζ_iω_i and whether the sample is SPR-certifiable at all (stable, all
-    c_{0i}b_{1i} > 0), for one unbatched sample."""
-    cert = spr_certificate(sc.modal(), sc.controller.mu)
+    c_{0i}b_{1i} > 0), for one unbatched sample (`plant`: its `modal()` if known)."""
+    cert = spr_certificate(sc.modal() if plant is None else plant, sc.controller.mu)
     return cert.mu_star, cert.stable & jnp.all(cert.c0b1 > 0)
 
 
@@ -397,13 +416,16 @@ class StepInfo(NamedTuple):
 
 def loss_and_grad(params, consts, cfg, batch):
     """Ensemble loss and its gradient, with per-sample gradients masked (module doc)."""
-    (J, terms), g = eqx.filter_vmap(
-        lambda sc: jax.value_and_grad(_sample_loss, has_aux=True)(params, consts, cfg, sc)
-    )(batch)
+    def one(sc):
+        plant = jax.lax.stop_gradient(sc.modal())  # the gains do not change the plant
+        J, g, terms = value_and_jacfwd(lambda p: _sample_loss(p, consts, cfg, sc, plant), params)
+        return (J, terms), g, spr_certificate(plant, sc.controller.mu)
+
+    (J, terms), g, certs = eqx.filter_vmap(one)(batch)
     g_ok = jax.vmap(lambda gi: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(gi)])))(g)
     ok = terms.ok & jnp.isfinite(J) & g_ok
     g_data = masked_mean(g, ok)
-    mu_star, certifiable = eqx.filter_vmap(mu_star_of)(batch)
+    mu_star, certifiable = certs.mu_star, certs.stable & jnp.all(certs.c0b1 > 0, axis=-1)
     pen, g_pen = jax.value_and_grad(spr_penalty)(params, consts, cfg, mu_star, certifiable)
     grad = jax.tree.map(lambda a, b: a + cfg.w_spr * b, g_data, g_pen)
     loss, data = combine(J, ok, pen, cfg)
@@ -465,10 +487,11 @@ class Tuner:
             self.forward_trace_count += 1
 
             def one(sc):
-                terms, m, sol = sample_terms(params, consts, cfg, sc)  # one solve per sample
+                plant = sc.modal()  # one eigensolve per sample
+                terms, m, run = sample_terms(params, consts, cfg, sc, plant)  # one solve per sample
                 J = _weighted(terms, consts, cfg)
-                ms, cert = mu_star_of(sc)
-                return J, terms, m, ms, cert, sol.t, sol.theta, sol.u
+                ms, cert = mu_star_of(sc, plant)
+                return J, terms, m, ms, cert, run.t, run.theta, run.u
 
             return EnsembleEval(*eqx.filter_vmap(one)(batch))
 

@@ -38,6 +38,11 @@ class AbstractSolver(eqx.Module):
     # Whether `observe(closed_loop, y0, t0, t1, observer, ...)` exists (online metrics).
     supports_observers: ClassVar[bool] = False
 
+    def forward_mode(self) -> "AbstractSolver":
+        """This solver set up for forward-mode derivatives (`jax.jvp`, `jax.jacfwd`) and for
+        runs that need no derivative at all (cheapest loop)."""
+        return self
+
     @abc.abstractmethod
     def solve(
         self,

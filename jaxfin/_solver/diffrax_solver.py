@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import diffrax
 import equinox as eqx
 
@@ -25,6 +27,9 @@ class DiffraxSolver(AbstractSolver):
     dt0: float = eqx.field(default=1e-6, static=True)
     rtol: float = eqx.field(default=1e-7, static=True)
     atol: float = eqx.field(default=1e-9, static=True)
+
+    def forward_mode(self) -> "DiffraxSolver":
+        return dataclasses.replace(self, adjoint=diffrax.ForwardMode())
 
     def solve(self, closed_loop, y0, ts, *, rtol, atol, max_steps) -> RawSolution:
         sol = diffrax.diffeqsolve(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import ClassVar, Literal
 
@@ -54,6 +55,9 @@ class RosenbrockSolver(AbstractSolver):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RosenbrockSolver.{name} = {v!r} is invalid: must be a finite number in (0, inf)")
+
+    def forward_mode(self) -> "RosenbrockSolver":
+        return dataclasses.replace(self, adjoint="forward")
 
     def observe(self, closed_loop, y0, t0, t1, observer: AbstractObserver, *, rtol, atol, max_steps):
         """Integrate from t0 to t1, feeding every accepted step to `observer`.
