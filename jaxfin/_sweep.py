@@ -3,9 +3,9 @@
 **The batched path.** Per sample: draw the uncertain parameters (`_distributions`), map
 them into the scenario with `eqx.tree_at`, then FE assembly → modal model → SPR
 certificate → closed-loop solve (`throw=False`) → metrics. That function is `vmap`ped over
-a *microbatch* of `batch_size` samples per device and `shard_map`ped over the sample axis
-of all devices, under one `jit`. Each device runs its own solver loop; there are no
-collectives in the time loop. Only the metrics and coarse θ(t), u(t) (on `n_traj` points)
+a *microbatch* of `batch_size` samples per device, and every device runs that same
+compiled program on its own microbatch (`_Engine`). Each device runs its own solver loop;
+there are no collectives in the time loop. Only the metrics and coarse θ(t), u(t) (on `n_traj` points)
 leave the device.
 
 **Status per sample** (`STATUS`, column `status`; precedence top to bottom):
@@ -45,10 +45,7 @@ devices (one solver loop per core). Across hosts, call `jax.distributed.initiali
 (the CLI's `--distributed`) in every process before the sweep, run the same command on
 every host with the same `--out` on a shared filesystem: the mesh spans all processes'
 devices, every process computes its shards, results are all-gathered, and only process 0
-writes files. Where the solver cannot be traced under `shard_map` (the diffrax/lineax
-`Kvaerno5` path with lineax ≤ 0.1.1 on jax 0.10, see `_BACKEND`), a single process falls
-back to one `jit` dispatch per device (same numbers, no collectives either); multi-host
-then needs a shard_map-capable solver such as `RosenbrockSolver`.
+writes files.
 
 **Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
 (≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
@@ -71,7 +68,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ._distributions import (
     UncertainSpec,
@@ -164,52 +160,31 @@ def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index
 
 
 @eqx.filter_jit
-def _run_microbatch(scenario, spec, seed, indices, n_traj, mesh):
-    """One microbatch: `indices` (batch_size·n_devices,) sharded over `mesh`'s axis "s"."""
-    dyn, static = eqx.partition(scenario, eqx.is_array)
-
-    def per_device(dyn, seed, idx):
-        sc = eqx.combine(dyn, static)
-        key = jax.random.key(seed)
-        return jax.vmap(lambda i: _one_sample(sc, spec, key, n_traj, i))(idx)
-
-    f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(), P("s")), out_specs=P("s"), check_vma=False)
-    return f(dyn, seed, indices)
-
-
-@eqx.filter_jit
 def _run_on_one_device(scenario, spec, seed, indices, n_traj):
+    """One microbatch of `batch_size` samples on one device: jit(vmap(_one_sample))."""
     key = jax.random.key(seed)
     return jax.vmap(lambda i: _one_sample(scenario, spec, key, n_traj, i))(indices)
 
 
-# Which path the engine takes: "shard_map", or "per_device" (one jit dispatch per device,
-# no shard_map) where the solver cannot be traced under shard_map — lineax ≤ 0.1.1 with
-# jax 0.10 fails there with "pytree does not match out_structure" (the eval_shape structure
-# of its operator carries the manual mesh's sharding on one side only). Both give the same
-# numbers: each device runs the same microbatch program on its own slice. Keyed by solver
-# type; decided by the first microbatch of a process (multi-process runs need shard_map).
-_BACKEND: dict[str, str] = {}
-
-
 class _Engine:
-    """Runs lists of sample indices through the compiled microbatch, padding with the nominal."""
+    """Runs lists of sample indices through the compiled microbatch, padding with the nominal.
+
+    Every device runs the *same* single-device program on its own slice of `batch_size`
+    lanes (one `jit` dispatch per device, all dispatched before any result is fetched, so the
+    devices run concurrently). No SPMD program is built: XLA:CPU's code generation for a
+    partitioned program can differ in the last bit (FMA contraction), and the results must not
+    depend on the device count.
+    """
 
     def __init__(self, scenario, spec, seed, n_traj, batch_size, devices):
         self.scenario, self.spec, self.n_traj = scenario, spec, n_traj
         self.seed = jnp.asarray(seed, dtype=jnp.int64)
         self.devices = devices
         self.batch_size = batch_size
-        self.mesh = Mesh(np.asarray(devices), ("s",))
         self.width = batch_size * len(devices)
-        self.sharding = NamedSharding(self.mesh, P("s"))
         self._placed: dict = {}
 
-    def _dispatch_shard_map(self, part):
-        arr = jax.make_array_from_callback(part.shape, self.sharding, lambda sl: part[sl])
-        return _run_microbatch(self.scenario, self.spec, self.seed, arr, self.n_traj, self.mesh)
-
-    def _dispatch_per_device(self, part):
+    def _dispatch(self, part):
         outs = []
         for j, d in enumerate(self.devices):
             if d not in self._placed:
@@ -219,20 +194,6 @@ class _Engine:
             sl = jax.device_put(part[j * self.batch_size : (j + 1) * self.batch_size], d)
             outs.append(_run_on_one_device(sc, self.spec, seed, sl, self.n_traj))
         return outs
-
-    def _dispatch(self, part):
-        # Try shard_map first (a solver that avoids lineax traces fine under it); fall back
-        # once per process on the incompatibility described above.
-        solver = self.scenario.options.solver
-        which = f"{type(solver).__qualname__}:{type(getattr(solver, 'solver', solver)).__qualname__}"
-        if _BACKEND.get(which, "shard_map") == "shard_map":
-            try:
-                return [self._dispatch_shard_map(part)]
-            except ValueError as e:
-                if "structure" not in str(e) or jax.process_count() > 1:
-                    raise
-                _BACKEND[which] = "per_device"
-        return self._dispatch_per_device(part)
 
     def run(self, indices: np.ndarray) -> dict:
         n = indices.shape[0]

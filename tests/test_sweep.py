@@ -12,13 +12,15 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxfin
 from jaxfin._distributions import apply_parameters
-from jaxfin._metrics import SCALAR_METRICS, compute_metrics
+from jaxfin._metrics import SCALAR_METRICS
+from jaxfin._online import simulate_metrics
 from jaxfin._sweep import FINAL_FILES, STATUS, load_sweep_config, sweep
 
 N, B = 5, 2
@@ -80,13 +82,13 @@ def test_vmap_equals_loop(config, reference):
     done = np.flatnonzero(r.status <= STATUS.index("spr_violated"))
     assert done.size >= 1
     for i in done[:2]:
+        # One sample at a time through the public API (no vmap, no sharding, no nominal stand-in).
         sc = apply_parameters(scenario, {k: jnp.asarray(v[i]) for k, v in r.params.items()})
-        sol = jaxfin.simulate(sc)
-        m = compute_metrics(sol)
+        run = jax.jit(simulate_metrics, static_argnums=1)(sc, r.t.shape[0])
         for k in SCALAR_METRICS:
-            np.testing.assert_allclose(r.metrics[k][i], float(getattr(m, k)), rtol=1e-6, atol=1e-9, err_msg=k)
+            np.testing.assert_allclose(r.metrics[k][i], float(getattr(run.metrics, k)), rtol=1e-9, atol=1e-12, err_msg=k)
         assert float(sc.spr().mu_star) == pytest.approx(r.mu_star[i], rel=1e-12)
-        np.testing.assert_allclose(r.theta[i], np.interp(r.t, np.asarray(sol.t), np.asarray(sol.theta)), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(r.theta[i], np.asarray(run.theta), rtol=1e-9, atol=1e-14)
 
 
 def test_chunk_size_invariance_and_in_memory(config, reference, tmp_path):
