@@ -94,6 +94,14 @@ class ClosedLoop(eqx.Module):
         c0 = jnp.broadcast_to(c0, eta.shape)
         return msum(jnp.moveaxis(eta * c0, -1, 0)), msum(jnp.moveaxis(eta_dot * c0, -1, 0))
 
+    def breakpoints(self) -> Float[Array, " k"]:
+        """The knots of the command schedule and of the maneuver [s] (possibly empty): where
+        θ_cmd(t) or α(t) may jump or kink. The solver steps onto them, never across."""
+        parts = [self.controller.cmd_times]
+        if self.maneuver is not None:
+            parts.append(self.maneuver.times)
+        return jnp.sort(jnp.concatenate([jnp.ravel(jnp.asarray(p, dtype=float)) for p in parts]))
+
     def reference_angle(self, z):
         """θ_ref, the angle the reference model asks for, from the controller state z: C_m x_m/μ
         in the "paper" reading (y_m = C_m x_m → μθ at steady state), C_m x_m in "angle"."""

@@ -171,8 +171,12 @@ class MetricsObserver(AbstractObserver):
         nodes = [st.first]
         for s in _NODES[1:-1]:
             nodes.append(_node(cl, self._frac_scale, step.t0 + s * h, step.at(s)))
-        last = _node(cl, self._frac_scale, step.t1, step.y1)
+        last = _node(cl, self._frac_scale, step.t1_left, step.y1)
         nodes.append(last)
+        # After a breakpoint the next step starts from the inputs' right value.
+        start_next = jax.tree.map(
+            lambda a, b: jnp.where(step.at_break, a, b), _node(cl, self._frac_scale, step.t1, step.y1), last
+        ) if cl.breakpoints().shape[0] else last
         quad = lambda fn: h * sum(w * fn(nd) for w, nd in zip(_WEIGHTS, nodes))
         peak = lambda fn: jnp.max(jnp.stack([fn(nd) for nd in nodes]), axis=0)
         theta = step.linear(jnp.concatenate([cl.plant.c0, jnp.zeros(step.y0.shape[0] - cl.plant.c0.shape[0])]))
@@ -206,7 +210,7 @@ class MetricsObserver(AbstractObserver):
         theta_6s = jnp.where(has6, theta(s6), jnp.where(self.t_end < T_THETA_6S, theta(1.0), st.theta_6s))
 
         new = MetricsState(
-            first=last,
+            first=start_next,
             ise_theta=st.ise_theta + quad(lambda n: n.e**2),
             iae_theta=st.iae_theta + quad(lambda n: jnp.abs(n.e)),
             ise_ref=st.ise_ref + quad(lambda n: n.e_ref**2),

@@ -53,7 +53,12 @@ class AbstractObserver(eqx.Module):
 
 
 class Step(eqx.Module):
-    """One accepted step: [t0, t1], end states y0, y1 and the dense-output vectors k2, k3."""
+    """One accepted step: [t0, t1], end states y0, y1 and the dense-output vectors k2, k3.
+
+    `at_break`: the step ends on a breakpoint of a schedule (`ClosedLoop.breakpoints`), where
+    the inputs may jump: evaluate its end at `t1_left` (the left limit, one ulp before t1) and
+    the next step's start at t1 (the right value).
+    """
 
     t0: Array
     t1: Array
@@ -61,6 +66,11 @@ class Step(eqx.Module):
     y1: Array
     k2: Array
     k3: Array
+    at_break: Array
+
+    @property
+    def t1_left(self):
+        return jnp.where(self.at_break, jnp.nextafter(self.t1, self.t0), self.t1)
 
     def at(self, s):
         """y(t0 + s·(t1 − t0)), s ∈ [0, 1] (RODAS4's stiffly accurate dense output)."""
@@ -140,14 +150,21 @@ def integrate(
     def cond(c):
         return (c.t < t_end) & (c.n_acc + c.n_rej < max_steps)
 
+    breaks = closed_loop.breakpoints()
+
     def body(c):
         # Under vmap, finished lanes keep running (masked) until the last one ends: give them
         # a harmless step, since h = 0 would put 1/h = inf into the derivatives.
         active = c.t < t_end
+        # Step onto the next breakpoint of a schedule, never across it (as diffrax's jump_ts).
+        t_break = jnp.min(jnp.where(breaks > c.t, breaks, jnp.inf)) if breaks.shape[0] else jnp.inf
         t1 = jnp.minimum(c.t + c.h, t_end)
+        at_break = t_break <= t1
+        t1 = jnp.where(at_break, t_break, t1)
         h = jnp.where(active, t1 - c.t, dt0)
-        t1 = c.t + h
-        y1, err, k2, k3 = rodas4_step(f, closed_loop, c.t, h, c.y)
+        t1 = jnp.where(active, t1, c.t + h)
+        t_last = jnp.where(at_break, jnp.nextafter(t1, c.t), t1)
+        y1, err, k2, k3 = rodas4_step(f, closed_loop, c.t, h, c.y, t_last if breaks.shape[0] else None)
         scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y1))
         e = lax.stop_gradient(err / scale)
         en = jnp.sqrt(_msum(e * e) / n_state)
@@ -161,7 +178,7 @@ def integrate(
         y1 = jnp.where(accept, y1, c.y)
         k2 = jnp.where(accept, k2, 0.0)
         k3 = jnp.where(accept, k3, 0.0)
-        step = Step(t0=c.t, t1=jnp.where(accept, t1, c.t + h), y0=c.y, y1=y1, k2=k2, k3=k3)
+        step = Step(t0=c.t, t1=t1, y0=c.y, y1=y1, k2=k2, k3=k3, at_break=at_break & active)
         obs = observer.update(closed_loop, c.obs, step, accept)
         return _Carry(
             t=jnp.where(accept, t1, c.t),
@@ -214,12 +231,21 @@ class SaveGrid(AbstractObserver):
         n = self.ts.shape[0]
         # First grid index strictly after t0 (index 0 = t0 is written at init).
         k0 = jnp.searchsorted(self.ts, step.t0, side="right")
-        for j in range(self.per_step):
+        h = step.t1 - step.t0
+
+        def write(j, ys):
             k = k0 + j
             kc = jnp.minimum(k, n - 1)
             t_k = self.ts[kc]
             inside = (k < n) & (t_k <= step.t1) & accept
-            h = step.t1 - step.t0
             s = jnp.clip((t_k - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
-            ys = eqxi.buffer_at_set(ys, kc, step.at(s), pred=inside)
-        return ys
+            return eqxi.buffer_at_set(ys, kc, step.at(s), pred=inside)
+
+        if self.per_step <= UNROLL:
+            for j in range(self.per_step):
+                ys = write(j, ys)
+            return ys
+        return lax.fori_loop(0, self.per_step, write, ys)
+
+
+UNROLL = 32  # save points per step written unrolled; more: a fori_loop (fine grids)

@@ -293,8 +293,11 @@ class StructuredRodas4(diffrax.AbstractAdaptiveSolver):
         return y1, err, dense_info, None, diffrax.RESULTS.successful
 
 
-def rodas4_step(f, closed_loop, t0, h, y0):
+def rodas4_step(f, closed_loop, t0, h, y0, t_last=None):
     """One RODAS4 step of size h from (t0, y0).
+
+    `t_last`: the latest time a stage may be evaluated at (the left limit of a step that ends
+    on a breakpoint of a schedule: stages with c_i = 1 then see the value before the jump).
 
     **Returns:** `(y1, err, k2, k3)`: the order-4 solution, the error estimate (order-4
     minus order-3 solution) and the two dense-output coefficient vectors.
@@ -310,7 +313,8 @@ def rodas4_step(f, closed_loop, t0, h, y0):
             fi = lin.f0
         else:
             y_stage = y0 + _lincomb(_A[i], ks)
-            fi = f(t0 + _C[i] * h, y_stage)
+            t_i = t0 + _C[i] * h
+            fi = f(t_i if t_last is None else jnp.minimum(t_i, t_last), y_stage)
         r = fi
         if _D[i] != 0.0:
             r = r + (h * _D[i]) * lin.f_t
