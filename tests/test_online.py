@@ -106,7 +106,8 @@ def test_scenarios_beyond_the_old_step_buffer(name):
     _meets_accuracy_standard(fast, jaxfin.simulate(_tight(sc, rtol=1e-9)))
     run = _sim_metrics(sc, 41)
     e = np.asarray(fast.theta) - np.asarray(fast.theta_cmd_t)  # against the command θ_cmd(t)
-    np.testing.assert_allclose(float(run.metrics.ise_theta), np.trapezoid(e**2, np.asarray(fast.t)), rtol=2e-3)
+    # The 10-ms trapezoid smears the 12° command step by up to Δt/2·Δθ² ≈ 2e-4 rad²·s.
+    np.testing.assert_allclose(float(run.metrics.ise_theta), np.trapezoid(e**2, np.asarray(fast.t)), rtol=0, atol=2.5e-4)
 
 
 def test_long_horizon_runs():
