@@ -1,6 +1,8 @@
 """Reliability figures of merit: bad inputs → clean errors; injected faults → survived; samples lost.
 
-    python scripts/reliability_report.py [--json reliability.json] [--no-faults] [--no-subprocess]
+    python -m scripts.reliability_report [--json reliability.json] [--no-faults] [--no-subprocess]
+
+(from the repository root: the shared cases are the test package's `tests.reliability_cases`).
 
 - **Bad inputs**: every case of tests/reliability_cases.py through the in-process CLI
   (`jaxfin._cli.main`), plus (unless --no-subprocess) a few through `python -m jaxfin`. A clean
@@ -27,9 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+if not __package__:  # run as a file: the repository root, and so `tests`, is not importable
+    sys.exit("run this from the repository root as: python -m scripts.reliability_report [options]")
 
-import reliability_cases as rc  # noqa: E402
+from tests import reliability_cases as rc  # noqa: E402
 
 
 def bad_inputs(subproc: bool) -> dict:

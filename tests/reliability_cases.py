@@ -193,13 +193,23 @@ def fault_argv(config: Path, out: Path, *, resume: bool = False) -> list[str]:
 
 # Runs `jaxfin ARGV` and kills itself with SIGKILL at the chosen moment:
 #   after_chunk NAME   right after chunk NAME was renamed into place (a chunk boundary);
-#   before_rename NAME with NAME's temporary written and fsynced, before its rename (mid-write).
+#   before_rename NAME with NAME's temporary written and fsynced, before its rename (mid-write);
+# or, for a kill from outside, holds chunk NAME back:
+#   stall_before NAME  chunk NAME is computed but waits (up to 10 min) before it is written,
+#                      so that an outside kill is sure to land while that chunk is unfinished.
 _WRAPPER = r"""
-import os, signal, sys
+import os, signal, sys, time
 mode, target, argv = sys.argv[1], sys.argv[2], sys.argv[3:]
 import jaxfin._sweep as S
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
-if mode == "after_chunk":
+if mode == "stall_before":
+    write = S._write_chunk
+    def _write_chunk(path, *a, **k):
+        if path.name == target:
+            time.sleep(600)
+        write(path, *a, **k)
+    S._write_chunk = _write_chunk
+elif mode == "after_chunk":
     write = S._write_chunk
     def _write_chunk(path, *a, **k):
         write(path, *a, **k)
@@ -232,10 +242,13 @@ def kill_inside(mode: str, target: str, argv: list[str], timeout: float = 600) -
 
 
 def kill_from_outside(argv: list[str], out: Path, after: str, delay: float = 0.05, timeout: float = 600) -> int:
-    """Start `python -m jaxfin ARGV`, and `kill -9` it `delay` s after chunk `after` appears
-    (so mid-way through the next chunk). Its exit code (-9 if the kill landed)."""
-    p = subprocess.Popen([sys.executable, "-m", "jaxfin", *argv], env=_env(), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
+    """Start `jaxfin ARGV` and `kill -9` it `delay` s after chunk `after` (`chunk_%06d.bin`)
+    appears, so mid-way through the next chunk. The process holds that next chunk back from
+    disk (`stall_before`), so the kill always lands before the chunk is finished. Its exit
+    code: -9 when the kill landed (anything else is a failure of the setup)."""
+    k = int(after.removeprefix("chunk_").removesuffix(".bin"))
+    p = subprocess.Popen([sys.executable, "-c", _WRAPPER, "stall_before", f"chunk_{k + 1:06d}.bin", *argv], env=_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
     try:
         while p.poll() is None and not (out / "chunks" / after).exists():

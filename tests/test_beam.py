@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxfin
-import reference as ref
+from . import reference as ref
 
 
 def test_section_properties_match_model_md():

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import jaxfin
-import reference as ref
-from helpers import tree_allclose
+from . import reference as ref
+from .helpers import tree_allclose
 from jaxfin._metrics import compute_metrics
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxfin
-import reference as ref
+from . import reference as ref
 
 
 @pytest.mark.parametrize("alpha", [-10.0, 10.0])

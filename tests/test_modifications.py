@@ -23,10 +23,7 @@ from jaxfin._control import Measurement, piecewise_linear
 from jaxfin._io import scenario_from_dict, scenario_to_dict
 from jaxfin._metrics import compute_metrics
 
-try:
-    from tests import reference as R
-except ImportError:  # pragma: no cover
-    import reference as R
+from . import reference as R
 
 
 # ----------------------------------------------------------------------------------------

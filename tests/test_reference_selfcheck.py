@@ -9,10 +9,7 @@ import math
 import numpy as np
 import pytest
 
-try:  # works both with and without tests/__init__.py
-    from tests import reference as R
-except ImportError:  # pragma: no cover
-    import reference as R
+from . import reference as R
 
 
 def _printed(x, printed, last_digit):

@@ -21,7 +21,7 @@ import pytest
 
 import jaxfin
 from jaxfin._validate import JaxfinWarning
-from reliability_cases import (
+from .reliability_cases import (
     BAD_INPUTS,
     FAULT_CHUNK,
     FAULT_N,
@@ -232,12 +232,13 @@ def test_kill9_at_chunk_boundary_and_mid_chunk_then_resume(fault_config, uninter
     assert rc == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
     _resume_and_compare(fault_config, out, uninterrupted)
 
-    # `kill -9` from outside, shortly after chunk 2 appeared: mid-way through chunk 3.
+    # `kill -9` from outside, shortly after chunk 2 appeared: mid-way through chunk 3, which
+    # the process holds back from disk until the kill, so the kill always lands there.
     out = tmp_path / "out2"
     rc = kill_from_outside(fault_argv(fault_config, out), out, after="chunk_000002.bin")
-    assert rc in (-9, 0)
-    if rc == -9:
-        assert finished_samples(out) >= 3 * FAULT_CHUNK
+    assert rc == -9
+    assert finished_samples(out) == 3 * FAULT_CHUNK
+    assert not (out / "chunks" / "chunk_000003.bin").exists() and not (out / "samples.csv").exists()
     _resume_and_compare(fault_config, out, uninterrupted)
 
 
@@ -263,13 +264,8 @@ def test_kill9_before_rename_then_resume(fault_config, uninterrupted, tmp_path, 
 
 def test_report_smoke(tmp_path):
     """scripts/reliability_report.py in its small form: bad inputs only, in-process."""
-    import importlib.util
-    from pathlib import Path
+    from scripts import reliability_report as mod
 
-    path = Path(__file__).resolve().parent.parent / "scripts" / "reliability_report.py"
-    spec = importlib.util.spec_from_file_location("reliability_report", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     out = tmp_path / "report.json"
     assert mod.main(["--no-faults", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
