@@ -98,3 +98,68 @@ def test_bad_entries(table, exc, match):
 def test_normal_outside_range_warns():
     with pytest.warns(jaxfin.JaxfinWarning, match="outside the valid range of zeta"):
         parse_uncertain({"zeta": {"dist": "normal", "std": 0.004}}, SC)
+
+
+# ---------------------------------------------------------------------------------------
+# Against scipy.stats: the analytic moments and tail masses at tight tolerance, and the draws
+# of the sweep's own sampler by a Kolmogorov–Smirnov test and by quantiles (DKW bound).
+
+_SCIPY_CASES = [
+    ("zeta", {"dist": "uniform", "low": 0.003, "high": 0.008}),
+    ("p_a", {"dist": "normal", "rel_std": 0.2}),
+    ("J_f", {"dist": "lognormal", "sigma": 0.3}),
+    ("E_b", {"dist": "truncnormal", "rel_std": 0.1, "rel_low": -0.05, "rel_high": 0.15}),
+    ("E_p", {"dist": "truncnormal", "rel_std": 0.1, "rel_low": -0.1}),  # one-sided: high = +inf
+    ("alpha_deg", {"dist": "truncnormal", "std": 4.0, "high": -12.0}),  # mass mostly cut off
+]
+
+
+def _scipy_frozen(d):
+    import scipy.stats as st
+
+    if d.kind == "uniform":
+        return st.uniform(loc=d.loc, scale=d.scale)
+    if d.kind == "normal":
+        return st.norm(loc=d.loc, scale=d.scale)
+    if d.kind == "lognormal":
+        return st.lognorm(s=d.scale, scale=math.exp(d.loc))
+    return st.truncnorm((d.low - d.loc) / d.scale, (d.high - d.loc) / d.scale, loc=d.loc, scale=d.scale)
+
+
+@pytest.mark.parametrize("name, entry", _SCIPY_CASES, ids=[f"{n}-{e['dist']}" for n, e in _SCIPY_CASES])
+def test_against_scipy_stats(name, entry):
+    import scipy.stats as st
+
+    n = 20000
+    spec, p = _draw({name: entry}, n=n, seed=3)
+    d = spec[name]
+    ref = _scipy_frozen(d)
+    mean, std = d.moments()
+    np.testing.assert_allclose([mean, std], [ref.mean(), ref.std()], rtol=1e-9)
+    x = np.asarray(p[name])
+    assert x.dtype == np.float64 and x.shape == (n,)
+    ks = st.kstest(x, ref.cdf)
+    assert ks.pvalue > 1e-3, ks
+    # Dvoretzky–Kiefer–Wolfowitz: P(sup|F_n − F| > ε) ≤ 2e^{−2nε²}; ε for a 1e-6 false alarm.
+    eps = math.sqrt(math.log(2e6) / (2 * n))
+    q = np.array([0.01, 0.05, 0.5, 0.95, 0.99])
+    assert np.all(np.abs(np.mean(x[:, None] <= ref.ppf(q)[None, :], axis=0) - q) < eps)
+    if d.kind in ("uniform", "truncnormal"):
+        assert x.min() >= d.low and x.max() <= d.high
+
+
+@pytest.mark.parametrize(
+    "entry, low, high",
+    [
+        ({"dist": "normal", "mean": 1.0, "std": 0.7}, 0.0, None),
+        ({"dist": "normal", "mean": 0.2, "std": 0.5}, 0.0, 1.0),
+        ({"dist": "lognormal", "median": 0.5, "sigma": 0.8}, 0.1, 2.0),
+        ({"dist": "lognormal", "median": 0.5, "sigma": 0.8}, None, 0.3),
+    ],
+)
+def test_mass_outside_against_scipy(entry, low, high):
+    spec = parse_uncertain({"p_a": entry}, SC)
+    d = spec["p_a"]
+    ref = _scipy_frozen(d)
+    expect = (ref.cdf(low) if low is not None else 0.0) + (ref.sf(high) if high is not None else 0.0)
+    assert d.mass_outside(low, high) == pytest.approx(expect, rel=1e-12, abs=1e-15)
