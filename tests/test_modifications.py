@@ -481,14 +481,21 @@ def test_controller_options_vmap_and_grad():
             anti_windup="augmented", amp_lag=True, amp_tau=p[2],
             measurement=Measurement(noise_theta_dot=p[3], delay=p[4], delay_states=True, horizon=1.0),
         )  # fmt: skip
-        s = c(0.37, 0.01, 0.2, z)
+        s = c(0.37, 0.02, 0.3, z)  # (θ, θ̇) ≠ the delay states w = (0.01, 0.2): τ matters
         return s.u_cmd + jnp.sum(s.z_dot)
 
     P = jnp.array([[1e-6, 50.0, 1e-3, 1e-3, 1e-3], [2e-6, 80.0, 2e-3, 0.0, 0.0]])
     batched = jax.vmap(u_of)(P)
     np.testing.assert_allclose(batched, [u_of(p) for p in P], rtol=1e-12)
-    g = jax.grad(u_of)(P[0])
-    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    # Every partial derivative against a central difference (relative step 1e-6; u_of is
+    # smooth here: u_cmd ≈ 274 V is saturated at u_max = 50 V, away from the clip's kink).
+    g = np.asarray(jax.grad(u_of)(P[0]))
+    f = jax.jit(u_of)
+    for k in range(P.shape[1]):
+        h = 1e-6 * float(P[0, k])
+        fd = (float(f(P[0].at[k].add(h))) - float(f(P[0].at[k].add(-h)))) / (2 * h)
+        assert g[k] == pytest.approx(fd, rel=1e-6), (k, g[k], fd)
+    assert np.all(g != 0)  # each option's parameter reaches the output (no silently dead path)
 
 
 @pytest.mark.parametrize("run", ["kitchen_sink", "maneuver_run"])
