@@ -22,6 +22,8 @@ import pytest
 import jaxfin
 from jaxfin._solver.rosenbrock import _factor, _linearize
 
+from . import reference as R
+
 ROOT = Path(__file__).resolve().parent.parent
 T_SHORT = 0.5
 
@@ -123,14 +125,33 @@ def test_max_steps_is_a_result_code():
 
 
 def test_diffrax_path_of_the_same_method():
-    """StructuredRodas4 also runs under diffeqsolve (args = the closed loop)."""
-    cl = jaxfin.Scenario.paper(-10.0).closed_loop()
+    """StructuredRodas4 also runs under diffeqsolve (args = the closed loop): all 24 state
+    coordinates on a save grid against the independent scipy modal solve (Radau, rtol 1e-10).
+    The modes are compared as their contributions c₀ᵢηᵢ, c₀ᵢη̇ᵢ to θ and θ̇, which do not
+    depend on the arbitrary sign of each eigenvector."""
+    sc = jaxfin.Scenario.paper(-10.0)
+    cl = sc.closed_loop()
+    ts = np.linspace(0.0, 0.05, 11)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(lambda t, y, c: c(t, y)), jaxfin.StructuredRodas4(), 0.0, 0.05, 1e-6, cl.init(), args=cl,
-        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-10), max_steps=10_000,
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-12), max_steps=10_000,
+        saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
     )
-    ref = jaxfin.simulate(jaxfin.Scenario.paper(-10.0, T=0.05, n_save=2))
-    np.testing.assert_allclose(np.asarray(sol.ys[-1][:4]), np.asarray(ref.eta[-1][:4]), rtol=1e-3, atol=1e-7)
+    n = cl.n_modes
+    c0 = np.asarray(cl.plant.c0)
+    ys = np.asarray(sol.ys)
+    got = np.concatenate([ys[:, :n] * c0, ys[:, n : 2 * n] * c0, ys[:, 2 * n :]], axis=1)
+    m_a0, p_a = float(sc.aero.m_a0), float(sc.aero.p_a)
+    r = R.closed_loop_modal_numpy(None, m_a0, p_a, None, ts)
+    rc0 = R.modal(R.params(), m_a0, p_a)["c0"]
+    want = np.concatenate([r["eta"] * rc0, r["eta_dot"] * rc0, r["nu"], r["x_m"][:, None]], axis=1)
+    assert got.shape == want.shape == (ts.size, 2 * n + 4) == (11, 24)  # n = 2·n_elements modes
+    scale = np.max(np.abs(want), axis=0)
+    err = np.max(np.abs(got - want), axis=0)
+    # Each coordinate to 1e-6 of its own size, plus 1e-7 of its group's (all of θ, all of θ̇):
+    # the high modes' tiny shares of θ̇ (1e-4 of mode 1's) carry the step controller's rtol.
+    group = np.concatenate([np.full(n, scale[:n].max()), np.full(n, scale[n : 2 * n].max()), scale[2 * n :]])
+    assert np.all(err <= 1e-6 * scale + 1e-7 * group), np.flatnonzero(err > 1e-6 * scale + 1e-7 * group)
 
 
 @pytest.mark.slow

@@ -31,6 +31,8 @@ from jaxfin._tune import (
     tune_config_from_dict,
 )
 
+from . import reference as ref
+
 UNCERTAIN = {"zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2}, "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1}}
 
 
@@ -89,9 +91,37 @@ def _tuning_reduces_validation_loss_and_stays_spr(setup):
     spr = r["validation"]["after"]["spr"]
     assert spr["n_spr_ok"] == r["validation"]["after"]["n"]
     assert spr["min_margin"] > 0
-    # The paper's μ = 0.5 is on the SPR boundary: some samples of the ensemble violate it.
-    assert r["validation"]["scenario_gains"]["spr"]["mu"] == 0.5
-    assert r["timing"]["gradient_forward_ratio"] > 0
+
+    # The SPR summaries against μ*_i = min 2ζω over the modes of an independent modal model
+    # (tests/reference.py) of each validation sample.
+    mu_star = _reference_mu_star(setup[0].val_batch(), n_elements=2)
+    v = r["validation"]
+    for name, mu in [("scenario_gains", 0.5), ("after", r["tuned"]["mu"]), ("spr_relaxed_probe", 2 * r["mu_max"])]:
+        spr = v[name]["spr"]
+        assert spr["mu"] == pytest.approx(mu, rel=1e-12)
+        assert spr["min_mu_star"] == pytest.approx(mu_star.min(), rel=1e-9)
+        assert spr["min_margin"] == pytest.approx(mu_star.min() - mu, rel=1e-9, abs=1e-12)
+        assert spr["n_spr_ok"] == int(np.sum(mu_star > mu)), name
+    # This small validation set is SPR at the paper's μ = 0.5 (μ* ≈ 0.52, 0.53), and the
+    # relaxed probe at 2·μ_max violates SPR on every sample: the violation is reported.
+    assert v["scenario_gains"]["spr"]["n_spr_ok"] == 2
+    assert v["spr_relaxed_probe"]["spr"]["n_spr_ok"] == 0 and v["spr_relaxed_probe"]["spr"]["min_margin"] < 0
+    # A value-and-gradient step through the solve costs more than one forward evaluation.
+    t = r["timing"]
+    assert t["gradient_forward_ratio"] == pytest.approx(t["step_s"] / t["forward_ensemble_s"], rel=1e-12)
+    assert t["gradient_forward_ratio"] > 1.0, t
+
+
+def _reference_mu_star(batch, n_elements):
+    zeta = np.asarray(batch.beam.zeta)
+    n = zeta.shape[0]
+    zeta = zeta.reshape(n, -1)[:, 0]
+    J_f, m_a0, p_a = (np.asarray(x) for x in (batch.beam.J_f, batch.aero.m_a0, batch.aero.p_a))
+    out = []
+    for i in range(n):
+        md = ref.modal(ref.params(n_elements=n_elements, zeta=float(zeta[i]), J_f=float(J_f[i])), float(m_a0[i]), float(p_a[i]))
+        out.append(float(np.min(2 * md["zeta"] * md["omega"])))
+    return np.asarray(out)
 
 
 def _outputs(setup, tmp_path):
