@@ -1,7 +1,7 @@
 """Independent numpy/scipy reference implementation of the smart-fin model.
 
-This module is written from ``shared/spec/MODEL.md`` (the authoritative spec, cited
-below as "MODEL §N") and the paper of Mani, Singh, Parimi, Yim & Trabia, "Adaptive
+This module is written from ``docs/model.md`` (the model as pinned down, cited below as
+"MODEL §N") and the paper of Mani, Singh, Parimi, Yim & Trabia, "Adaptive
 Control of a Projectile Fin Using Piezoelectric Elastic Beam" (cited as "eq N").
 It deliberately imports nothing from ``jaxfin``: it exists so that the tests and
 benchmarks of ``jaxfin`` have an independent path to compare against.
