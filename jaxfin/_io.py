@@ -3,7 +3,16 @@
 A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]`,
 `[measurement]` and `[simulation]`; every key is optional with the paper's value as default; SI units except the
 `_deg` keys. Unknown tables or keys are errors that name them (with a did-you-mean).
-Commands that take more (a sweep's `[uncertain]`, a tuning's `[tune]`) pass `extra_tables`.
+Commands that take more (a sweep's `[uncertain]`, a tuning's `[tune]`) pass `extra_tables`;
+`load_scenario` reads the scenario part of any of these files and ignores the rest with a note.
+
+**Outputs.** Every file jaxfin writes goes through this module: atomically (temporary file,
+fsync, rename), mode 0644 (umask applied), and JSON is strict (RFC 8259): a non-finite number
+is written as `null`, which means "not reached" for `settling_time` / `rise_time` (see
+`jaxfin.Metrics`: then `settled` is false), "no limit" for an infinite bound such as
+`controller.u_max`, and "not a number" (a failed solve, an empty set of samples) elsewhere.
+Each output directory carries a job marker (`.jaxfin-job.json`: the command and its config)
+and is never overwritten by another job without `force` (`prepare_out_dir`).
 """
 
 from __future__ import annotations
@@ -24,7 +33,8 @@ from ._beam import Beam
 from ._closed_loop import Maneuver
 from ._control import CGTController, Measurement, ReferenceModel
 from ._scenario import Scenario, SimulationOptions
-from ._validate import check_finite
+from ._solver import DiffraxSolver, RosenbrockSolver
+from ._validate import check_choice, check_finite, warn
 
 # table -> key -> expected python type(s) (validation of values happens in the modules).
 _NUM = (int, float)
@@ -61,8 +71,29 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "command": {"theta_cmd_deg": _NUM, "A_m": _NUM, "B_m": _NUM, "C_m": _NUM, "schedule_deg": list},
     # Measurement noise (standard deviations, SI) and delay on the measured θ, θ̇ (`Measurement`).
     "measurement": {"noise_theta": _NUM, "noise_theta_dot": _NUM, "noise_seed": int, "noise_dt": _NUM, "delay": _NUM},
-    "simulation": {"T": _NUM, "n_save": int, "rtol": _NUM, "atol": _NUM, "max_steps": int},
+    # solver: "rosenbrock" (jaxfin's structured RODAS4, the default) or "kvaerno5" (diffrax).
+    "simulation": {"T": _NUM, "n_save": int, "rtol": _NUM, "atol": _NUM, "max_steps": int, "solver": str},
 }
+
+# [simulation] solver names -> the time integrator (the seam of `jaxfin/_solver`).
+SOLVERS = {"rosenbrock": RosenbrockSolver, "kvaerno5": DiffraxSolver}
+# The tables of the other file kinds that `load_scenario` skips (with a note).
+OTHER_TABLES = ("uncertain", "tune", "compare")
+
+
+def solver_from_name(name: str):
+    """`[simulation] solver` → a solver instance (`SOLVERS`)."""
+    check_choice("simulation.solver", name, tuple(SOLVERS))
+    return SOLVERS[name]()
+
+
+def solver_name(solver) -> str:
+    """The `[simulation] solver` name of a solver instance (its class name if it has none)."""
+    if isinstance(solver, RosenbrockSolver):
+        return "rosenbrock"
+    if isinstance(solver, DiffraxSolver) and type(solver.solver).__name__ == "Kvaerno5":
+        return "kvaerno5"
+    return type(solver).__name__
 
 
 def _did_you_mean(word: str, options) -> str:
@@ -170,7 +201,10 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
         ctrl_t["amp_lag"] = tau > 0
         if tau == 0:
             del ctrl_t["amp_tau"]
-    options = SimulationOptions(**{k: (float(v) if k in ("T", "rtol", "atol") else v) for k, v in sec["simulation"].items()})
+    sim_t = dict(sec["simulation"])
+    if "solver" in sim_t:
+        sim_t["solver"] = solver_from_name(sim_t["solver"])
+    options = SimulationOptions(**{k: (float(v) if k in ("T", "rtol", "atol") else v) for k, v in sim_t.items()})
     meas_t = sec["measurement"]
     if meas_t:
         kw = {k: meas_t[k] for k in ("noise_theta", "noise_theta_dot", "delay") if k in meas_t}
@@ -184,7 +218,52 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
         beam=beam, alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options, maneuver=maneuver
     )
     extras = {t: data[t] for t in extra_tables if t in data}
+    check_plausible(scenario)
     return scenario, extras
+
+
+# Aerodynamic data: the two CFD points of the default polynomial (docs/model.md §3).
+AERO_DATA_ALPHA_DEG = 10.0
+
+
+def check_plausible(sc: Scenario) -> None:
+    """Warn (one line each, with the numbers) about legal but suspicious inputs.
+
+    - |α| (or a maneuver's α(t)) beyond the aerodynamic data (CFD points at ±10°): the
+      moment line is extrapolated;
+    - a beam layer (h_b or h_p) thicker than a tenth of the beam length L: Euler–Bernoulli
+      theory assumes a slender beam; a thickness ≥ 1 mm given for the piezo layer (paper:
+      0.127 mm) is most likely in millimetres instead of metres;
+    - |θ_cmd| (or a schedule value) above 30°: the design's θ = w/L is a small-angle form.
+    Only concrete values are checked (never inside jit/vmap).
+    """
+    b, c = sc.beam, sc.controller
+    alphas = [float(sc.alpha_deg)]
+    if sc.maneuver is not None:
+        alphas += [float(a) for a in np.asarray(sc.maneuver.alpha_deg)]
+    worst = max(alphas, key=abs)
+    if abs(worst) > AERO_DATA_ALPHA_DEG:
+        warn(
+            f"aero.alpha_deg = {worst:g}° is beyond the aerodynamic data (CFD points at ±{AERO_DATA_ALPHA_DEG:g}°): "
+            f"m_a0 and p_a are extrapolated from them (p_a({worst:g}°) = {float(np.polyval(np.asarray(sc.aero_poly.p_coeffs)[::-1], worst)):.4g} N·m/rad)"
+        )
+    L = float(b.L)
+    for name, default in (("h_b", 0.5e-3), ("h_p", 0.127e-3)):
+        h = float(getattr(b, name))
+        if h > L / 10:
+            warn(
+                f"beam.{name} = {h:g} m is thicker than a tenth of the beam length L = {L:g} m (h/L = {h / L:.3g}): "
+                f"the Euler–Bernoulli beam assumes a slender beam; entered in mm? (the paper's is {default:g} m = "
+                f"{default * 1e3:g} mm)"
+            )
+        elif name == "h_p" and h >= 1e-3:
+            warn(f"beam.h_p = {h:g} m is a {h * 1e3:g} mm thick piezo layer (the paper's is 0.127 mm = 1.27e-4 m): entered in mm?")
+    cmds = [math.degrees(float(c.theta_cmd))]
+    if c.cmd_values.size:
+        cmds += [math.degrees(float(v)) for v in np.asarray(c.cmd_values)]
+    big = max(cmds, key=abs)
+    if abs(big) > 30.0:
+        warn(f"command θ_cmd = {big:g}° is beyond the small-angle range of the design (θ = w/L, docs/model.md §6; ~30° at most)")
 
 
 def read_toml(path: str | os.PathLike) -> dict:
@@ -204,20 +283,49 @@ def read_toml(path: str | os.PathLike) -> dict:
 
 
 def load_scenario(path: str | os.PathLike, *, extra_tables: tuple[str, ...] = ()) -> tuple[Scenario, dict]:
-    """Read and validate a scenario TOML file. See `scenario_from_dict`."""
+    """Read and validate a scenario TOML file (the commands' reader: tables other than the
+    scenario's and `extra_tables` are errors). See `scenario_from_dict`; the public
+    `jaxfin.load_scenario` is `read_scenario`."""
     return scenario_from_dict(read_toml(path), extra_tables=extra_tables, source=str(path))
 
 
+def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
+    """The scenario of any jaxfin TOML file: a scenario, a sweep (`[uncertain]`), a tuning
+    (`[tune]`, `[uncertain]`) or a comparison (`[compare]`) file.
+
+    The other kinds' tables are validated by their own commands, not here: they are skipped
+    with a note (`note(msg)`, default: printed to stderr), e.g. "ignoring [uncertain]".
+
+    **Raises:** `ValueError` / `TypeError` naming the key, its value and what is valid;
+    `FileNotFoundError` / `IsADirectoryError` / `PermissionError` for the path.
+    """
+    import sys
+
+    data = read_toml(path)
+    sc, extras = scenario_from_dict(data, extra_tables=OTHER_TABLES, source=str(path))
+    if extras:
+        msg = f"{path}: ignoring {', '.join(f'[{t}]' for t in extras)} (the scenario part is read)"
+        (note or (lambda m: print(f"jaxfin: note: {m}", file=sys.stderr)))(msg)
+    return sc
+
+
 def to_jsonable(x: Any) -> Any:
+    """Plain Python values for `json`: arrays → (nested) lists, numpy scalars → Python
+    scalars, and every non-finite float → None (strict JSON; see the module doc)."""
     if isinstance(x, dict):
         return {k: to_jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [to_jsonable(v) for v in x]
     if hasattr(x, "shape") or isinstance(x, (np.floating, np.integer, np.bool_)):
-        a = np.asarray(x)
-        v = a.tolist()
-        return v
+        return to_jsonable(np.asarray(x).tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
     return x
+
+
+def json_bytes(obj: Any, *, sort_keys: bool = False) -> bytes:
+    """Strict JSON (never NaN/Infinity), indented, with a final newline."""
+    return (json.dumps(to_jsonable(obj), indent=2, sort_keys=sort_keys, allow_nan=False) + "\n").encode()
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
@@ -264,6 +372,7 @@ def scenario_to_dict(sc: Scenario) -> dict:
             **({"rtol": o.rtol} if o.rtol is not None else {}),
             **({"atol": o.atol} if o.atol is not None else {}),
             "max_steps": o.max_steps,
+            "solver": solver_name(o.solver),
         },
     }
     if c.cmd_values.size:
@@ -298,11 +407,20 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     return p
 
 
+def _file_mode() -> int:
+    """0644 under the usual umask 022 (what `open` would give), never the 0600 of mkstemp."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask & 0o777 if umask & 0o022 else 0o644
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write via a temporary file, fsync and rename: readers see the old or the new file."""
+    """Write via a temporary file, fsync and rename: readers see the old or the new file.
+    The file gets mode 0644 (less if the umask is stricter)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -314,5 +432,125 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(to_jsonable(obj), indent=2, allow_nan=True) + "\n").encode())
+def write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> None:
+    """Strict JSON (non-finite → null, see the module doc), atomically, mode 0644."""
+    atomic_write_bytes(path, json_bytes(obj, sort_keys=sort_keys))
+
+
+def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """A numpy .npz archive (no pickles), atomically, mode 0644."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_figure(path: str | os.PathLike, fig) -> None:
+    """A `matplotlib.figure.Figure` as PNG (no timestamp metadata), atomically, mode 0644.
+    Matplotlib's RuntimeWarnings about degenerate data (all-NaN axes of a failed run) are
+    kept off the console: the command reports the failure itself."""
+    import io
+    import warnings
+
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        fig.savefig(buf, format="png", metadata={"Software": None})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# ------------------------------------------------------------------ TOML out
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} ({type(v).__name__}) to TOML")
+
+
+def _finite_tree(v: Any) -> bool:
+    if isinstance(v, (list, tuple)):
+        return all(_finite_tree(x) for x in v)
+    return not (isinstance(v, float) and not math.isfinite(v)) and v is not None
+
+
+def scenario_to_toml(sc: Scenario) -> str:
+    """The scenario as a TOML file that `load_scenario` reads back to the same scenario.
+
+    Keys whose value is not finite (`u_max = inf`: no limit) are left out, which means the
+    same thing (their default)."""
+    lines = []
+    for table, content in scenario_to_dict(sc).items():
+        lines.append(f"[{table}]")
+        for k, v in content.items():
+            v = to_jsonable(v)
+            if table == "simulation" and k == "solver" and v not in SOLVERS:
+                lines.append(f"# solver: {v} (not expressible in a scenario file)")
+            elif _finite_tree(v):
+                lines.append(f"{k} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_scenario_toml(path: str | os.PathLike, sc: Scenario, *, header: str = "") -> None:
+    """`scenario_to_toml`, atomically, mode 0644 (`header`: comment lines on top)."""
+    text = "".join(f"# {line}\n" for line in header.splitlines()) + scenario_to_toml(sc)
+    atomic_write_bytes(path, text.encode())
+
+
+# ------------------------------------------------------------------ output directories
+
+JOB_MARKER = ".jaxfin-job.json"
+
+
+def read_job_marker(path: str | os.PathLike) -> dict | None:
+    """The job marker of an output directory (`{"command", "config", "jaxfin"}`), or None."""
+    try:
+        data = json.loads((Path(path) / JOB_MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _job_text(job: dict) -> str:
+    cfg = job.get("config")
+    return f"jaxfin {job.get('command')}" + (f" --config {cfg}" if cfg else " (no --config)")
+
+
+def prepare_out_dir(path: str | os.PathLike, *, command: str, config: str | os.PathLike | None = None, force: bool = False) -> Path:
+    """Make (or reuse) the output directory of one job and mark it.
+
+    A job is a command and its config file (`config=None`: its defaults). The directory is
+    used if it does not exist, is empty, or holds the marker of the same job (a rerun
+    replaces its own files); any other non-empty directory is refused with a
+    `FileExistsError` naming what it holds, unless `force` (which overwrites only the files
+    this command writes). Then the marker `.jaxfin-job.json` is written.
+    """
+    from . import __version__
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"output directory {str(p)!r} cannot be written: it exists and is not a directory")
+    job = {"command": command, "config": str(Path(config).resolve()) if config is not None else None}
+    if p.is_dir() and any(p.iterdir()) and not force:
+        old = read_job_marker(p)
+        same = old is not None and old.get("command") == job["command"] and old.get("config") == job["config"]
+        if not same:
+            held = f"the outputs of `{_job_text(old)}`" if old else "files that jaxfin did not make for this job"
+            raise FileExistsError(
+                f"output directory {str(p)!r} is not empty: it holds {held}; "
+                "choose another --out or pass --force to overwrite"
+            )
+    p = ensure_writable_dir(p)
+    write_json(p / JOB_MARKER, {**job, "jaxfin": __version__})
+    return p

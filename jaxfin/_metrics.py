@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from ._closed_loop import Solution
 
@@ -17,9 +17,14 @@ _S = Float[Array, ""]
 
 class Metrics(eqx.Module):
     """**Fields** (angles in degrees where the name says `_deg`, else SI):
-    - `settling_time`: last time θ is outside the 2 % band |θ − θ_cmd| ≤ 0.02|θ_cmd| [s]
-      (T if it never settles, 0 if never outside).
-    - `rise_time`: 10 % → 90 % of θ_cmd [s] (NaN-free: T when not reached).
+    - `settling_time`: the last exit from the 2 % band |θ − θ_cmd| ≤ 0.02|θ_cmd| [s],
+      linearly interpolated between saved instants; 0 if θ is never outside the band.
+      **NaN when θ never settles**: θ is outside the band at the last saved instant t = T
+      (as MATLAB's `stepinfo` and python-control's `step_info` report it). Then
+      `settled` is False.
+    - `settled`: θ is inside the band at t = T (the rule above; always a boolean).
+    - `rise_time`: the first time θ reaches 90 % of θ_cmd minus the first time it reaches
+      10 % (each linearly interpolated) [s]; **NaN when 90 % is never reached** within T.
     - `overshoot`: max(θ − θ_cmd)/|θ_cmd| ·100, floored at 0 [%].
     - `theta_6s_deg`, `theta_final_deg`: θ at 6 s (interpolated) and at T [deg].
     - `peak_voltage`: max |u| [V]; `final_voltage`: u(T) [V].
@@ -33,6 +38,7 @@ class Metrics(eqx.Module):
     """
 
     settling_time: _S
+    settled: Bool[Array, ""]
     rise_time: _S
     overshoot: _S
     theta_6s_deg: _S
@@ -50,6 +56,8 @@ class Metrics(eqx.Module):
 
 
 SCALAR_METRICS = tuple(f for f in Metrics.__dataclass_fields__ if f != "peak_modal")
+# Metrics that are NaN by definition when their event is not reached within T (not a failure).
+NOT_REACHED_NAN = ("settling_time", "rise_time")
 
 
 def _trapz(f, t):
@@ -57,17 +65,18 @@ def _trapz(f, t):
 
 
 def _first_crossing(t, x, level):
-    """First time x(t) ≥ level, linearly interpolated; t[-1] if never."""
+    """First time x(t) ≥ level, linearly interpolated; NaN if never."""
     above = x >= level
     i = jnp.argmax(above)
     i0 = jnp.maximum(i - 1, 0)
     frac = jnp.clip((level - x[i0]) / jnp.where(x[i] != x[i0], x[i] - x[i0], 1.0), 0.0, 1.0)
     t_cross = jnp.where(i > 0, t[i0] + frac * (t[i] - t[i0]), t[0])
-    return jnp.where(jnp.any(above), t_cross, t[-1])
+    return jnp.where(jnp.any(above), t_cross, jnp.nan)
 
 
 def settling_time(t, theta, theta_cmd, band: float = 0.02):
-    """Last exit from the band |θ − θ_cmd| ≤ band·|θ_cmd|, linearly interpolated."""
+    """Last exit from the band |θ − θ_cmd| ≤ band·|θ_cmd|, linearly interpolated; NaN if
+    θ is outside the band at the last instant (never settles within the horizon)."""
     err = jnp.abs(theta - theta_cmd) - band * jnp.abs(theta_cmd)
     outside = err > 0
     # Index of the last sample outside the band.
@@ -76,7 +85,7 @@ def settling_time(t, theta, theta_cmd, band: float = 0.02):
     nxt = jnp.minimum(last + 1, t.shape[0] - 1)
     frac = jnp.clip(err[last] / jnp.where(err[last] != err[nxt], err[last] - err[nxt], 1.0), 0.0, 1.0)
     t_exit = t[last] + frac * (t[nxt] - t[last])
-    return jnp.where(last < 0, t[0], jnp.where(last == t.shape[0] - 1, t[-1], t_exit))
+    return jnp.where(last < 0, t[0], jnp.where(last == t.shape[0] - 1, jnp.nan, t_exit))
 
 
 def time_saturated(sol: Solution):
@@ -93,8 +102,10 @@ def compute_metrics(sol: Solution) -> Metrics:
     sgn = jnp.where(cmd >= 0, 1.0, -1.0)
     frac = sgn * th / jnp.where(cmd != 0, jnp.abs(cmd), 1.0)  # progress toward the command
     rise = _first_crossing(t, frac, 0.9) - _first_crossing(t, frac, 0.1)
+    band = 0.02 * jnp.abs(cmd)
     return Metrics(
         settling_time=settling_time(t, th, cmd),
+        settled=jnp.abs(th[-1] - cmd) <= band,
         rise_time=rise,
         overshoot=jnp.maximum(jnp.max(frac) - 1.0, 0.0) * 100.0,
         theta_6s_deg=jnp.rad2deg(jnp.interp(jnp.minimum(6.0, t[-1]), t, th)),
@@ -113,9 +124,11 @@ def compute_metrics(sol: Solution) -> Metrics:
 
 
 def metrics_to_dict(m: Metrics) -> dict:
-    """Plain floats (and a list for `peak_modal`), for JSON."""
+    """Plain floats (a bool for `settled`, a list for `peak_modal`), for JSON; NaN stays NaN
+    here and is written as null (`jaxfin._io`)."""
     import numpy as np
 
     out = {k: float(np.asarray(getattr(m, k))) for k in SCALAR_METRICS}
+    out["settled"] = bool(np.asarray(m.settled))
     out["peak_modal"] = np.asarray(m.peak_modal).tolist()
     return out

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from ._closed_loop import Solution  # noqa: E402
+from ._io import write_figure  # noqa: E402
 
 STYLE = {
     "figure.dpi": 110,
@@ -23,14 +27,48 @@ STYLE = {
 }
 
 
-def plot_case(sol: Solution, path, *, title: str, n_modes_shown: int = 4) -> None:
-    """The paper's Fig 2/3 layout: fin angle with reference, voltage, modal coordinates, ν̂."""
+def paper_reading_target(t: np.ndarray, y_m: np.ndarray, mu: float, theta0: float) -> np.ndarray:
+    """What θ is meant to follow in the "paper" reading: the solution of θ̇ + μθ = y_m
+    (the controlled output y = θ̇ + μθ tracks y_m), θ(0) = θ0, exact for y_m piecewise
+    linear on the grid (first-order hold) [rad]."""
+    out = np.empty_like(y_m, dtype=float)
+    out[0] = theta0
+    for k in range(1, t.size):
+        h = t[k] - t[k - 1]
+        a = np.exp(-mu * h)
+        slope = (y_m[k] - y_m[k - 1]) / h if h > 0 else 0.0
+        # x' = y0 + s·τ − μx over one step, exactly.
+        out[k] = a * out[k - 1] + (1 - a) / mu * (y_m[k - 1] - slope / mu) + slope * h / mu
+    return out
+
+
+def plot_case(sol: Solution, path, *, title: str, n_modes_shown: int = 4, reference: str | None = None, mu: float | None = None) -> None:
+    """The paper's Fig 2/3 layout: fin angle with reference, voltage, modal coordinates, ν̂.
+
+    In the "paper" reading (`reference="paper"`, with `mu`) panel (a) shows y_m/μ, the angle
+    the reference model's output asks for, and the θ target θ̇ + μθ = y_m, which is what θ
+    actually follows (time constant 1/μ); in the "angle" reading the reference angle θ_m.
+    A failed solve's NaN panels are drawn empty, without console warnings."""
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        _plot_case(sol, path, title=title, n_modes_shown=n_modes_shown, reference=reference, mu=mu)
+
+
+def _plot_case(sol, path, *, title, n_modes_shown, reference, mu) -> None:
     t = np.asarray(sol.t)
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(2, 2, figsize=(9.0, 6.2), sharex=True, constrained_layout=True)
+        fig = Figure(figsize=(9.0, 6.2), constrained_layout=True)
+        axes = fig.subplots(2, 2, sharex=True)
         ax = axes[0, 0]
         ax.plot(t, np.rad2deg(np.asarray(sol.theta)), color="C0", lw=1.8, label="fin angle θ")
-        ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.2, ls="--", label="reference")
+        if reference == "paper" and mu is not None:
+            ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.0, ls="--",
+                    label="reference model output y_m/μ")
+            target = paper_reading_target(t, np.asarray(sol.y_m), float(mu), float(np.asarray(sol.theta)[0]))
+            ax.plot(t, np.rad2deg(target), color="C2", lw=1.2, ls="-.", label=f"θ target: θ̇ + μθ = y_m (1/μ = {1 / mu:.3g} s)")
+        else:
+            ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.2, ls="--", label="reference θ_m")
         cmd = float(np.rad2deg(np.asarray(sol.theta_cmd)))
         ax.axhline(cmd, color="0.4", lw=0.8, ls=":", label=f"command {cmd:g}°")
         ax.fill_between(t, 0.98 * cmd, 1.02 * cmd, color="0.5", alpha=0.12, lw=0, label="±2 % band")
@@ -64,5 +102,4 @@ def plot_case(sol: Solution, path, *, title: str, n_modes_shown: int = 4) -> Non
         ax.set_title("(d) adaptive parameters")
         ax.legend(loc="best")
         fig.suptitle(title)
-        fig.savefig(path)
-        plt.close(fig)
+        write_figure(path, fig)

@@ -81,9 +81,10 @@ from ._distributions import (
     parameters_valid,
     parse_uncertain,
 )
-from ._metrics import SCALAR_METRICS, compute_metrics
+from ._metrics import NOT_REACHED_NAN, SCALAR_METRICS, compute_metrics
 from ._modal import spr_certificate
 from ._scenario import Scenario, simulate
+from ._io import JOB_MARKER, json_bytes, read_job_marker, write_json
 from ._validate import check_int, warn
 
 STATUS = ("ok", "spr_violated", "solver_failed", "nonfinite", "unstable_plant", "invalid_sample")
@@ -125,7 +126,7 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
     t_c = jnp.linspace(sol.t[0], sol.t[-1], n_traj)
     theta_c = jnp.interp(t_c, sol.t, sol.theta)
     u_c = jnp.interp(t_c, sol.t, sol.u)
-    finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in metrics.values()]))
+    finite = jnp.all(jnp.stack([jnp.isfinite(v) for k, v in metrics.items() if k not in NOT_REACHED_NAN]))
     finite &= jnp.all(jnp.isfinite(theta_c)) & jnp.all(jnp.isfinite(u_c))
     status = jnp.where(
         ~valid,
@@ -270,7 +271,8 @@ class SweepResult(eqx.Module):
     - `params`: `{name: (N,)}` sampled values in the parameters' units (SI; `alpha_deg` deg).
     - `metrics`: `{name: (N,)}` every scalar metric of `jaxfin.Metrics` (NaN unless the
       status is `ok` or `spr_violated`).
-    - `mu_star`, `spr_margin` (N,) [1/s]; `spr_ok` (N,) bool.
+    - `mu_star`, `spr_margin` (N,) [1/s] (NaN for `invalid_sample` rows: no meaningful
+      certificate); `spr_ok` (N,) bool.
     - `status` (N,) int8 codes into `STATUS`; `status_names` gives the words.
     - `num_steps` (N,) accepted solver steps.
     - `t` (n_traj,) [s]; `theta` (N, n_traj) [rad]; `u` (N, n_traj) [V]: coarse trajectories.
@@ -314,6 +316,12 @@ class SweepResult(eqx.Module):
         """Counts per status and statistics over the `ok` samples (see `summary.json`)."""
         return _summary(self)
 
+    def to_pandas(self):
+        """The `samples.csv` table as a `pandas.DataFrame` (needs pandas, an optional extra)."""
+        from ._results import _pandas
+
+        return _pandas().DataFrame(self.table())
+
 
 def _stats(x: np.ndarray) -> dict:
     x = np.asarray(x, dtype=np.float64)
@@ -327,11 +335,25 @@ def _stats(x: np.ndarray) -> dict:
     return {**out, **{k: float(v) for k, v in zip(keys, vals)}}
 
 
+def _metric_stats(name: str, x: np.ndarray) -> dict:
+    """`_stats` of one metric over the selected samples; for the metrics that are NaN when
+    never reached (settling, rise: `NOT_REACHED_NAN`) the statistics are over the samples
+    that reach it, and `n_not_reached` counts the others apart."""
+    out = _stats(x)
+    if name in NOT_REACHED_NAN:
+        out["n_not_reached"] = int(np.sum(np.isnan(np.asarray(x, dtype=np.float64))))
+    return out
+
+
 def _summary(r: SweepResult) -> dict:
     ok = r.status == OK
     finished = r.status <= SPR_VIOLATED
     counts = {name: int(np.sum(r.status == i)) for i, name in enumerate(STATUS)}
     n = max(r.n_samples, 1)
+    # An invalid sample (a drawn value outside its range) has no meaningful certificate: it
+    # is never counted as SPR-violated. Unstable plants are (the certificate fails).
+    drawn_ok = r.status != INVALID
+    n_drawn_ok = int(np.sum(drawn_ok))
     return {
         "format": FORMAT,
         "config_hash": r.config_hash,
@@ -339,11 +361,13 @@ def _summary(r: SweepResult) -> dict:
         "n_samples": r.n_samples,
         "status_counts": counts,
         "status_fractions": {k: v / n for k, v in counts.items()},
-        "spr_violated_fraction": float(np.sum(~r.spr_ok)) / n,
+        "n_valid_samples": n_drawn_ok,
+        # Over the valid samples (every status but invalid_sample); 0 when there are none.
+        "spr_violated_fraction": float(np.sum(~r.spr_ok & drawn_ok)) / max(n_drawn_ok, 1),
         "spr_violated_fraction_of_stable": float(np.sum(~r.spr_ok & (r.status < UNSTABLE)))
         / max(int(np.sum(r.status < UNSTABLE)), 1),
-        "metrics": {k: _stats(v[ok]) for k, v in r.metrics.items()},
-        "metrics_incl_spr_violated": {k: _stats(v[finished]) for k, v in r.metrics.items()},
+        "metrics": {k: _metric_stats(k, v[ok]) for k, v in r.metrics.items()},
+        "metrics_incl_spr_violated": {k: _metric_stats(k, v[finished]) for k, v in r.metrics.items()},
         "mu_star": _stats(r.mu_star[r.status < UNSTABLE]),
         "spr_margin": _stats(r.spr_margin[r.status < UNSTABLE]),
         "parameters": {k: _stats(v) for k, v in r.params.items()},
@@ -450,8 +474,12 @@ def _csv_bytes(r: SweepResult) -> bytes:
 
 
 def _png_bytes(fig) -> bytes:
+    import warnings
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", metadata={"Software": None})
+    with warnings.catch_warnings():  # degenerate (all-NaN) panels: the summary reports them
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fig.savefig(buf, format="png", metadata={"Software": None})
     return buf.getvalue()
 
 
@@ -498,6 +526,7 @@ def plot_histograms(r: SweepResult, title: str = "") -> bytes:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     from ._plot import STYLE
 
@@ -507,7 +536,8 @@ def plot_histograms(r: SweepResult, title: str = "") -> bytes:
         fig, axes = plt.subplots(1, len(HIST_METRICS), figsize=(12.0, 3.8), constrained_layout=True)
         for ax, k in zip(axes, HIST_METRICS):
             x = r.metrics[k]
-            a, b = x[sel & r.spr_ok], x[sel & ~r.spr_ok]
+            fin = sel & np.isfinite(x)  # settling/rise: NaN when never reached (counted in the title)
+            a, b = x[fin & r.spr_ok], x[fin & ~r.spr_ok]
             both = np.concatenate([a, b])
             if both.size:
                 lo, hi = float(both.min()), float(both.max())
@@ -519,6 +549,11 @@ def plot_histograms(r: SweepResult, title: str = "") -> bytes:
                 ax.axvline(nom, color="k", ls="--", lw=1.2, label="nominal")
             ax.set_xlabel(labels.get(k, k))
             ax.set_ylabel("samples")
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+            if k in NOT_REACHED_NAN:
+                n_nr = int(np.sum(sel & np.isnan(x)))
+                if n_nr:
+                    ax.set_title(f"{n_nr} finished sample(s) never settle within T (not shown)", fontsize=8)
             ax.legend(loc="best")
         n_bad = int(np.sum(~sel))
         fig.suptitle((title + ": " if title else "") + f"{int(sel.sum())} finished samples ({n_bad} excluded: unstable/failed/invalid)")
@@ -588,6 +623,47 @@ def _config_hash(scenario: Scenario, spec: UncertainSpec, *, seed, n_samples, ba
     return hashlib.sha256(text.encode()).hexdigest(), config
 
 
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _config_difference(old: dict, new: dict) -> str:
+    """Which settings differ between two manifests' `config` dicts, in words."""
+    diffs = []
+    for key in ("seed", "n_samples", "batch_size", "n_traj", "solver", "jaxfin", "metrics"):
+        if old.get(key) != new.get(key):
+            diffs.append(f"{key} {old.get(key)!r} → {new.get(key)!r}")
+    if old.get("uncertain") != new.get("uncertain"):
+        a, b = old.get("uncertain") or {}, new.get("uncertain") or {}
+        names = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)) if isinstance(a, dict) and isinstance(b, dict) else []
+        diffs.append("[uncertain] " + (", ".join(names) if names else "table"))
+    sa, sb = old.get("scenario") or {}, new.get("scenario") or {}
+    keys = sorted(
+        f"{t}.{k}"
+        for t in set(sa) | set(sb)
+        for k in set(sa.get(t) or {}) | set(sb.get(t) or {})
+        if (sa.get(t) or {}).get(k) != (sb.get(t) or {}).get(k)
+    )
+    if keys:
+        diffs.append("scenario " + ", ".join(keys[:6]) + (" …" if len(keys) > 6 else ""))
+    elif old.get("scenario_leaves_sha256") != new.get("scenario_leaves_sha256"):
+        diffs.append("scenario (an array value)")
+    return "; ".join(diffs) if diffs else "the configuration hash differs (another jaxfin version?)"
+
+
+# The ensemble of `jaxfin sweep` without --config (the paper's scenario; the same table as
+# examples/sweep_paper.toml): modal damping 0.3 … 0.8 %, the CFD moment slope and offset
+# ±10 % (1σ), the substrate modulus ±5 % (1σ, truncated at ±15 %).
+DEFAULT_UNCERTAIN = {
+    "zeta": {"dist": "uniform", "low": 0.003, "high": 0.008},
+    "p_a": {"dist": "normal", "rel_std": 0.10},
+    "m_a0": {"dist": "normal", "rel_std": 0.10},
+    "E_b": {"dist": "truncnormal", "rel_std": 0.05, "rel_low": -0.15, "rel_high": 0.15},
+}
+
+
 def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]:
     """Read a sweep file (a scenario TOML plus an `[uncertain]` table) and validate both."""
     from ._io import load_scenario
@@ -621,7 +697,7 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
         raise ValueError("--resume and --force exclude each other: resume keeps the finished chunks, force deletes them")
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"output path {str(out)!r} exists and is not a directory")
-    entries = [p for p in out.iterdir()] if out.exists() else []
+    entries = [p for p in out.iterdir() if p.name != JOB_MARKER] if out.exists() else []
     manifest_path = out / "manifest.json"
     if resume:
         if not manifest_path.exists():
@@ -642,8 +718,15 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
         except (OSError, ValueError) as e:
             raise ValueError(f"cannot resume: {str(manifest_path)!r} is unreadable ({e}); use --force to start over") from None
     if entries and not force:
+        made = read_job_marker(out)
+        if made and made.get("command") != "sweep":
+            held = f"it holds the outputs of `jaxfin {made.get('command')}`; choose another --out, or "
+        elif not manifest_path.exists():
+            held = "it holds files that are not a sweep's; choose another --out, or "
+        else:
+            held = ""
         raise FileExistsError(
-            f"output directory {str(out)!r} is not empty: pass --resume to continue the sweep in it "
+            f"output directory {str(out)!r} is not empty: {held}pass --resume to continue the sweep in it "
             "or --force to overwrite it"
         )
     _remove_stale_temporaries(out)
@@ -668,11 +751,11 @@ def sweep(
     config: str | os.PathLike | Scenario,
     uncertain: dict | UncertainSpec | None = None,
     *,
-    n_samples: int,
-    seed: int = 0,
+    n_samples: int | None = None,
+    seed: int | None = None,
     chunk_size: int | None = None,
-    batch_size: int = 8,
-    n_traj: int = 101,
+    batch_size: int | None = None,
+    n_traj: int | None = None,
     out: str | os.PathLike | None = None,
     resume: bool = False,
     force: bool = False,
@@ -681,6 +764,7 @@ def sweep(
     progress: bool | None = None,
     on_chunk: Callable[[int, int], None] | None = None,
     title: str = "",
+    job_config: str | os.PathLike | None = None,
 ) -> SweepResult:
     """Run a Monte Carlo sweep and return the table as numpy arrays.
 
@@ -688,16 +772,19 @@ def sweep(
     - `config`: a sweep TOML file (scenario tables + `[uncertain]`), or a `Scenario`.
     - `uncertain`: the `[uncertain]` table as a dict (or a parsed `UncertainSpec`); required
       with a `Scenario`, and overrides the file's table when given with a path.
-    - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²).
-    - `seed`: the one seed all samples derive from (integer ≥ 0).
-    - `chunk_size`: samples per checkpointed chunk (default 256, or the manifest's on resume).
-    - `batch_size`: samples vmapped together per device (fixed per sweep: part of the config).
-    - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2).
+    - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²); required unless resuming.
+    - `seed`: the one seed all samples derive from (integer ≥ 0; default 0).
+    - `chunk_size`: samples per checkpointed chunk (default 256).
+    - `batch_size`: samples vmapped together per device (default 8; part of the config).
+    - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2; default 101).
+    On resume every one of these five left out (None) is taken from the manifest, and one
+    given must equal the manifest's (else a `ValueError` naming it).
     - `out`: a directory to write chunks and the final files to; `None` keeps all in memory.
     - `resume`, `force`: see the module docs. `save_trajectories`: also write trajectories.npz.
     - `devices`: the devices to shard over (default `jax.devices()`).
     - `progress`: draw a progress bar on stderr (default: when stderr is a terminal).
     - `on_chunk(k, n_done)`: called after chunk k is finished (and written).
+    - `job_config`: the config path recorded in the job marker (default: `config` if a path).
 
     **Returns:** a `SweepResult`.
 
@@ -722,15 +809,51 @@ def sweep(
             spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
     else:
         raise TypeError(f"config = {config!r} is invalid: must be a sweep TOML path or a jaxfin.Scenario")
+    if job_config is None and isinstance(config, (str, os.PathLike)):
+        job_config = config
+    job_config = str(Path(job_config).resolve()) if job_config is not None else None
+    for name, v in (("resume", resume), ("force", force), ("save_trajectories", save_trajectories)):
+        if not isinstance(v, bool):
+            raise TypeError(f"{name} = {v!r} is invalid: must be True or False")
+    # Bad values are errors before anything in `out` is touched.
+    for name, v, low, high in (("n_samples", n_samples, 1, 2**32 - 1), ("seed", seed, 0, 2**63 - 1),
+                               ("batch_size", batch_size, 1, 1 << 20), ("n_traj", n_traj, 2, 100_000),
+                               ("chunk_size", chunk_size, 1, None)):
+        if v is not None:
+            check_int(name, v, low=low, high=high)
+    out_path = Path(out) if out is not None else None
+    writer = jax.process_index() == 0
+    old = None
+    if out_path is not None:
+        old = _prepare_out(out_path, resume=resume, force=force)
+    # The fixed settings of a sweep: on resume, each one left out is the manifest's, and
+    # each one given must equal it.
+    given = {"n_samples": n_samples, "seed": seed, "batch_size": batch_size, "n_traj": n_traj, "chunk_size": chunk_size}
+    if old is not None:
+        for name, v in given.items():
+            if name not in old:
+                continue
+            if v is None:
+                given[name] = old[name]
+            elif v != old[name]:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(
+                    f"cannot resume in {str(out_path)!r}: {name} = {v} differs from the {old[name]} this sweep was "
+                    f"started with; leave {flag} out (resume takes it from the manifest) or give {old[name]}"
+                )
+    defaults = {"seed": 0, "batch_size": 8, "n_traj": 101}
+    for name, v in defaults.items():
+        if given[name] is None:
+            given[name] = v
+    if given["n_samples"] is None:
+        raise TypeError("n_samples is required (except on resume, which takes it from the manifest)")
+    n_samples, seed, batch_size, n_traj, chunk_size = (given[k] for k in ("n_samples", "seed", "batch_size", "n_traj", "chunk_size"))
     check_int("n_samples", n_samples, low=1, high=2**32 - 1)
     check_int("seed", seed, low=0, high=2**63 - 1)
     check_int("batch_size", batch_size, low=1, high=1 << 20)
     check_int("n_traj", n_traj, low=2, high=100_000)
     if chunk_size is not None:
         check_int("chunk_size", chunk_size, low=1)
-    for name, v in (("resume", resume), ("force", force), ("save_trajectories", save_trajectories)):
-        if not isinstance(v, bool):
-            raise TypeError(f"{name} = {v!r} is invalid: must be True or False")
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices is empty: give at least one jax device")
@@ -741,22 +864,15 @@ def sweep(
     if not bool(nominal_cert.stable):
         warn("the nominal plant is unstable: unstable samples will be integrated at full cost (no stable stand-in)")
 
-    out_path = Path(out) if out is not None else None
-    writer = jax.process_index() == 0
-    old = None
     if out_path is not None:
-        old = _prepare_out(out_path, resume=resume, force=force)
         if old is not None:
             if old.get("config_hash") != config_hash:
+                diff = _config_difference(old.get("config") or {}, config_dict)
+                made = read_job_marker(out_path)
+                by = f" (it was made by `jaxfin sweep --config {made['config']}`)" if made and made.get("config") else ""
                 raise ValueError(
-                    f"cannot resume in {str(out_path)!r}: it holds a sweep of a different configuration "
-                    f"(config hash {str(old.get('config_hash'))[:12]}… ≠ {config_hash[:12]}…: seed, N, batch size, "
-                    "scenario or [uncertain] differ); use --force to overwrite it or choose another --out"
-                )
-            if chunk_size is not None and chunk_size != old.get("chunk_size"):
-                raise ValueError(
-                    f"chunk_size = {chunk_size} differs from the {old.get('chunk_size')} this sweep was started with; "
-                    "resume with the same --chunk-size (or leave it out)"
+                    f"cannot resume in {str(out_path)!r}: it holds a sweep of a different configuration{by}: {diff}; "
+                    "use --force to overwrite it or choose another --out"
                 )
             chunk_size = int(old["chunk_size"])
         if writer:
@@ -764,6 +880,8 @@ def sweep(
 
             ensure_writable_dir(out_path)
             ensure_writable_dir(out_path / "chunks")
+            if old is None:
+                write_json(out_path / JOB_MARKER, {"command": "sweep", "config": job_config, "jaxfin": _version()})
     chunk_size = 256 if chunk_size is None else chunk_size
     n_chunks = -(-n_samples // chunk_size)
     if out_path is not None and writer and old is None:
@@ -778,7 +896,7 @@ def sweep(
             "n_traj": n_traj,
             "config": config_dict,
         }
-        _atomic_write(out_path / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+        _atomic_write(out_path / "manifest.json", json_bytes(manifest, sort_keys=True))
 
     engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
     chunks: list[dict] = []
@@ -820,8 +938,8 @@ def sweep(
         index=table["index"],
         params={n: table[f"p:{n}"] for n in spec.names},
         metrics={k: table[f"m:{k}"] for k in SCALAR_METRICS},
-        mu_star=table["mu_star"],
-        spr_margin=table["spr_margin"],
+        mu_star=np.where(table["status"] == INVALID, np.nan, table["mu_star"]),
+        spr_margin=np.where(table["status"] == INVALID, np.nan, table["spr_margin"]),
         spr_ok=table["spr_ok"].astype(bool),
         status=table["status"].astype(np.int8),
         num_steps=table["num_steps"],

@@ -124,7 +124,7 @@ class TuneConfig(eqx.Module):
             raise ValueError(f"tune.spr_margin = {self.spr_margin!r}: must be in [0, 1)")
         if not self.peak_p >= 1.0:
             raise ValueError(f"tune.peak_p = {self.peak_p!r}: must be ≥ 1")
-        for name, low in (("steps", 0), ("n_samples", 1), ("n_val", 1), ("n_calib", 0)):
+        for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("n_calib", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"tune.{name} = {v!r}: must be an integer ≥ {low}")
@@ -594,10 +594,16 @@ def _summary(ev: EnsembleEval, mu: float) -> dict:
     m = ev.metrics
 
     def stats(x):
-        x = np.asarray(x)[ok]
-        if x.size == 0:
-            return {"mean": float("nan"), "p95": float("nan")}
-        return {"mean": float(np.mean(x)), "p95": float(np.percentile(x, 95))}
+        """Mean and 95th percentile over the finished samples; a time never reached (NaN
+        settling, see `jaxfin.Metrics`) is counted apart in `n_not_reached`, not averaged."""
+        x = np.asarray(x, dtype=float)[ok]
+        reached = x[np.isfinite(x)]
+        out = {"mean": float("nan"), "p95": float("nan")}
+        if reached.size:
+            out = {"mean": float(np.mean(reached)), "p95": float(np.percentile(reached, 95))}
+        if reached.size < x.size:
+            out["n_not_reached"] = int(x.size - reached.size)
+        return out
 
     mu_star = np.asarray(ev.mu_star)
     cert = np.asarray(ev.certifiable)

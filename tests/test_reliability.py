@@ -183,7 +183,7 @@ def test_sweep_into_unwritable_or_existing_dir(tmp_path):
     busy.mkdir()
     (busy / "notes.txt").write_text("mine")
     rc, err = run_main(["sweep", "--config", str(cfg), "--n-samples", "2", "--out", str(busy)])
-    ok, why = clean_error(rc, err, r"output directory '.*busy' is not empty: pass --resume .* or --force")
+    ok, why = clean_error(rc, err, r"output directory '.*busy' is not empty: .*pass --resume .* or --force")
     assert ok, why
     assert sorted(os.listdir(busy)) == ["notes.txt"] and (busy / "notes.txt").read_text() == "mine"
     ro = unwritable_dir(tmp_path)

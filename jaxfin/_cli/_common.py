@@ -5,13 +5,37 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# Every command writes to its own directory by default, jaxfin-out/COMMAND.
+OUT_ROOT = "jaxfin-out"
 
-def add_out(p: argparse.ArgumentParser, default: str = "jaxfin-out") -> None:
-    p.add_argument("--out", default=default, metavar="DIR", help=f"output directory (default: {default})")
+
+def add_out(p: argparse.ArgumentParser, command: str) -> None:
+    default = f"{OUT_ROOT}/{command}"
+    p.add_argument("--out", default=default, metavar="DIR",
+                   help=f"output directory (default: {default}); a non-empty directory that another job made is "
+                   "refused unless --force")
+    p.add_argument("--force", action="store_true", help="write into --out even if another job's files are there")
 
 
 def add_config(p: argparse.ArgumentParser, *, required: bool = True, what: str = "scenario") -> None:
     p.add_argument("--config", required=required, metavar="FILE.toml", help=f"{what} file (TOML)")
+
+
+def add_horizon(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--T", type=float, default=None, metavar="SECONDS",
+                   help="override the horizon [simulation] T (e.g. a short trial run)")
+
+
+def with_horizon(sc, T: float | None):
+    """The scenario with its horizon replaced (`--T`), validated like [simulation] T."""
+    if T is None:
+        return sc
+    import dataclasses
+
+    from .._validate import check_range
+
+    check_range("--T", T, low=0.0)
+    return dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
 
 
 def print_table(rows: list[list[str]], header: list[str]) -> None:
@@ -23,7 +47,15 @@ def print_table(rows: list[list[str]], header: list[str]) -> None:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
 
 
-def out_dir(path: str) -> Path:
-    from .._io import ensure_writable_dir
+def out_dir(args, command: str) -> Path:
+    """Make and mark the output directory of this job (`jaxfin._io.prepare_out_dir`)."""
+    from .._io import prepare_out_dir
 
-    return ensure_writable_dir(path)
+    return prepare_out_dir(args.out, command=command, config=getattr(args, "config", None), force=args.force)
+
+
+def fmt_s(v: float, digits: int = 3) -> str:
+    """A time that may be NaN (never reached): '—' then."""
+    import math
+
+    return f"{v:.{digits}f} s" if math.isfinite(v) else "not reached"

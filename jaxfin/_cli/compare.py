@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir, print_table
+from ._common import add_config, add_horizon, add_out, out_dir, print_table, with_horizon
 
 # [compare] table: key -> (type, default, help). Values for the modified laws' parameters.
 COMPARE_KEYS = {
@@ -24,7 +24,8 @@ def add_parser(sub):
         "compare.json (metrics per law). An optional [compare] table sets sigma, e_sigma, proj_radius, aw_gain.",
     )
     add_config(p)
-    add_out(p)
+    add_horizon(p)
+    add_out(p, "compare")
     return p
 
 
@@ -59,12 +60,18 @@ def variants(sc, params: dict) -> dict:
 
 
 def plot_compare(sols: dict, path, *, title: str) -> None:
-    import numpy as np
+    import warnings
 
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from .._io import write_figure
     from .._plot import STYLE, plt
 
-    with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(2, 2, figsize=(10.0, 6.6), sharex=True, constrained_layout=True)
+    with plt.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fig = Figure(figsize=(10.0, 6.6), constrained_layout=True)
+        axes = fig.subplots(2, 2, sharex=True)
         first = next(iter(sols.values()))
         t = np.asarray(first.t)
         ax = axes[0, 0]
@@ -108,8 +115,7 @@ def plot_compare(sols: dict, path, *, title: str) -> None:
         ax.set_xlabel("time [s]")
         ax.set_title("(d) feed-forward gains ν̂₂, ν̂₃")
         fig.suptitle(title)
-        fig.savefig(path)
-        plt.close(fig)
+        write_figure(path, fig)
 
 
 def run(args) -> int:
@@ -120,8 +126,9 @@ def run(args) -> int:
     from .._scenario import simulate
 
     sc, extra = load_scenario(args.config, extra_tables=("compare",))
+    sc = with_horizon(sc, args.T)
     params = _compare_table(extra)
-    out = out_dir(args.out)
+    out = out_dir(args, "compare")
     sols, summary, rows, status = {}, {}, [], 0
     for name, v in variants(sc, params).items():
         s = simulate(v)
@@ -148,6 +155,10 @@ def run(args) -> int:
                 "ok" if bool(s.ok) else str(s.result),
             ]
         )
+    failed = [name for name, s in sols.items() if not bool(s.ok)]
+    if failed:  # the failure first
+        print(f"jaxfin compare: the solver failed for {len(failed)} of {len(sols)} laws: "
+              + "; ".join(f"{n}: {sols[n].result}" for n in failed))
     plot_compare(sols, out / "compare.png", title=f"jaxfin compare: {args.config}")
     write_json(out / "compare.json", {"laws": summary, "compare": params, "scenario": scenario_to_dict(sc)})
     print_table(rows, ["law", "IAE θ [rad·s]", "peak |u| [V]", "saturated [s]", "max|ν̂₁|", "max|ν̂₂,₃|", "solver"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from ._common import add_out, out_dir, print_table
+from ._common import add_out, fmt_s, out_dir, print_table
 
 # What the paper reports (Section IV-A) and what MODEL.md §7 expects of this model.
 PAPER_REPORTED = {-10.0: "~1800 V", 10.0: "just above 2000 V"}
@@ -17,7 +17,7 @@ def add_parser(sub):
         description="Simulate the paper's two cases (fin angle command 10°, angle of attack −10° and +10°, "
         "T = 10 s, Γ = 5e6·I, μ = 0.5, ν̂(0) = (−10, 0, 0)) and write summary.json and fig_alpha_*.png.",
     )
-    add_out(p)
+    add_out(p, "reproduce")
     p.add_argument("--alpha", type=float, nargs="+", default=[-10.0, 10.0], metavar="DEG", help="angles of attack [deg]")
     return p
 
@@ -34,7 +34,7 @@ def run(args) -> int:
     from .._validate import check_finite
 
     check_finite("--alpha", np.asarray(args.alpha, dtype=float))  # before the output directory is made
-    out = out_dir(args.out)
+    out = out_dir(args, "reproduce")
     cases, rows, status = [], [], 0
     for alpha in args.alpha:
         sc = Scenario.paper(alpha_deg=alpha)
@@ -47,14 +47,17 @@ def run(args) -> int:
         m = metrics_to_dict(compute_metrics(sol))
         if not bool(sol.ok):
             status = 1
+            print(f"jaxfin reproduce: α = {alpha:+g}°: the solver failed: {sol.result} after {int(sol.num_steps)} steps")
         fig = out / f"fig_alpha_{alpha:+g}.png"
-        plot_case(sol, fig, title=f"Adaptive control: fin angle command 10°, angle of attack {alpha:+g}°")
+        plot_case(sol, fig, title=f"Adaptive control: fin angle command 10°, angle of attack {alpha:+g}°",
+                  reference=sc.controller.reference, mu=float(sc.controller.mu))
         case = {
             "alpha_deg": alpha,
             "theta_cmd_deg": 10.0,
             "theta_at_6s_deg": m["theta_6s_deg"],
             "theta_final_deg": m["theta_final_deg"],
-            "settling_time_s": m["settling_time"],
+            "settling_time_s": m["settling_time"],  # null: never within the 2 % band at T
+            "settled": m["settled"],
             "peak_voltage_V": m["peak_voltage"],
             "final_voltage_V": m["final_voltage"],
             "mu_star": float(cert.mu_star),
@@ -74,7 +77,7 @@ def run(args) -> int:
                 f"{alpha:+g}",
                 f"{m['theta_6s_deg']:.3f}",
                 f"{m['theta_final_deg']:.3f}",
-                f"{m['settling_time']:.2f}",
+                fmt_s(m["settling_time"], 2),
                 f"{m['peak_voltage']:.0f}",
                 f"{m['final_voltage']:.0f}",
                 PAPER_REPORTED.get(alpha, "-"),
@@ -96,9 +99,11 @@ def run(args) -> int:
     print("jaxfin reproduce: θ_cmd = 10°, T = 10 s, 'paper' reference reading (MODEL.md §6)")
     print_table(
         rows,
-        ["alpha[deg]", "θ(6s)[deg]", "θ(T)[deg]", "t_settle[s]", "peak|u|[V]", "u(T)[V]", "paper u", "mu*", "SPR margin"],
+        ["alpha[deg]", "θ(6s)[deg]", "θ(T)[deg]", "t_settle", "peak|u|[V]", "u(T)[V]", "paper u", "mu*", "SPR margin"],
     )
     print("paper: 'converges in less than 6 s'. The ~1.19 kV static voltage of this model vs the paper's")
-    print("1.8-2.0 kV is a documented, unexplained gap (README, 'Gap to the paper').")
+    print("1.8-2.0 kV is a documented, unexplained gap (README, 'The reproduction, and the honest gap to the paper').")
     print(f"wrote {out / 'summary.json'} and {len(cases)} figures")
+    if status:
+        print("jaxfin reproduce: some solves FAILED (see above and summary.json)")
     return status

@@ -33,18 +33,22 @@ def add_parser(sub):
         description="Sample the [uncertain] table of a sweep file (a scenario TOML plus [uncertain]), simulate every "
         "sample (batched, sharded over all devices) and write samples.csv, summary.json, envelope.png, "
         "histograms.png (and trajectories.npz with --save-trajectories) to --out. Finished chunks are kept on disk: "
-        "after an interruption, rerun with --resume to continue; the final files are identical to an uninterrupted run.",
+        "after an interruption, rerun with --resume to continue; the final files are identical to an uninterrupted run. "
+        "Without --config: the paper's scenario and the default ensemble jaxfin._sweep.DEFAULT_UNCERTAIN (zeta "
+        "uniform 0.003..0.008, p_a and m_a0 normal ±10 %, E_b truncated normal ±5 %), as in examples/sweep_paper.toml.",
     )
-    add_config(p, what="sweep")
-    p.add_argument("--n-samples", type=_positive_int, required=True, metavar="N", help="number of samples")
-    p.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="random seed (default 0)")
+    add_config(p, required=False, what="sweep")
+    p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
+                   help="number of samples (required, except on --resume: the manifest's)")
+    p.add_argument("--seed", type=_nonneg_int, default=None, metavar="S", help="random seed (default 0; on --resume, the manifest's)")
     p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="C",
-                   help="samples per checkpointed chunk (default 256; on --resume, the original)")
-    p.add_argument("--batch-size", type=_positive_int, default=8, metavar="B",
-                   help="samples vmapped together per device (default 8; part of the sweep's identity)")
-    p.add_argument("--n-traj", type=_positive_int, default=101, metavar="K",
-                   help="points of the coarse θ(t), u(t) grid kept per sample (default 101)")
-    p.add_argument("--out", default="jaxfin-sweep", metavar="DIR", help="output directory (default: jaxfin-sweep)")
+                   help="samples per checkpointed chunk (default 256; on --resume, the manifest's)")
+    p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
+                   help="samples vmapped together per device (default 8; part of the sweep's identity; on --resume, "
+                   "the manifest's)")
+    p.add_argument("--n-traj", type=_positive_int, default=None, metavar="K",
+                   help="points of the coarse θ(t), u(t) grid kept per sample (default 101; on --resume, the manifest's)")
+    p.add_argument("--out", default="jaxfin-out/sweep", metavar="DIR", help="output directory (default: jaxfin-out/sweep)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     g.add_argument("--force", action="store_true", help="overwrite a previous sweep in --out")
@@ -60,16 +64,25 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    if args.n_traj < 2:
+    if args.n_traj is not None and args.n_traj < 2:
         raise ValueError(f"--n-traj = {args.n_traj} is invalid: must be an integer >= 2")
+    if args.n_samples is None and not args.resume:
+        raise ValueError("--n-samples is required (except with --resume, which takes it from the manifest)")
     import jax
 
     if args.distributed:
         jax.distributed.initialize()
 
-    from .._sweep import _LAST_RUN, load_sweep_config, sweep
+    from .._sweep import _LAST_RUN, DEFAULT_UNCERTAIN, load_sweep_config, sweep
 
-    scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    if args.config:
+        scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    else:
+        from .._distributions import parse_uncertain
+        from .._scenario import Scenario
+
+        scenario = Scenario.paper()
+        spec = parse_uncertain(DEFAULT_UNCERTAIN, scenario, source="the default ensemble")
     if args.solver != "default":
         import equinox as eqx
 
@@ -92,7 +105,8 @@ def run(args) -> int:
         force=args.force,
         save_trajectories=args.save_trajectories,
         progress=progress,
-        title=f"jaxfin sweep {args.config}",
+        title=f"jaxfin sweep {args.config or '(paper scenario, default ensemble)'}",
+        job_config=args.config,
     )
     if jax.process_index() != 0:
         return 0
@@ -103,13 +117,20 @@ def run(args) -> int:
     rate = computed / el if el > 0 else float("nan")
     mu = float(scenario.controller.mu)
     print(f"{r.n_samples} samples: {counts}")
-    print(f"SPR violated (mu = {mu:g}) in {s['spr_violated_fraction']:.1%} of the samples")
+    n_invalid = s["status_counts"]["invalid_sample"]
+    print(f"SPR violated (mu = {mu:g}) in {s['spr_violated_fraction']:.1%} of the {s['n_valid_samples']} valid samples"
+          + (f" ({n_invalid} invalid sample(s) not counted)" if n_invalid else ""))
+    unsettled = s["metrics_incl_spr_violated"]["settling_time"].get("n_not_reached", 0)
+    if unsettled:
+        print(f"{unsettled} finished sample(s) never settle within T (settling_time NaN; statistics over the others)")
     reused = _LAST_RUN.get("chunks_reused", 0)
     print(
         f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {_LAST_RUN.get('n_devices', 1)} device(s), "
         f"compilation included)" + (f"; {reused} finished chunk(s) reused" if reused else "")
         + (f"; {_LAST_RUN['chunks_recomputed']} corrupt/partial chunk(s) recomputed" if _LAST_RUN.get("chunks_recomputed") else "")
     )
+    if s["status_counts"]["solver_failed"] or s["status_counts"]["nonfinite"]:
+        print("some solves FAILED: see the status column of samples.csv")
     print(f"wrote {args.out}/samples.csv, summary.json, envelope.png, histograms.png"
           + (", trajectories.npz" if args.save_trajectories else ""))
     return 0

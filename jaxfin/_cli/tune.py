@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ._common import add_config, add_out, out_dir
+from .sweep import _int_at_least
 
 
 def add_parser(sub):
@@ -14,32 +15,41 @@ def add_parser(sub):
         "syntax; a default ensemble if absent), under the SPR constraint mu < mu*(1 - margin) for every training "
         "sample. The [tune] table sets the objective, weights, horizon and optimizer (see jaxfin._tune.TuneConfig). "
         "Writes tune.json (initial/tuned gains, loss per step, held-out validation metrics before/after, SPR "
-        "margins, timings) and tuning.png.",
+        "margins, timings) and tuning.png. Without --config: the paper's scenario, the default [tune] settings "
+        "(TuneConfig) and the default ensemble (zeta ±20 %, J_f ±10 %, alpha in [-10, 10] deg).",
     )
-    add_config(p, what="scenario + [tune] (+ [uncertain])")
-    p.add_argument("--steps", type=int, default=None, metavar="K", help="optimizer steps (overrides tune.steps)")
-    p.add_argument("--n-samples", type=int, default=None, metavar="N", help="training samples per step (overrides tune.n_samples)")
-    p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
-    add_out(p, default="jaxfin-tune")
+    add_config(p, required=False, what="scenario + [tune] (+ [uncertain])")
+    p.add_argument("--steps", type=_int_at_least(1), default=None, metavar="K", help="optimizer steps ≥ 1 (overrides tune.steps)")
+    p.add_argument("--n-samples", type=_int_at_least(1), default=None, metavar="N",
+                   help="training samples per step (overrides tune.n_samples)")
+    p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N",
+                   help="held-out validation samples (overrides tune.n_val)")
+    p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
+    add_out(p, "tune")
     return p
 
 
 def plot_tuning(result: dict, path) -> None:
-    import matplotlib
+    import warnings
 
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
+    from .._io import write_figure
     from .._plot import STYLE
 
     tr = result["_trajectories"]
     t = np.asarray(tr["t"])
-    with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6), constrained_layout=True)
+    with plt.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fig = Figure(figsize=(12.0, 3.6), constrained_layout=True)
+        axes = fig.subplots(1, 3)
         ax = axes[0]
         loss = np.asarray(result["loss_per_step"], dtype=float)
         ax.plot(np.arange(loss.size), loss, "o-", ms=3, color="C0", label="training loss")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         v0, v1 = result["validation"]["before"]["loss"], result["validation"]["after"]["loss"]
         ax.axhline(v0, color="0.5", ls=":", lw=1, label=f"validation before {v0:.4g}")
         ax.axhline(v1, color="C2", ls="--", lw=1, label=f"validation after {v1:.4g}")
@@ -63,8 +73,7 @@ def plot_tuning(result: dict, path) -> None:
         ax.set_ylabel("control voltage u [V]")
         ax.set_title("(c) nominal voltage")
         ax.legend(loc="lower right")
-        fig.savefig(path)
-        plt.close(fig)
+        write_figure(path, fig)
 
 
 def write_outputs(result: dict, out) -> None:
@@ -96,11 +105,18 @@ def run(args) -> int:
     import sys
 
     from .._io import load_scenario
+    from .._scenario import Scenario
     from .._tune import Tuner, run_tuning, tune_config_from_dict
 
-    sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
-    cfg = tune_config_from_dict(extras.get("tune", {}), steps=args.steps, n_samples=args.n_samples, seed=args.seed)
-    out = out_dir(args.out)
+    if args.config:
+        sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
+    else:
+        sc, extras = Scenario.paper(), {}
+    overrides = dict(steps=args.steps, n_samples=args.n_samples, seed=args.seed)
+    if args.n_val is not None:
+        overrides["n_val"] = args.n_val
+    cfg = tune_config_from_dict(extras.get("tune", {}), **overrides)
+    out = out_dir(args, "tune")
     tuner = Tuner(sc, cfg, extras.get("uncertain"))
     result = run_tuning(tuner, log=lambda msg: print(msg, file=sys.stderr))
     write_outputs(result, out)
