@@ -35,5 +35,12 @@ from ._distributions import (
     sample_parameters as sample_parameters,
 )
 from ._sweep import SweepResult as SweepResult, sweep as sweep
+from ._io import read_scenario as load_scenario
+from ._results import (
+    CaseTable as CaseTable,
+    SimulateOutput as SimulateOutput,
+    TuneOutput as TuneOutput,
+    load as load,
+)
 
 __version__ = "0.1.0"

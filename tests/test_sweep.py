@@ -127,9 +127,14 @@ def test_resume_after_interruption_and_corruption(config, reference, tmp_path):
     sweep(config, out=out, resume=True, save_trajectories=True, **KW)
     assert _LAST_RUN["chunks_recomputed"] == 2 and _LAST_RUN["chunks_reused"] == 1
     _same_files(ref_out, out)
-    # A different config is refused.
-    with pytest.raises(ValueError, match="different configuration"):
+    # A fixed setting given on resume must be the manifest's; the error names it.
+    with pytest.raises(ValueError, match="seed = 4 differs from the 3 this sweep was started with"):
         sweep(config, out=out, resume=True, **{**KW, "seed": 4})
+    # A different scenario is refused, naming the key (every fixed setting from the manifest).
+    other = config.parent / "other.toml"
+    other.write_text(SWEEP_TOML.replace("T = 2.0", "T = 3.0"))
+    with pytest.raises(ValueError, match=r"different configuration.*scenario simulation\.T"):
+        sweep(other, out=out, resume=True)
 
 
 def test_device_count_invariance(config, reference, tmp_path):

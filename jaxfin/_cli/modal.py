@@ -10,7 +10,7 @@ def add_parser(sub):
         "modal",
         help="modal frequencies, c0*b1 and the SPR certificate of a scenario",
         description="Print EI, rhoA, c, the modal frequencies ω_i, c0_i*b1_i, μ* = min 2ζ_iω_i and the SPR verdict "
-        "(MODEL.md §4-5). Without --config, the paper's case at α = −10°.",
+        "(docs/model.md §4-5). Without --config, the paper's case at α = −10°.",
     )
     add_config(p, required=False)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import time
 
-from ._common import add_out, fmt_s, out_dir, print_table
+from ._common import add_horizon, add_out, fmt_s, out_dir, print_table
 
-# What the paper reports (Section IV-A) and what MODEL.md §7 expects of this model.
+# What the paper reports (Section IV-A) and what docs/model.md §7 expects of this model.
 PAPER_REPORTED = {-10.0: "~1800 V", 10.0: "just above 2000 V"}
 
 
@@ -18,6 +18,7 @@ def add_parser(sub):
         "T = 10 s, Γ = 5e6·I, μ = 0.5, ν̂(0) = (−10, 0, 0)) and write summary.json and fig_alpha_*.png.",
     )
     add_out(p, "reproduce")
+    add_horizon(p)
     p.add_argument("--alpha", type=float, nargs="+", default=[-10.0, 10.0], metavar="DEG", help="angles of attack [deg]")
     return p
 
@@ -31,13 +32,17 @@ def run(args) -> int:
     from .._plot import plot_case
     from .._scenario import Scenario, simulate
 
-    from .._validate import check_finite
+    from .._validate import check_finite, check_range
 
     check_finite("--alpha", np.asarray(args.alpha, dtype=float))  # before the output directory is made
+    if args.T is not None:
+        check_finite("--T", args.T)
+        check_range("--T", args.T, low=0.0)
+    horizon = {} if args.T is None else {"T": float(args.T)}
     out = out_dir(args, "reproduce")
     cases, rows, status = [], [], 0
     for alpha in args.alpha:
-        sc = Scenario.paper(alpha_deg=alpha)
+        sc = Scenario.paper(alpha_deg=alpha, **horizon)
         cert = sc.spr()
         warn_if_unsafe(cert)
         t0 = time.perf_counter()
@@ -96,7 +101,7 @@ def run(args) -> int:
             "cases": cases,
         },
     )
-    print("jaxfin reproduce: θ_cmd = 10°, T = 10 s, 'paper' reference reading (MODEL.md §6)")
+    print(f"jaxfin reproduce: θ_cmd = 10°, T = {horizon.get('T', 10.0):g} s, 'paper' reference reading (docs/model.md §6)")
     print_table(
         rows,
         ["alpha[deg]", "θ(6s)[deg]", "θ(T)[deg]", "t_settle", "peak|u|[V]", "u(T)[V]", "paper u", "mu*", "SPR margin"],

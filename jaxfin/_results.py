@@ -1,0 +1,273 @@
+"""`jaxfin.load(DIR)`: read any output directory back into a typed result (numpy arrays).
+
+The kind of a directory is the `command` of its job marker (`.jaxfin-job.json`, written by
+`jaxfin._io.prepare_out_dir`), or, for directories written before markers, guessed from
+its files. JSON `null` is read back as NaN where a number is expected (a time never
+reached, a non-finite value: see `jaxfin._io`). pandas is optional: `.to_pandas()` imports it
+and raises an `ImportError` that says so when it is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._io import read_job_marker
+from ._metrics import SCALAR_METRICS
+
+
+def _pandas():
+    try:
+        import pandas
+    except ImportError:
+        raise ImportError("to_pandas() needs pandas, an optional dependency: pip install pandas") from None
+    return pandas
+
+
+def _num(v: Any) -> float:
+    """A JSON number or null (→ NaN)."""
+    return float("nan") if v is None else float(v)
+
+
+def _metrics(d: dict) -> dict[str, Any]:
+    out = {k: _num(d.get(k)) for k in SCALAR_METRICS if k != "settled"}
+    out["settled"] = bool(d.get("settled", False))
+    out["peak_modal"] = np.asarray([_num(v) for v in d.get("peak_modal", [])], dtype=float)
+    return out
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{str(path)!r} is missing: the directory is not a complete jaxfin output") from None
+
+
+@dataclass(frozen=True)
+class SimulateOutput:
+    """`jaxfin simulate`: `trajectory` {name: array} (see `jaxfin simulate --help`, SI),
+    `metrics` {name: float, `settled`: bool, `peak_modal`: array}, `solver_ok`,
+    `solver_result`, `num_steps`, `mu_star`, `spr_margin`, `spr_ok`, `scenario` (dict)."""
+
+    path: Path
+    trajectory: dict[str, np.ndarray]
+    metrics: dict[str, Any]
+    solver_ok: bool
+    solver_result: str
+    num_steps: int
+    mu_star: float
+    spr_margin: float
+    spr_ok: bool
+    scenario: dict = field(repr=False)
+    kind: str = "simulate"
+
+    def to_pandas(self):
+        """The trajectory, one row per saved instant (`nu_1..3`, `eta_1..`, `eta_dot_1..`)."""
+        cols = {}
+        for k, v in self.trajectory.items():
+            if v.ndim == 1:
+                cols[k] = v
+            else:
+                cols.update({f"{k}_{i + 1}": v[:, i] for i in range(v.shape[1])})
+        return _pandas().DataFrame(cols)
+
+
+@dataclass(frozen=True)
+class CaseTable:
+    """`jaxfin reproduce` and `jaxfin compare`: one row per case (α) or law.
+
+    `names` (n,) the case labels; `columns` {name: (n,) array} (metrics and case facts,
+    NaN for null); `metrics` [{...}] per row as in `SimulateOutput.metrics`; `raw` the JSON."""
+
+    path: Path
+    kind: str
+    names: list[str]
+    columns: dict[str, np.ndarray]
+    metrics: list[dict]
+    raw: dict = field(repr=False)
+
+    def to_pandas(self):
+        return _pandas().DataFrame(self.columns, index=self.names)
+
+
+@dataclass(frozen=True)
+class TuneOutput:
+    """`jaxfin tune`: `loss_per_step` (K,), `initial` / `tuned` gains (μ, Γ as arrays),
+    `validation` (the JSON's dict, null → NaN), `raw` the whole `tune.json`."""
+
+    path: Path
+    loss_per_step: np.ndarray
+    initial: dict
+    tuned: dict
+    validation: dict
+    raw: dict = field(repr=False)
+    kind: str = "tune"
+
+    def to_pandas(self):
+        """One row per optimizer step: loss, penalty, failed samples, μ."""
+        r = self.raw
+        mu = [g.get("mu") for g in r.get("gains_per_step", [])]
+        return _pandas().DataFrame(
+            {
+                "loss": self.loss_per_step,
+                "penalty": np.asarray([_num(v) for v in r.get("penalty_per_step", [])], dtype=float),
+                "failed": np.asarray(r.get("failed_per_step", []), dtype=int),
+                "mu": np.asarray([_num(v) for v in mu], dtype=float),
+            }
+        )
+
+
+def _nulls_to_nan(x):
+    if isinstance(x, dict):
+        return {k: _nulls_to_nan(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_nulls_to_nan(v) for v in x]
+    return float("nan") if x is None else x
+
+
+def _gains(d: dict) -> dict:
+    return {k: (np.asarray(v, dtype=float) if isinstance(v, list) else v) for k, v in _nulls_to_nan(d).items()}
+
+
+def _load_simulate(p: Path) -> SimulateOutput:
+    data = _read_json(p / "metrics.json")
+    with np.load(p / "trajectory.npz", allow_pickle=False) as z:
+        traj = {k: z[k] for k in z.files}
+    return SimulateOutput(
+        path=p,
+        trajectory=traj,
+        metrics=_metrics(data["metrics"]),
+        solver_ok=bool(data["solver_ok"]),
+        solver_result=str(data["solver_result"]),
+        num_steps=int(data["num_steps"]),
+        mu_star=_num(data["mu_star"]),
+        spr_margin=_num(data["spr_margin"]),
+        spr_ok=bool(data["spr_ok"]),
+        scenario=data["scenario"],
+    )
+
+
+def _table(p: Path, kind: str, names: list[str], rows: list[dict], metrics: list[dict], raw: dict) -> CaseTable:
+    cols: dict[str, np.ndarray] = {}
+    for key in rows[0] if rows else []:
+        cols[key] = np.asarray([r[key] for r in rows])
+    for key in (k for k in SCALAR_METRICS):
+        cols[key] = np.asarray([m[key] for m in metrics])
+    return CaseTable(path=p, kind=kind, names=names, columns=cols, metrics=metrics, raw=raw)
+
+
+def _load_reproduce(p: Path) -> CaseTable:
+    raw = _read_json(p / "summary.json")
+    cases = raw["cases"]
+    facts = ("alpha_deg", "mu_star", "spr_margin", "spr_ok", "solver_ok", "num_steps")
+    rows = [{k: (_num(c[k]) if k not in ("spr_ok", "solver_ok") else bool(c[k])) for k in facts} for c in cases]
+    return _table(p, "reproduce", [f"alpha {c['alpha_deg']:+g}" for c in cases], rows, [_metrics(c["metrics"]) for c in cases], raw)
+
+
+def _load_compare(p: Path) -> CaseTable:
+    raw = _read_json(p / "compare.json")
+    laws = raw["laws"]
+    rows = [{"solver_ok": bool(v["solver_ok"]), "num_steps": int(v["num_steps"])} for v in laws.values()]
+    return _table(p, "compare", list(laws), rows, [_metrics(v["metrics"]) for v in laws.values()], raw)
+
+
+def _load_tune(p: Path) -> TuneOutput:
+    raw = _read_json(p / "tune.json")
+    return TuneOutput(
+        path=p,
+        loss_per_step=np.asarray([_num(v) for v in raw["loss_per_step"]], dtype=float),
+        initial=_gains(raw["initial"]),
+        tuned=_gains(raw["tuned"]),
+        validation=_nulls_to_nan(raw["validation"]),
+        raw=raw,
+    )
+
+
+def _load_sweep(p: Path):
+    """The `SweepResult` of a finished sweep directory, from its verified chunks (so θ(t),
+    u(t) come back too, with or without trajectories.npz)."""
+    from ._metrics import SCALAR_METRICS as metric_names
+    from ._sweep import INVALID, SweepResult, _chunk_path, _read_chunk
+
+    manifest = _read_json(p / "manifest.json")
+    h, n, c = manifest["config_hash"], int(manifest["n_samples"]), int(manifest["chunk_size"])
+    chunks = []
+    for k in range(int(manifest["n_chunks"])):
+        idx = np.arange(k * c, min((k + 1) * c, n), dtype=np.int64)
+        expected = np.concatenate([[-1], idx]) if k == 0 else idx
+        arrays = _read_chunk(_chunk_path(p, k), h, expected)
+        if arrays is None:
+            raise ValueError(
+                f"{str(_chunk_path(p, k))!r} is missing or corrupt: finish the sweep with `jaxfin sweep --resume --out {p}`"
+            )
+        chunks.append(arrays)
+    nominal = {k: v[0] for k, v in chunks[0].items()}
+    chunks[0] = {k: v[1:] for k, v in chunks[0].items()}
+    table = {k: np.concatenate([ch[k] for ch in chunks]) for k in chunks[0]}
+    names = [k[2:] for k in table if k.startswith("p:")]
+    status = table["status"].astype(np.int8)
+    T = float(manifest["config"]["scenario"]["simulation"]["T"])
+    split = lambda row, prefix: {k[2:]: row[k] for k in row if k.startswith(prefix)}
+    return SweepResult(
+        index=table["index"],
+        params={k: table[f"p:{k}"] for k in names},
+        metrics={k: table[f"m:{k}"] for k in metric_names},
+        mu_star=np.where(status == INVALID, np.nan, table["mu_star"]),
+        spr_margin=np.where(status == INVALID, np.nan, table["spr_margin"]),
+        spr_ok=table["spr_ok"].astype(bool),
+        status=status,
+        num_steps=table["num_steps"],
+        t=np.linspace(0.0, T, int(manifest["n_traj"])),
+        theta=table["theta"],
+        u=table["u"],
+        nominal={
+            "params": {k: nominal[f"p:{k}"] for k in names},
+            "metrics": split(nominal, "m:"),
+            **{k: nominal[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "theta", "u")},
+        },
+        config_hash=h,
+        seed=int(manifest["seed"]),
+    )
+
+
+_LOADERS = {
+    "simulate": _load_simulate,
+    "reproduce": _load_reproduce,
+    "compare": _load_compare,
+    "tune": _load_tune,
+    "sweep": _load_sweep,
+}
+# Directories without a marker: the file that identifies each kind.
+_SIGNATURES = (("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
+               ("metrics.json", "simulate"), ("summary.json", "reproduce"))
+
+
+def load(path: str | os.PathLike):
+    """Read a jaxfin output directory (reproduce, simulate, compare, sweep or tune).
+
+    **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
+    `jaxfin.SweepResult`; each has `.to_pandas()` (pandas optional).
+
+    **Raises:** `FileNotFoundError` / `NotADirectoryError` for the path, `ValueError` for a
+    directory that is not a jaxfin output (or an unfinished sweep).
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"output directory {str(p)!r} does not exist")
+    if not p.is_dir():
+        raise NotADirectoryError(f"{str(p)!r} is not a directory: give a jaxfin output directory")
+    marker = read_job_marker(p)
+    kind = marker.get("command") if marker else None
+    if kind not in _LOADERS:
+        kind = next((k for f, k in _SIGNATURES if (p / f).exists()), None)
+    if kind is None:
+        raise ValueError(f"{str(p)!r} is not a jaxfin output directory (no {', '.join(f for f, _ in _SIGNATURES)})")
+    return _LOADERS[kind](p)
+
+
+__all__ = ["load", "SimulateOutput", "CaseTable", "TuneOutput"]

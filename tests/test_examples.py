@@ -1,0 +1,216 @@
+"""The gallery and the README run: every example file's first-line command, every Python
+snippet of the README and every `jaxfin …` command the README quotes, each in a short form.
+
+Everything runs in this one process through `jaxfin._cli.main`, with one short horizon
+(`--T`) for all scenario commands, so that examples whose scenarios differ only in array
+values share one compiled solve. The short forms are explicit (`SHORT`, `README_SHORT`): a
+README edit that they no longer match fails the test instead of running the long form.
+"""
+
+import csv
+import json
+import math
+import re
+import shlex
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxfin
+from jaxfin._cli import main
+from jaxfin._io import JOB_MARKER
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+README = (ROOT / "README.md").read_text()
+T_SHORT = "0.3"
+# Flags appended to each command (argparse: the last value wins), per subcommand.
+SHORT = {
+    "simulate": ["--T", T_SHORT],
+    "compare": ["--T", T_SHORT],
+    "reproduce": [],
+    "modal": [],
+    "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
+    "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
+}
+
+
+def first_line_command(path: Path) -> list[str]:
+    line = path.read_text().splitlines()[0]
+    assert line.startswith("# jaxfin "), f"{path.name}: the first line must be '# jaxfin COMMAND …', got {line!r}"
+    return shlex.split(line[2:])[1:]
+
+
+def short_form(argv: list[str], out: Path) -> list[str]:
+    argv = list(argv)
+    if "--out" in argv:
+        i = argv.index("--out")
+        argv[i + 1] = str(out)
+    elif argv[0] not in ("modal",):
+        argv += ["--out", str(out)]
+    if argv[0] == "reproduce":
+        argv += ["--T", T_SHORT]
+    return argv + SHORT[argv[0]]
+
+
+def run_cli(argv, capsys):
+    rc = main(argv)
+    captured = capsys.readouterr()
+    assert rc == 0, f"jaxfin {' '.join(argv)} → exit {rc}\n{captured.out}\n{captured.err}"
+    return captured
+
+
+@pytest.fixture(autouse=True)
+def _workdir(tmp_path, monkeypatch):
+    """A fresh working directory whose examples/ is the repository's: the commands name
+    examples/… relatively, and whatever they write stays out of the repository."""
+    (tmp_path / "examples").symlink_to(ROOT / "examples")
+    monkeypatch.chdir(tmp_path)
+
+
+def test_every_example_names_its_command():
+    assert len(EXAMPLES) >= 15
+    for p in EXAMPLES:
+        argv = first_line_command(p)
+        assert argv[0] in SHORT and argv[argv.index("--config") + 1] == f"examples/{p.name}", p.name
+
+
+def strict_json(path: Path):
+    def reject(name):
+        raise ValueError(f"{path.name}: non-strict JSON constant {name}")
+
+    return json.loads(path.read_text(), parse_constant=reject)
+
+
+def check_files(out: Path, command: str):
+    """Strict JSON, mode 0644 and the job marker, for every file a command wrote."""
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert files
+    for p in files:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644, (p.name, oct(p.stat().st_mode))
+        if p.suffix == ".json":
+            strict_json(p)
+    assert strict_json(out / JOB_MARKER)["command"] == command
+
+
+def nan_equal(a, b) -> bool:
+    return np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float), equal_nan=True)
+
+
+def null_to_nan(v):
+    return math.nan if v is None else v
+
+
+def check_load_round_trip(out: Path, argv: list[str]):
+    """`jaxfin.load(out)` gives back what the command computed and wrote."""
+    r = jaxfin.load(out)
+    command = argv[0]
+    if command == "simulate":
+        sc = jaxfin.load_scenario(argv[argv.index("--config") + 1], note=lambda m: None)
+        sc = jaxfin._cli._common.with_horizon(sc, float(T_SHORT))
+        sol = jaxfin.simulate(sc)  # compiled already by the command: cached
+        for k in ("t", "theta", "u", "nu", "eta"):
+            assert np.array_equal(r.trajectory[k], np.asarray(getattr(sol, k))), k
+        m = jaxfin.compute_metrics(sol)
+        for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta"):
+            assert nan_equal(r.metrics[k], getattr(m, k)), k
+        assert r.metrics["settled"] == bool(m.settled) and r.solver_ok == bool(sol.ok)
+    elif command == "compare":
+        data = strict_json(out / "compare.json")["laws"]
+        assert r.names == list(data)
+        assert nan_equal(r.columns["iae_theta"], [null_to_nan(v["metrics"]["iae_theta"]) for v in data.values()])
+    elif command == "sweep":
+        rows = list(csv.DictReader((out / "samples.csv").open()))
+        assert r.n_samples == len(rows)
+        assert nan_equal(r.metrics["peak_voltage"], [float(x["peak_voltage"]) for x in rows])
+        assert list(r.status_names) == [x["status"] for x in rows]
+        summary = strict_json(out / "summary.json")
+        assert json.loads(json.dumps(r.summary(), allow_nan=False)) == summary
+    elif command == "tune":
+        data = strict_json(out / "tune.json")
+        assert nan_equal(r.loss_per_step, [null_to_nan(v) for v in data["loss_per_step"]])
+        assert r.tuned["mu"] == data["tuned"]["mu"]
+    elif command == "reproduce":
+        data = strict_json(out / "summary.json")["cases"]
+        assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_example_runs(path, tmp_path, capsys):
+    argv = short_form(first_line_command(path), tmp_path / "out")
+    run_cli(argv, capsys)
+    check_files(tmp_path / "out", argv[0])
+    check_load_round_trip(tmp_path / "out", argv)
+
+
+def test_gallery_table_lists_every_example():
+    for p in EXAMPLES:
+        assert f"examples/{p.name}" in README, f"README gallery does not list {p.name}"
+
+
+# ---------------------------------------------------------------------------------------
+# README
+
+
+def python_snippets() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README, flags=re.S)
+
+
+# Short forms of the README's Python snippets: (what the README says, what the test runs).
+README_SHORT = [
+    ("n_samples=1000", "n_samples=4"),
+    ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=31)"),
+]
+
+
+def test_readme_python_snippets_run(capsys):
+    # The README's first command (`jaxfin reproduce`, short form) made jaxfin-out/reproduce,
+    # which a snippet loads.
+    run_cli(["reproduce", "--T", T_SHORT], capsys)
+    snippets = python_snippets()
+    assert len(snippets) >= 2
+    for old, new in README_SHORT:
+        assert any(old in s for s in snippets), f"README no longer contains {old!r}: update README_SHORT"
+    for s in snippets:
+        for old, new in README_SHORT:
+            s = s.replace(old, new)
+        exec(compile(s, "README.md", "exec"), {"__name__": "readme_snippet"})  # each in a fresh namespace
+
+
+def readme_commands() -> list[str]:
+    """Every `jaxfin …` command line of the README: lines of shell blocks and inline code
+    spans, except synopses with placeholders ([…], DIR, FILE, COMMAND)."""
+    cmds = []
+    for block in re.findall(r"```(?:bash|sh|)\n(.*?)```", README, flags=re.S):
+        for line in block.splitlines():
+            line = line.split("#")[0].strip()
+            for part in line.split("&&"):
+                part = part.strip()
+                if part.startswith("jaxfin "):
+                    cmds.append(part)
+    cmds += re.findall(r"`(jaxfin [^`]*)`", README)
+    placeholder = re.compile(r"\[|…|\bDIR\b|FILE|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
+    return sorted({c for c in cmds if not placeholder.search(c)})
+
+
+def test_readme_commands_run(tmp_path, capsys):
+    cmds = readme_commands()
+    assert any(c.startswith("jaxfin reproduce") for c in cmds) and any(c.startswith("jaxfin sweep") for c in cmds)
+    for k, c in enumerate(cmds):
+        argv = shlex.split(c)[1:]
+        if argv[0] == "--help" or "--help" in argv:
+            with pytest.raises(SystemExit) as e:
+                main(argv)
+            assert e.value.code == 0
+            capsys.readouterr()
+            continue
+        out = tmp_path / f"c{k}"
+        if "--resume" in argv:  # resume the run the previous command made
+            out = tmp_path / f"c{k - 1}"
+        argv = short_form(argv, out)
+        run_cli(argv, capsys)
+        if argv[0] != "modal":
+            check_files(out, argv[0])
+            check_load_round_trip(out, argv)
