@@ -10,6 +10,8 @@ import math
 import stat
 import warnings
 
+import equinox as eqx
+import jax
 import numpy as np
 import pytest
 
@@ -254,7 +256,9 @@ def test_solver_key_and_toml_round_trip(tmp_path):
     p = tmp_path / "back.toml"
     p.write_text(scenario_to_toml(sc))
     back = read_scenario(p)
-    assert tree_allclose(back, sc, rtol=1e-14, atol=0)  # degrees ↔ radians: rounding only
+    arrays = lambda x: eqx.filter(x, eqx.is_array)
+    assert jax.tree.structure(back) == jax.tree.structure(sc)  # same options, solver, statics
+    assert tree_allclose(arrays(back), arrays(sc), rtol=1e-14, atol=0)  # degrees ↔ radians: rounding only
     assert back.options == sc.options
 
 
