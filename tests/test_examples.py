@@ -160,7 +160,8 @@ def python_snippets() -> list[str]:
 
 # Short forms of the README's Python snippets: (what the README says, what the test runs).
 README_SHORT = [
-    ("n_samples=1000", "n_samples=4"),
+    # the short form of the sweep example (test_example_runs): the same compiled batch
+    ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
     ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=31)"),
 ]
 
@@ -180,26 +181,40 @@ def test_readme_python_snippets_run(capsys):
 
 
 def readme_commands() -> list[str]:
-    """Every `jaxfin …` command line of the README: lines of shell blocks and inline code
-    spans, except synopses with placeholders ([…], DIR, FILE, COMMAND)."""
-    cmds = []
-    for block in re.findall(r"```(?:bash|sh|)\n(.*?)```", README, flags=re.S):
-        for line in block.splitlines():
-            line = line.split("#")[0].strip()
-            for part in line.split("&&"):
-                part = part.strip()
-                if part.startswith("jaxfin "):
-                    cmds.append(part)
-    cmds += re.findall(r"`(jaxfin [^`]*)`", README)
+    """Every `jaxfin …` command of the README: the lines of its shell blocks, and the inline
+    code spans that carry a flag; synopses with placeholders ([…], DIR, FILE, COMMAND) are
+    left out."""
+    cmds, fence = [], None
+    for line in README.splitlines():
+        if line.startswith("```"):
+            fence = line[3:].strip() if fence is None else None
+            continue
+        if fence in ("bash", "sh", ""):
+            for part in line.split("#")[0].split("&&"):
+                if part.strip().startswith("jaxfin "):
+                    cmds.append(part.strip())
+    cmds += [c for c in re.findall(r"`(jaxfin [^`]*)`", README) if "--" in c]
     placeholder = re.compile(r"\[|…|\bDIR\b|FILE|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
     return sorted({c for c in cmds if not placeholder.search(c)})
+
+
+def without_out(argv: list[str]) -> tuple[str, ...]:
+    if "--out" in argv:
+        i = argv.index("--out")
+        argv = argv[:i] + argv[i + 2 :]
+    return tuple(argv)
 
 
 def test_readme_commands_run(tmp_path, capsys):
     cmds = readme_commands()
     assert any(c.startswith("jaxfin reproduce") for c in cmds) and any(c.startswith("jaxfin sweep") for c in cmds)
+    # A README command that is an example's own command (up to --out) is run by
+    # test_example_runs already; it is not compiled and run a second time here.
+    examples = {without_out(first_line_command(p)) for p in EXAMPLES}
     for k, c in enumerate(cmds):
         argv = shlex.split(c)[1:]
+        if without_out(argv) in examples:
+            continue
         if argv[0] == "--help" or "--help" in argv:
             with pytest.raises(SystemExit) as e:
                 main(argv)

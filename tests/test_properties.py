@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import jaxfin
-from jaxfin._metrics import SCALAR_METRICS, compute_metrics
+from jaxfin._metrics import NOT_REACHED_NAN, SCALAR_METRICS, compute_metrics
 
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -53,8 +53,15 @@ def test_metrics_finite_for_every_stable_plant(E_b, zeta, h_p, J_f, p_a, m_a0, m
     sol = jaxfin.simulate(sc)
     assert bool(sol.ok), sol.result
     m = compute_metrics(sol)
-    bad = {k: float(getattr(m, k)) for k in SCALAR_METRICS if not math.isfinite(float(getattr(m, k)))}
+    # Every metric is finite, except the times of events not reached within T, which are NaN
+    # exactly when they are not reached (checked here against the rule, on the saved θ).
+    bad = {k: float(getattr(m, k)) for k in SCALAR_METRICS if k not in NOT_REACHED_NAN and not math.isfinite(float(getattr(m, k)))}
     assert not bad, bad
+    th, cmd = np.asarray(sol.theta), float(sol.theta_cmd)
+    settled = abs(th[-1] - cmd) <= 0.02 * abs(cmd)
+    assert bool(m.settled) == settled and math.isfinite(float(m.settling_time)) == settled
+    reached_90 = np.any(np.sign(cmd) * th / abs(cmd) >= 0.9)
+    assert math.isfinite(float(m.rise_time)) == bool(reached_90)
     assert np.all(np.isfinite(np.asarray(sol.theta))) and np.all(np.isfinite(np.asarray(sol.u)))
 
 

@@ -105,7 +105,9 @@ def _outputs(setup, tmp_path):
     for name in ("before", "after"):
         v = data["validation"][name]
         for m in ("ise_theta", "settling_time", "peak_voltage"):
-            assert set(v[m]) == {"mean", "p95"}
+            assert set(v[m]) in ({"mean", "p95"}, {"mean", "p95", "n_not_reached"})
+        # T = 1 s: no sample settles; the statistics say so instead of averaging T.
+        assert v["settling_time"]["mean"] is None and v["settling_time"]["n_not_reached"] == v["n"] - v["n_failed"]
     assert (tmp_path / "tuning.png").stat().st_size > 10_000
     assert "gradient/forward" in report(r)
 

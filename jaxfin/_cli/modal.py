@@ -22,11 +22,11 @@ def run(args) -> int:
 
     import numpy as np
 
-    from .._io import load_scenario
+    from .._io import read_scenario
     from .._modal import warn_if_unsafe
     from .._scenario import Scenario
 
-    sc = load_scenario(args.config)[0] if args.config else Scenario.paper()
+    sc = read_scenario(args.config) if args.config else Scenario.paper()  # any file kind: its scenario part
     sec = sc.beam.section()
     modal = sc.modal()
     cert = sc.spr()
