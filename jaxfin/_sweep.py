@@ -372,10 +372,10 @@ def _summary(r: SweepResult) -> dict:
         "spr_margin": _stats(r.spr_margin[r.status < UNSTABLE]),
         "parameters": {k: _stats(v) for k, v in r.params.items()},
         "nominal": {
-            "params": {k: float(v) for k, v in r.nominal["params"].items()},
+            "params": {k: _json_float(v) for k, v in r.nominal["params"].items()},
             "metrics": {k: _json_float(v) for k, v in r.nominal["metrics"].items()},
-            "mu_star": float(r.nominal["mu_star"]),
-            "spr_margin": float(r.nominal["spr_margin"]),
+            "mu_star": _json_float(r.nominal["mu_star"]),
+            "spr_margin": _json_float(r.nominal["spr_margin"]),
             "spr_ok": bool(r.nominal["spr_ok"]),
             "status": STATUS[int(r.nominal["status"])],
         },

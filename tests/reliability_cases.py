@@ -87,7 +87,7 @@ BAD_INPUTS: list[tuple[str, str, str | None, tuple[str, ...], str]] = [
     ("tune margin", "tune", "[tune]\nspr_margin = 1.5\n", (), r"tune\.spr_margin = 1\.5"),
     ("tune objective", "tune", '[tune]\nobjective = "speed"\n', (), r"tune\.objective = 'speed'"),
     ("tune steps str", "tune", '[tune]\nsteps = "many"\n', (), r"tune\.steps = 'many'"),
-    ("tune --n-samples -1", "tune", "[tune]\n", ("--n-samples", "-1"), r"tune\.n_samples = -1"),
+    ("tune --n-samples -1", "tune", "[tune]\n", ("--n-samples", "-1"), r"--n-samples: -1 is invalid"),
     # command-line flags
     ("--alpha nan", "reproduce", None, ("--alpha", "-10", "nan"), r"--alpha = nan \(in \[-10\.\s+nan\]\) is invalid"),
     ("--alpha x", "reproduce", None, ("--alpha", "x"), r"--alpha: invalid float value: 'x'"),

@@ -108,7 +108,8 @@ def check_load_round_trip(out: Path, argv: list[str]):
     r = jaxfin.load(out)
     command = argv[0]
     if command == "simulate":
-        sc = jaxfin.load_scenario(argv[argv.index("--config") + 1], note=lambda m: None)
+        cfg = argv[argv.index("--config") + 1] if "--config" in argv else None
+        sc = jaxfin.load_scenario(cfg, note=lambda m: None) if cfg else jaxfin.Scenario.paper()
         sc = jaxfin._cli._common.with_horizon(sc, float(T_SHORT))
         sol = jaxfin.simulate(sc)  # compiled already by the command: cached
         for k in ("t", "theta", "u", "nu", "eta"):
