@@ -553,8 +553,9 @@ def plot_histograms(r: SweepResult, title: str = "") -> bytes:
             if k in NOT_REACHED_NAN:
                 n_nr = int(np.sum(sel & np.isnan(x)))
                 if n_nr:
-                    ax.set_title(f"{n_nr} finished sample(s) never settle within T (not shown)", fontsize=8)
-            ax.legend(loc="best")
+                    ax.set_title(f"{n_nr} finished sample(s) never reach it within T (not shown)", fontsize=8)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="best")
         n_bad = int(np.sum(~sel))
         fig.suptitle((title + ": " if title else "") + f"{int(sel.sum())} finished samples ({n_bad} excluded: unstable/failed/invalid)")
         data = _png_bytes(fig)

@@ -293,3 +293,11 @@ def test_to_pandas_is_optional(short_config, tmp_path, capsys):
     else:
         df = r.to_pandas()
         assert list(df["theta"]) == list(r.trajectory["theta"]) and "nu_3" in df
+
+
+def test_simulate_accepts_a_sweep_file(tmp_path, capsys):
+    f = tmp_path / "sweep.toml"
+    f.write_text(SHORT + '[uncertain]\nzeta = { dist = "uniform", low = 0.003, high = 0.008 }\n')
+    rc, stdout, err = run(["simulate", "--config", f, "--out", tmp_path / "o"], capsys)
+    assert rc == 0, err
+    assert "ignoring [uncertain]" in err and "θ(T)" in stdout
