@@ -238,14 +238,15 @@ def check_plausible(sc: Scenario) -> None:
     Only concrete values are checked (never inside jit/vmap).
     """
     b, c = sc.beam, sc.controller
-    alphas = [float(sc.alpha_deg)]
+    alphas = [("aero.alpha_deg", float(sc.alpha_deg))]
     if sc.maneuver is not None:
-        alphas += [float(a) for a in np.asarray(sc.maneuver.alpha_deg)]
-    worst = max(alphas, key=abs)
+        alphas += [("aero.alpha_schedule_deg value", float(a)) for a in np.asarray(sc.maneuver.alpha_deg)]
+    where, worst = max(alphas, key=lambda kv: abs(kv[1]))
     if abs(worst) > AERO_DATA_ALPHA_DEG:
+        p_a = float(np.polyval(np.asarray(sc.aero_poly.p_coeffs)[::-1], worst))
         warn(
-            f"aero.alpha_deg = {worst:g}° is beyond the aerodynamic data (CFD points at ±{AERO_DATA_ALPHA_DEG:g}°): "
-            f"m_a0 and p_a are extrapolated from them (p_a({worst:g}°) = {float(np.polyval(np.asarray(sc.aero_poly.p_coeffs)[::-1], worst)):.4g} N·m/rad)"
+            f"{where} = {worst:g}° is beyond the aerodynamic data (CFD points at ±{AERO_DATA_ALPHA_DEG:g}°): "
+            f"m_a0 and p_a are extrapolated from them (p_a({worst:g}°) = {p_a:.4g} N·m/rad)"
         )
     L = float(b.L)
     for name, default in (("h_b", 0.5e-3), ("h_p", 0.127e-3)):

@@ -218,7 +218,7 @@ def test_tune_steps_must_be_at_least_one(capsys):
     "table, words",
     [
         ({"aero": {"alpha_deg": 45.0}}, ["aero.alpha_deg = 45", "±10"]),
-        ({"aero": {"alpha_schedule_deg": [[0.0, -10.0], [1.0, 20.0]]}}, ["aero.alpha_deg = 20", "±10"]),
+        ({"aero": {"alpha_schedule_deg": [[0.0, -10.0], [1.0, 20.0]]}}, ["aero.alpha_schedule_deg value = 20", "±10"]),
         ({"beam": {"h_p": 0.127}}, ["beam.h_p = 0.127 m", "L = 0.14 m", "mm"]),
         ({"beam": {"h_p": 0.002}}, ["beam.h_p = 0.002 m", "2 mm"]),
         ({"command": {"theta_cmd_deg": 50.0}}, ["θ_cmd = 50", "small-angle"]),
