@@ -9,8 +9,9 @@ from pathlib import Path
 OUT_ROOT = "jaxfin-out"
 
 
-def add_out(p: argparse.ArgumentParser, command: str) -> None:
-    default = f"{OUT_ROOT}/{command}"
+def add_out(p: argparse.ArgumentParser, command: str | None = None, *, default: str | None = None) -> None:
+    """`--out` (default jaxfin-out/COMMAND) and `--force`. (`default=` alone: the old form.)"""
+    default = default or f"{OUT_ROOT}/{command or ''}".rstrip("/")
     p.add_argument("--out", default=default, metavar="DIR",
                    help=f"output directory (default: {default}); a non-empty directory that another job made is "
                    "refused unless --force")
@@ -47,10 +48,15 @@ def print_table(rows: list[list[str]], header: list[str]) -> None:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
 
 
-def out_dir(args, command: str) -> Path:
-    """Make and mark the output directory of this job (`jaxfin._io.prepare_out_dir`)."""
-    from .._io import prepare_out_dir
+def out_dir(args, command: str | None = None) -> Path:
+    """Make and mark the output directory of this job (`jaxfin._io.prepare_out_dir`).
 
+    Given a path instead of the parsed arguments (the old form), only checks that it can be
+    written: a command still calling it so is not protected against overwriting."""
+    from .._io import ensure_writable_dir, prepare_out_dir
+
+    if isinstance(args, (str, Path)):
+        return ensure_writable_dir(args)
     return prepare_out_dir(args.out, command=command, config=getattr(args, "config", None), force=args.force)
 
 
