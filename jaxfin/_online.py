@@ -249,6 +249,7 @@ class MetricsObserver(AbstractObserver):
         settled = ~st.outside_end
         return Metrics(
             settling_time=jnp.where(settled, st.t_exit, jnp.nan),
+            settled=settled,
             rise_time=st.t_rise90 - st.t_rise10,
             overshoot=jnp.maximum(st.frac_max - 1.0, 0.0) * 100.0,
             theta_6s_deg=jnp.rad2deg(st.theta_6s),
@@ -335,7 +336,8 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
     theta_f = jnp.where(done, st.theta_c[-1], jnp.nan)
     m = obs.metrics(st, theta_f)
     # A failed solve has no metrics: NaN everywhere (the result code says why).
-    m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), m)
+    m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), eqx.tree_at(lambda q: q.settled, m, replace=jnp.asarray(0.0)))
+    m = eqx.tree_at(lambda q: q.settled, m, obs.metrics(st, theta_f).settled & done)
     return OnlineResult(
         metrics=m,
         t=jnp.asarray(ts_c),

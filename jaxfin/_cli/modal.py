@@ -10,7 +10,7 @@ def add_parser(sub):
         "modal",
         help="modal frequencies, c0*b1 and the SPR certificate of a scenario",
         description="Print EI, rhoA, c, the modal frequencies ω_i, c0_i*b1_i, μ* = min 2ζ_iω_i and the SPR verdict "
-        "(MODEL.md §4-5). Without --config, the paper's case at α = −10°.",
+        "(docs/model.md §4-5). Without --config, the paper's case at α = −10°.",
     )
     add_config(p, required=False)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -22,11 +22,11 @@ def run(args) -> int:
 
     import numpy as np
 
-    from .._io import load_scenario
+    from .._io import read_scenario
     from .._modal import warn_if_unsafe
     from .._scenario import Scenario
 
-    sc = load_scenario(args.config)[0] if args.config else Scenario.paper()
+    sc = read_scenario(args.config) if args.config else Scenario.paper()  # any file kind: its scenario part
     sec = sc.beam.section()
     modal = sc.modal()
     cert = sc.spr()
