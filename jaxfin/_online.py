@@ -245,9 +245,11 @@ class MetricsObserver(AbstractObserver):
             u_c = eqxi.buffer_at_set(u_c, kc, u_s, pred=inside)
         return eqx.tree_at(lambda m: (m.theta_c, m.u_c), new, (theta_c, u_c))
 
-    def metrics(self, st: MetricsState, theta_final) -> Metrics:
+    def metrics(self, st: MetricsState, theta_final, done) -> Metrics:
+        """The `Metrics` at the end of the run; a failed solve (`done` False) has none: NaN
+        everywhere, `settled` False (the result code says why)."""
         settled = ~st.outside_end
-        return Metrics(
+        m = Metrics(
             settling_time=jnp.where(settled, st.t_exit, jnp.nan),
             settled=settled,
             rise_time=st.t_rise90 - st.t_rise10,
@@ -265,6 +267,8 @@ class MetricsObserver(AbstractObserver):
             time_saturated=st.time_saturated,
             peak_modal=st.peak_modal,
         )
+        m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), eqx.tree_at(lambda q: q.settled, m, jnp.nan))
+        return eqx.tree_at(lambda q: q.settled, m, settled & done)
 
 
 def _lagrange(i, s):
@@ -333,11 +337,8 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
     y0 = cl.init()
     st, result, n_acc, n_rej = solver.observe(cl, y0, 0.0, T, obs, rtol=rtol, atol=atol, max_steps=opts.max_steps)
     done = result == diffrax.RESULTS.successful
-    theta_f = jnp.where(done, st.theta_c[-1], jnp.nan)
-    m = obs.metrics(st, theta_f)
-    # A failed solve has no metrics: NaN everywhere (the result code says why).
-    m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), eqx.tree_at(lambda q: q.settled, m, replace=jnp.asarray(0.0)))
-    m = eqx.tree_at(lambda q: q.settled, m, obs.metrics(st, theta_f).settled & done)
+    m = obs.metrics(st, st.theta_c[-1], done)
+
     return OnlineResult(
         metrics=m,
         t=jnp.asarray(ts_c),
