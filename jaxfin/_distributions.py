@@ -119,6 +119,29 @@ class Distribution(eqx.Module):
         z = jax.random.truncated_normal(key, a, b, dtype=jnp.float64)
         return jnp.clip(self.loc + self.scale * z, self.low, self.high)
 
+    def icdf(self, u) -> Float[Array, "..."]:
+        """The inverse CDF (quantile function) at probabilities `u` ∈ (0, 1), elementwise.
+
+        Maps uniform variates to this distribution (the Saltelli designs of
+        `jaxfin.sensitivity` sample that way). Truncnormal: Φ⁻¹(Φ(a) + u·(Φ(b) − Φ(a))),
+        evaluated on the side of the mean where the tail probabilities are not rounded to 1.
+        """
+        u = jnp.asarray(u, dtype=jnp.float64)
+        if self.kind == "uniform":
+            return self.loc + self.scale * u
+        if self.kind == "normal":
+            return self.loc + self.scale * jax.scipy.special.ndtri(u)
+        if self.kind == "lognormal":
+            return jnp.exp(self.loc + self.scale * jax.scipy.special.ndtri(u))
+        a = (self.low - self.loc) / self.scale
+        b = (self.high - self.loc) / self.scale
+        ndtr, ndtri = jax.scipy.special.ndtr, jax.scipy.special.ndtri
+        if a > -b:  # interval mostly above the mean: use the upper tail, Φ(−x) = 1 − Φ(x)
+            z = -ndtri(ndtr(-a) - u * (ndtr(-a) - ndtr(-b)))
+        else:
+            z = ndtri(ndtr(a) + u * (ndtr(b) - ndtr(a)))
+        return jnp.clip(self.loc + self.scale * z, self.low, self.high)
+
     def moments(self) -> tuple[float, float]:
         """Analytic (mean, std) of the distribution (for checks and reports)."""
         if self.kind == "uniform":

@@ -98,3 +98,24 @@ def test_bad_entries(table, exc, match):
 def test_normal_outside_range_warns():
     with pytest.warns(jaxfin.JaxfinWarning, match="outside the valid range of zeta"):
         parse_uncertain({"zeta": {"dist": "normal", "std": 0.004}}, SC)
+
+
+@pytest.mark.parametrize(
+    "name, entry, ref",
+    [
+        ("zeta", {"dist": "uniform", "low": 0.003, "high": 0.008}, lambda st: st.uniform(0.003, 0.005)),
+        ("p_a", {"dist": "normal", "mean": 0.3, "std": 0.05}, lambda st: st.norm(0.3, 0.05)),
+        ("J_f", {"dist": "lognormal", "median": 2e-5, "sigma": 0.2}, lambda st: st.lognorm(0.2, scale=2e-5)),
+        ("E_b", {"dist": "truncnormal", "mean": 7e10, "std": 3.5e9, "low": 6.5e10, "high": 8e10},
+         lambda st: st.truncnorm(-5e9 / 3.5e9, 1e10 / 3.5e9, loc=7e10, scale=3.5e9)),
+        ("E_b", {"dist": "truncnormal", "mean": 7e10, "std": 3.5e9, "low": 7.7e10},
+         lambda st: st.truncnorm(2.0, np.inf, loc=7e10, scale=3.5e9)),
+        ("p_a", {"dist": "truncnormal", "mean": 0.3, "std": 0.05, "high": 0.2},
+         lambda st: st.truncnorm(-np.inf, -2.0, loc=0.3, scale=0.05)),
+    ],
+)
+def test_icdf_matches_scipy(name, entry, ref):
+    st = pytest.importorskip("scipy.stats")
+    d = parse_uncertain({name: entry}, SC)[name]
+    u = np.array([1e-9, 1e-4, 0.01, 0.2, 0.5, 0.77, 0.99, 1 - 1e-6])
+    np.testing.assert_allclose(np.asarray(d.icdf(jnp.asarray(u))), ref(st).ppf(u), rtol=1e-9)
