@@ -35,5 +35,7 @@ from ._distributions import (
     sample_parameters as sample_parameters,
 )
 from ._sweep import SweepResult as SweepResult, sweep as sweep
+from ._sensitivity import SensitivityResult as SensitivityResult, sensitivity as sensitivity
+from ._worst_case import WorstCaseResult as WorstCaseResult, worst_case as worst_case
 
 __version__ = "0.1.0"

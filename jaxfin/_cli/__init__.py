@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
-COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare")
+COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare", "sensitivity", "worst_case")
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        module = importlib.import_module(f"{__name__}.{name}")
+        module = importlib.import_module(f"{__name__}.{name}")  # worst_case registers "worst-case"
         p = module.add_parser(sub)
         p.set_defaults(_run=module.run)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks on errors")

@@ -1,0 +1,157 @@
+"""A generic ensemble runner: a per-point function over a list of explicit parameter points.
+
+The sensitivity and worst-case studies evaluate points they chose themselves (Saltelli
+matrices, ascent iterates, a Monte Carlo over a box), not the sweep's seeded draws. This
+runs such a list the way the sweep engine runs its samples (`_sweep.py`): padded to a
+multiple of `batch_size × n_devices` (the padding repeats the last point and is cut off
+again), `vmap`ped over a microbatch per device and `shard_map`ped over the devices under one
+`jit`. Each device runs its own solver loop.
+
+**The per-point function** `fn(scenario, params) -> dict[str, Array]` acts on one point
+(`params`: {name: scalar}) and returns a flat dict of arrays. It is a static argument of the
+compiled program, so pass the same object (or an equal `eqx.Module` with static fields) to
+reuse the compilation.
+
+**Resume.** With `store=DIR`, every finished chunk of `chunk_size` points is written to
+`DIR/chunks/chunk_<k>.bin` atomically (the sweep's chunk format: SHA-256 of the payload in
+the header, the run's key inside). A rerun with the same key and points reuses every intact
+chunk and recomputes the missing or corrupt ones, so a killed run resumes where it stopped.
+The key must identify everything the results depend on (the scenario, the point function);
+`run_points` adds the points themselves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Callable
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ._progress import Progress
+from ._sweep import _chunk_path, _read_chunk, _write_chunk
+from ._validate import check_int
+
+PointFn = Callable[..., dict]
+
+
+@eqx.filter_jit
+def _run_sharded(fn, scenario, points, mesh):
+    dyn, static = eqx.partition(scenario, eqx.is_array)
+
+    def per_device(dyn, pts):
+        sc = eqx.combine(dyn, static)
+        return jax.vmap(lambda p: fn(sc, p))(pts)
+
+    f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P("s")), out_specs=P("s"), check_vma=False)
+    return f(dyn, points)
+
+
+@eqx.filter_jit
+def _run_plain(fn, scenario, points):
+    return jax.vmap(lambda p: fn(scenario, p))(points)
+
+
+# Solvers that cannot be traced under shard_map (see `_sweep._BACKEND`) fall back to one
+# plain jit dispatch per device; keyed by the point function's and solver's types.
+_PLAIN: set = set()
+
+
+class _Runner:
+    def __init__(self, fn, scenario, batch_size: int, devices):
+        self.fn, self.scenario, self.batch_size, self.devices = fn, scenario, batch_size, devices
+        self.mesh = Mesh(np.asarray(devices), ("s",))
+        self.sharding = NamedSharding(self.mesh, P("s"))
+        self.width = batch_size * len(devices)
+        self.which = (type(fn).__qualname__, type(scenario.options.solver).__qualname__)
+
+    def _dispatch(self, part: dict[str, np.ndarray]) -> list:
+        if self.which not in _PLAIN:
+            try:
+                arrs = {k: jax.make_array_from_callback(v.shape, self.sharding, lambda sl, v=v: v[sl]) for k, v in part.items()}
+                return [_run_sharded(self.fn, self.scenario, arrs, self.mesh)]
+            except ValueError as e:
+                # lineax's operator structure, or equinox's checkpointed loop (reverse mode):
+                # closure conversion sees the manual mesh's types on one side only.
+                if not ("structure" in str(e) or "Closure-converted" in str(e)) or jax.process_count() > 1:
+                    raise
+                _PLAIN.add(self.which)
+        outs = []
+        dyn, static = eqx.partition(self.scenario, eqx.is_array)
+        for j, d in enumerate(self.devices):
+            sl = slice(j * self.batch_size, (j + 1) * self.batch_size)
+            pts = {k: jax.device_put(v[sl], d) for k, v in part.items()}
+            outs.append(_run_plain(self.fn, eqx.combine(jax.device_put(dyn, d), static), pts))
+        return outs
+
+    def run(self, points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        n = next(iter(points.values())).shape[0]
+        n_pad = -(-n // self.width) * self.width
+        padded = {k: np.concatenate([v, np.repeat(v[-1:], n_pad - n, axis=0)]) for k, v in points.items()}
+        outs = []
+        for s in range(0, n_pad, self.width):  # dispatch all, then fetch (async dispatch)
+            outs.extend(self._dispatch({k: v[s : s + self.width] for k, v in padded.items()}))
+        outs = [jax.tree.map(np.asarray, o) for o in outs]
+        return {k: np.concatenate([o[k] for o in outs])[:n] for k in outs[0]}
+
+
+def _points_key(key: str, points: dict[str, np.ndarray], batch_size: int) -> str:
+    h = hashlib.sha256(f"{key}|batch_size={batch_size}".encode())
+    for name in sorted(points):
+        a = np.ascontiguousarray(points[name], dtype=np.float64)
+        h.update(f"{name}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def run_points(
+    fn: PointFn,
+    scenario,
+    points: dict[str, np.ndarray],
+    *,
+    batch_size: int = 8,
+    devices=None,
+    store: str | Path | None = None,
+    key: str = "",
+    chunk_size: int = 256,
+    progress: bool | None = None,
+    label: str = "runs",
+) -> dict[str, np.ndarray]:
+    """Evaluate `fn(scenario, point)` at every point, batched and sharded over `devices`.
+
+    **Arguments:** `points` {name: (n,) float64}; `batch_size` points vmapped per device;
+    `devices` (default `jax.devices()`); `store` a directory for resumable chunks (None: in
+    memory); `key` a string identifying the scenario and `fn` (see the module docs);
+    `chunk_size` points per chunk; `progress` a bar on stderr (default: on a terminal).
+
+    **Returns:** {output name: (n, ...) numpy array}, in the order of the points.
+    """
+    check_int("batch_size", batch_size, low=1)
+    check_int("chunk_size", chunk_size, low=1)
+    points = {k: np.asarray(v, dtype=np.float64).reshape(-1) for k, v in points.items()}
+    sizes = {v.shape[0] for v in points.values()}
+    if len(sizes) != 1 or 0 in sizes:
+        raise ValueError(f"points must be non-empty arrays of one length, got lengths {sorted(sizes)}")
+    n = sizes.pop()
+    devices = list(jax.devices() if devices is None else devices)
+    runner = _Runner(fn, scenario, batch_size, devices)
+    run_key = _points_key(key, points, batch_size)
+    chunks = []
+    with Progress(n, label=label, unit="runs", enabled=progress) as bar:
+        for k, start in enumerate(range(0, n, chunk_size)):
+            index = np.arange(start, min(start + chunk_size, n), dtype=np.int64)
+            path = _chunk_path(Path(store), k) if store is not None else None
+            arrays = _read_chunk(path, run_key, index) if path is not None else None
+            if arrays is not None:
+                bar.skip(index.size)
+            else:
+                arrays = {"index": index, **runner.run({p: v[index] for p, v in points.items()})}
+                if path is not None and jax.process_index() == 0:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    _write_chunk(path, arrays, run_key)
+                bar.update(index.size)
+            chunks.append(arrays)
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0] if k != "index"}

@@ -1,0 +1,293 @@
+"""Worst case over the uncertainty box: multi-start projected gradient ascent, with certificates.
+
+**The box** (`uncertainty_box`): a uniform input's bounds; a truncnormal's truncation (an
+open side: mean ± 3σ); a normal's mean ± 3σ; a lognormal's exp(ln(median) ± 3σ).
+
+**The search** (`projected_ascent`) runs in box-normalised coordinates z ∈ [0, 1]ᵈ,
+x = lo + z·(hi − lo), so one learning rate fits parameters of any unit. K starts (uniform
+in the box) move together (`vmap`ped): each step evaluates f and ∇f at the K points, takes an
+Adam step (optax) uphill and projects back onto the box (clip). A point whose value or
+gradient is not finite (a failed run) stays where it is. The best finite value met on any
+path is the result; the best of the K starting points is kept for comparison. One search
+costs K·(steps + 1) evaluations (`n_evals`), each with its gradient.
+
+**The certificates** (`worst_case`, the fin): the best point is re-simulated at tight
+tolerances (`TIGHT`) and reported with its status and SPR margin; a plain Monte Carlo over
+the same box with `n_evals` runs gives `mc_best`, which the search should beat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._distributions import UncertainSpec, apply_parameters, parameters_valid
+from ._ensemble import run_points
+from ._io import ensure_writable_dir
+from ._modal import spr_certificate
+from ._solver import DiffraxSolver
+from ._sensitivity import FinGradients, FinValues, check_metrics, fin_gradients, load_study, run_key
+from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, _atomic_write, _png_bytes, evaluate_params
+from ._validate import check_int, check_range
+
+# Metrics whose small values are the bad ones; every other metric is worst when largest.
+SMALLER_IS_WORSE = ("mu_star", "spr_margin", "theta_6s_deg", "theta_final_deg")
+# Metrics that need only the modal model and its SPR certificate (no time integration).
+CERTIFICATE_METRICS = ("mu_star", "spr_margin")
+# The certificate's re-simulation: an independent solver (diffrax Kvaerno5) at tight
+# tolerances (the default solver's step buffer is sized for its default tolerances).
+TIGHT = {"rtol": 1e-8, "atol": 1e-10}
+
+
+def uncertainty_box(spec: UncertainSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (d,) in the parameters' units (see the module docs)."""
+    lo, hi = [], []
+    for d in spec.dists:
+        if d.kind == "uniform":
+            a, b = d.low, d.high
+        elif d.kind == "normal":
+            a, b = d.loc - 3 * d.scale, d.loc + 3 * d.scale
+        elif d.kind == "lognormal":
+            a, b = math.exp(d.loc - 3 * d.scale), math.exp(d.loc + 3 * d.scale)
+        else:
+            a = d.low if math.isfinite(d.low) else d.loc - 3 * d.scale
+            b = d.high if math.isfinite(d.high) else d.loc + 3 * d.scale
+        lo.append(a)
+        hi.append(b)
+    return np.array(lo), np.array(hi)
+
+
+@jax.jit
+def _adam_step(z, g, state, lr):
+    opt = optax.adam(lr)
+    updates, state = jax.vmap(opt.update)(g, state)
+    return jnp.clip(z + updates, 0.0, 1.0), state
+
+
+def projected_ascent(value_and_grad: Callable, z0: np.ndarray, *, steps: int, learning_rate: float = 0.05,
+                     maximize: bool = True) -> dict:
+    """Multi-start projected Adam ascent (descent with `maximize=False`) on [0, 1]ᵈ.
+
+    `value_and_grad(z (K, d)) -> (values (K,), grads (K, d))` in z-coordinates, batched.
+
+    **Returns:** {"z" (d,), "value": the best finite value met, "start_z", "start_value":
+    the best of the K starting points, "path_best" (K,), "n_evals", "n_failed" (evaluations
+    with a non-finite value or gradient)}; value None-like NaN when nothing finished.
+    """
+    z = np.asarray(z0, dtype=np.float64)
+    sign = 1.0 if maximize else -1.0
+    state = jax.vmap(optax.adam(learning_rate).init)(jnp.asarray(z))
+    best_v, best_z = np.full(z.shape[0], -np.inf), z.copy()
+    start = None
+    n_failed = 0
+    for s in range(steps + 1):
+        v, g = value_and_grad(z)
+        v, g = np.asarray(v, dtype=np.float64), np.asarray(g, dtype=np.float64)
+        ok = np.isfinite(v) & np.all(np.isfinite(g), axis=1)
+        n_failed += int((~ok).sum())
+        score = np.where(np.isfinite(v), sign * v, -np.inf)
+        if start is None:
+            start = (z.copy(), score.copy())
+        better = score > best_v
+        best_v, best_z = np.where(better, score, best_v), np.where(better[:, None], z, best_z)
+        if s == steps:
+            break
+        # optax minimises: feed −sign·∇f; a failed point gets a zero gradient and stays put.
+        grad = np.where(ok[:, None], -sign * g, 0.0)
+        z_new, state = _adam_step(jnp.asarray(z), jnp.asarray(grad), state, learning_rate)
+        z = np.where(ok[:, None], np.asarray(z_new), z)
+    k, k0 = int(np.argmax(best_v)), int(np.argmax(start[1]))
+    return {"z": best_z[k], "value": sign * best_v[k], "start_z": start[0][k0], "start_value": sign * start[1][k0],
+            "path_best": sign * best_v, "n_evals": int(z.shape[0] * (steps + 1)), "n_failed": n_failed}
+
+
+def search_box(f: Callable, lo, hi, *, starts: int = 8, steps: int = 50, seed: int = 0, maximize: bool = True,
+               learning_rate: float = 0.05) -> dict:
+    """`projected_ascent` of a jax scalar function `f(x (d,))` over the box [lo, hi]; also
+    returns "x" (the best point in x-coordinates)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    g = jax.jit(jax.vmap(jax.value_and_grad(lambda z: f(jnp.asarray(lo) + z * jnp.asarray(hi - lo)))))
+    z0 = np.asarray(jax.random.uniform(jax.random.key(seed), (starts, lo.size), dtype=jnp.float64))
+    r = projected_ascent(g, z0, steps=steps, learning_rate=learning_rate, maximize=maximize)
+    return {**r, "x": lo + r["z"] * (hi - lo)}
+
+
+class CertificateGradients(eqx.Module):
+    """Per-point function for `mu_star` / `spr_margin`: value, gradient and status from the
+    modal model's SPR certificate alone (no time integration is needed for these)."""
+
+    metric: str = eqx.field(static=True)
+
+    def __call__(self, scenario, params):
+        def f(p):
+            c = spr_certificate(apply_parameters(scenario, p).modal(), scenario.controller.mu)
+            valid = parameters_valid(p)
+            status = jnp.where(~valid, INVALID, jnp.where(~c.stable, UNSTABLE, jnp.where(c.ok, OK, SPR_VIOLATED)))
+            v = jnp.where(status <= SPR_VIOLATED, getattr(c, "mu_star" if self.metric == "mu_star" else "margin"), jnp.nan)
+            return v[None], (v[None], status.astype(jnp.int8))
+
+        g, (v, status) = jax.jacfwd(f, has_aux=True)(params)
+        return {"values": v, "status": status, **{f"grad:{n}": g[n] for n in params}}
+
+
+class WorstCaseResult(eqx.Module):
+    """**Fields:** `metric`, `direction` ("max"/"min"); `value` (tight re-simulation),
+    `value_search` (the search's own value), `params` {name: SI value}; `status`,
+    `spr_margin` [1/s] of the tight re-simulation; `start_value` (best of the K starts);
+    `mc_best`, `mc_params` (a plain Monte Carlo over the box with `n_evals` runs);
+    `n_evals`; `n_failed`; `box` {name: [lo, hi]}; `t`, `theta`, `u`, `nominal_theta`,
+    `nominal_u` (the worst and the nominal trajectories on a coarse grid)."""
+
+    metric: str
+    direction: str
+    value: float
+    value_search: float
+    params: dict
+    status: str
+    spr_margin: float
+    start_value: float
+    mc_best: float
+    mc_params: dict
+    n_evals: int
+    n_failed: int
+    box: dict
+    t: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    nominal_theta: np.ndarray
+    nominal_u: np.ndarray
+
+    @property
+    def beats_mc(self) -> bool:
+        s = 1.0 if self.direction == "max" else -1.0
+        return bool(np.isfinite(self.value_search) and not s * self.mc_best > s * self.value_search)
+
+    def to_json(self) -> dict:
+        f = lambda v: float(v) if math.isfinite(float(v)) else None
+        return {"metric": self.metric, "direction": self.direction, "value": f(self.value),
+                "params": {k: float(v) for k, v in self.params.items()}, "mc_best": f(self.mc_best),
+                "n_evals": self.n_evals, "status": self.status, "spr_margin": f(self.spr_margin),
+                "value_search": f(self.value_search), "start_value": f(self.start_value), "beats_mc": self.beats_mc,
+                "mc_params": {k: float(v) for k, v in self.mc_params.items()}, "n_failed": self.n_failed,
+                "box": {k: [float(a), float(b)] for k, (a, b) in self.box.items()},
+                "certificate": {"solver": "DiffraxSolver (Kvaerno5)", **TIGHT}}
+
+
+def worst_case(
+    config,
+    uncertain=None,
+    *,
+    metric: str = "spr_margin",
+    direction: str | None = None,
+    starts: int = 8,
+    steps: int = 30,
+    seed: int = 0,
+    learning_rate: float = 0.05,
+    batch_size: int = 8,
+    devices=None,
+    out: str | os.PathLike | None = None,
+    progress: bool | None = None,
+) -> WorstCaseResult:
+    """The point of the uncertainty box that maximises (`direction="max"`) or minimises
+    `metric`, by multi-start projected gradient ascent, certified (see the module docs).
+
+    **Arguments:** `config` a sweep TOML or a `Scenario` with `uncertain=`; `metric` one of
+    `_sensitivity.METRIC_NAMES`; `direction` "max"/"min" (default: "min" for
+    `SMALLER_IS_WORSE`, else "max"); `starts` K; `steps` ascent steps; `seed`;
+    `learning_rate` (Adam, in box units); `batch_size`, `devices`, `progress` as in `sweep`;
+    `out`: write `worst_case.json`, `worst_case.png` there (and the Monte Carlo's chunks).
+    """
+    scenario, spec = load_study(config, uncertain)
+    (metric,) = check_metrics((metric,))
+    direction = direction or ("min" if metric in SMALLER_IS_WORSE else "max")
+    if direction not in ("max", "min"):
+        raise ValueError(f"direction = {direction!r} is invalid: must be 'max' or 'min'")
+    check_int("starts", starts, low=1, high=1 << 16)
+    check_int("steps", steps, low=0, high=1 << 16)
+    check_int("seed", seed, low=0, high=2**63 - 1)
+    check_range("learning_rate", learning_rate, low=0.0, high=1.0)
+    names = spec.names
+    lo, hi = uncertainty_box(spec)
+    kw = dict(batch_size=batch_size, devices=devices, progress=False)
+    to_x = lambda z: {n: lo[i] + z[:, i] * (hi[i] - lo[i]) for i, n in enumerate(names)}
+    cert = metric in CERTIFICATE_METRICS
+
+    def value_and_grad(z):
+        if cert:
+            r = run_points(CertificateGradients(metric), scenario, to_x(z), **kw)
+        else:
+            r = fin_gradients((metric,), lambda fn: run_points(fn, scenario, to_x(z), **kw))
+        ok = r["status"] <= SPR_VIOLATED
+        grad = np.stack([r[f"grad:{n}"][:, 0] for n in names], axis=-1)
+        return np.where(ok, r["values"][:, 0], np.nan), grad * (hi - lo)
+
+    z0 = np.asarray(jax.random.uniform(jax.random.key(seed), (starts, len(names)), dtype=jnp.float64))
+    res = projected_ascent(value_and_grad, z0, steps=steps, learning_rate=learning_rate, maximize=direction == "max")
+    n = res["n_evals"]
+    # The Monte Carlo baseline: as many plain runs over the same box (another seed stream).
+    zm = np.asarray(jax.random.uniform(jax.random.fold_in(jax.random.key(seed), 1), (n, len(names)), dtype=jnp.float64))
+    fn = CertificateGradients(metric) if cert else FinValues((metric,))
+    mc = run_points(fn, scenario, to_x(zm), store=None if out is None else os.path.join(out, "runs", "monte_carlo"),
+                    key=run_key(scenario, spec, fn, seed=seed, n=n, batch_size=batch_size), label="monte carlo",
+                    batch_size=batch_size, devices=devices, progress=progress)
+    mv = np.where(mc["status"] <= SPR_VIOLATED, mc["values"][:, 0], np.nan)
+    sign = 1.0 if direction == "max" else -1.0
+    k = int(np.nanargmax(sign * mv)) if np.isfinite(mv).any() else 0
+    # The certificate: the best point (and the nominal, for the figure) at tight tolerances.
+    tight = dataclasses.replace(scenario, options=dataclasses.replace(scenario.options, **TIGHT, solver=DiffraxSolver()))
+    best = {n: float(lo[i] + res["z"][i] * (hi[i] - lo[i])) for i, n in enumerate(names)}
+    nominal = dict(zip(names, spec.nominal))
+    both = {n: jnp.array([best[n], nominal[n]]) for n in names}
+    r = jax.tree.map(np.asarray, _tight_eval(tight, both))
+    value = float(r["metrics"][metric][0]) if metric in r["metrics"] else float(
+        np.where(r["status"][0] <= SPR_VIOLATED, r[metric][0], np.nan))
+    result = WorstCaseResult(
+        metric=metric, direction=direction, value=value, value_search=float(res["value"]), params=best,
+        status=STATUS[int(r["status"][0])], spr_margin=float(r["spr_margin"][0]), start_value=float(res["start_value"]),
+        mc_best=float(mv[k]), mc_params={n: float(to_x(zm[k : k + 1])[n][0]) for n in names}, n_evals=n,
+        n_failed=res["n_failed"], box={n: (float(lo[i]), float(hi[i])) for i, n in enumerate(names)},
+        t=np.linspace(0.0, float(scenario.options.T), r["theta"].shape[1]), theta=r["theta"][0], u=r["u"][0],
+        nominal_theta=r["theta"][1], nominal_u=r["u"][1],
+    )
+    if out is not None:
+        import json
+
+        out = ensure_writable_dir(out)
+        _atomic_write(out / "worst_case.json", (json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n").encode())
+        _atomic_write(out / "worst_case.png", plot_worst_case(result))
+    return result
+
+
+@eqx.filter_jit
+def _tight_eval(scenario, params):
+    return jax.vmap(lambda p: evaluate_params(scenario, p, 201))(params)
+
+
+def plot_worst_case(r: WorstCaseResult) -> bytes:
+    """θ(t) and u(t) of the worst point against the nominal (PNG)."""
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from ._plot import STYLE
+
+    with matplotlib.rc_context(STYLE):
+        fig = Figure(figsize=(10.0, 3.8), constrained_layout=True)
+        axes = fig.subplots(1, 2)
+        for ax, worst, nom, scale, label in ((axes[0], r.theta, r.nominal_theta, 180 / math.pi, "fin angle θ [deg]"),
+                                             (axes[1], r.u, r.nominal_u, 1.0, "control voltage u [V]")):
+            ax.plot(r.t, nom * scale, "k--", lw=1.3, label="nominal")
+            ax.plot(r.t, worst * scale, "C3", lw=1.3, label=f"worst {r.metric} ({r.status})")
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel(label)
+            ax.legend(loc="best")
+        pars = ", ".join(f"{k} = {v:.4g}" for k, v in r.params.items())
+        fig.suptitle(f"{r.direction} {r.metric} = {r.value:.4g} (Monte Carlo best {r.mc_best:.4g}); {pars}", fontsize=9)
+        return _png_bytes(fig)

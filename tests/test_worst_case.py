@@ -1,0 +1,93 @@
+"""Worst-case search: known maximisers of smooth functions in a box (interior and corner),
+and the fin's worst mu* over a (zeta, E_b) box against a dense grid of the modal model."""
+
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfin._distributions import apply_parameters, parse_uncertain
+from jaxfin._modal import spr_certificate
+from jaxfin._sweep import load_sweep_config
+from jaxfin._worst_case import search_box, uncertainty_box, worst_case
+
+
+def test_interior_maximum():
+    c = jnp.array([0.3, -1.2, 2.0])
+    f = lambda x: -jnp.sum(((x - c) / jnp.array([1.0, 2.0, 0.5])) ** 2) + 0.1 * jnp.sin(x[0] - c[0]) ** 2
+    r = search_box(f, [-1.0, -3.0, 1.0], [1.0, 1.0, 4.0], starts=6, steps=150, seed=0)
+    np.testing.assert_allclose(r["x"], c, atol=2e-3)
+    assert r["value"] >= r["start_value"] and r["value"] == pytest.approx(0.0, abs=1e-5)
+    assert r["n_evals"] == 6 * 151
+
+
+def test_corner_and_minimum():
+    # Rosenbrock-like valley plus a tilt: the maximum over the box is at the corner (2, -1).
+    f = lambda x: x[0] ** 2 - 3.0 * x[1] + 0.5 * x[0] * x[1] ** 2
+    lo, hi = np.array([-1.0, -1.0]), np.array([2.0, 1.5])
+    grid = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 301), np.linspace(lo[1], hi[1], 301)), -1).reshape(-1, 2)
+    vals = np.array(jax.vmap(f)(jnp.asarray(grid)))
+    r = search_box(f, lo, hi, starts=8, steps=80, seed=1)
+    np.testing.assert_allclose(r["x"], grid[np.argmax(vals)], atol=1e-9)
+    assert r["value"] == pytest.approx(vals.max(), rel=1e-12)
+    r = search_box(f, lo, hi, starts=8, steps=120, seed=1, maximize=False)
+    assert r["value"] == pytest.approx(vals.min(), abs=1e-3)
+
+
+def test_failed_points_stay_put():
+    f = lambda x: jnp.where(x[0] > 0.5, jnp.nan, -(x[0] - 0.4) ** 2)
+    r = search_box(f, [0.0], [1.0], starts=4, steps=60, seed=2)
+    assert r["n_failed"] > 0 and r["x"][0] == pytest.approx(0.4, abs=1e-3)
+
+
+def test_box():
+    sc = load_sweep_config("examples/sweep_paper.toml")[0]
+    spec = parse_uncertain({"zeta": {"dist": "uniform", "low": 0.003, "high": 0.008},
+                            "p_a": {"dist": "normal", "std": 0.01}, "J_f": {"dist": "lognormal", "sigma": 0.1},
+                            "m_a0": {"dist": "truncnormal", "rel_std": 0.05, "rel_high": 0.1}}, sc)
+    lo, hi = uncertainty_box(spec)
+    x = dict(zip(spec.names, zip(lo, hi)))
+    assert x["zeta"] == (0.003, 0.008)
+    p0 = float(sc.aero.p_a)
+    np.testing.assert_allclose(x["p_a"], (p0 - 0.03, p0 + 0.03))
+    np.testing.assert_allclose(x["J_f"], (float(sc.beam.J_f) * np.exp(-0.3), float(sc.beam.J_f) * np.exp(0.3)))
+    m0 = float(sc.aero.m_a0)
+    np.testing.assert_allclose(x["m_a0"], (m0 - 0.15 * abs(m0), m0 + 0.1 * abs(m0)))
+
+
+FIN_TOML = textwrap.dedent(
+    """
+    [controller]
+    mu = 0.5
+    [simulation]
+    T = 1.0
+    n_save = 11
+    [uncertain]
+    zeta = { dist = "uniform", low = 0.003, high = 0.008 }
+    E_b = { dist = "uniform", rel_low = -0.3, rel_high = 0.2 }
+    """
+)
+
+
+def test_fin_worst_mu_star_vs_grid(tmp_path):
+    cfg = tmp_path / "wc.toml"
+    cfg.write_text(FIN_TOML)
+    sc, spec = load_sweep_config(cfg)
+    lo, hi = uncertainty_box(spec)
+    g = np.stack(np.meshgrid(*[np.linspace(a, b, 41) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 2)
+
+    @jax.vmap
+    def mu_star(x):
+        p = dict(zip(spec.names, x))
+        return spr_certificate(apply_parameters(sc, p).modal(), sc.controller.mu).mu_star
+
+    grid = np.asarray(mu_star(jnp.asarray(g)))
+    r = worst_case(cfg, metric="mu_star", starts=3, steps=25, seed=0, out=tmp_path / "out")
+    assert r.direction == "min"
+    assert r.value == pytest.approx(grid.min(), rel=1e-9)
+    np.testing.assert_allclose([r.params[n] for n in spec.names], g[np.argmin(grid)], rtol=1e-9)
+    assert r.value <= r.mc_best and r.beats_mc
+    assert r.status == "spr_violated" and r.spr_margin == pytest.approx(r.value - 0.5, rel=1e-9)
+    assert (tmp_path / "out" / "worst_case.json").exists() and (tmp_path / "out" / "worst_case.png").exists()
