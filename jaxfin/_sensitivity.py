@@ -8,7 +8,7 @@ ensemble runner (`_ensemble.run_points`) and `_sweep.evaluate_params`.
 are mapped through each input's inverse CDF (`Distribution.icdf`); AB⁽ⁱ⁾ is A with column i
 taken from B. The model runs on A, B and the d matrices AB⁽ⁱ⁾: N·(d + 2) runs.
 
-**Estimators**, with V the variance of f over the rows of A and B:
+**Estimators**, with V the variance of f over the rows of A and B (f centred by its mean there):
 - first order  S1ᵢ = (1/N) Σ f(B)(f(AB⁽ⁱ⁾) − f(A)) / V          (Saltelli et al. 2010, eq (b) of Table 2);
 - total effect STᵢ = (1/2N) Σ (f(A) − f(AB⁽ⁱ⁾))² / V            (Jansen 1999; Saltelli 2010 eq (f)).
 Confidence intervals: percentile bootstrap over the N rows (the d + 2 runs of a row stay
@@ -65,7 +65,12 @@ def saltelli_points(dists: Sequence[Distribution], n_base: int, seed: int) -> np
 
 def _estimate(fa, fb, fab):
     """S1, ST (…, d) and V (…,) from fa, fb (…, N) and fab (…, d, N)."""
-    v = np.var(np.concatenate([fa, fb], axis=-1), axis=-1, ddof=1)
+    both = np.concatenate([fa, fb], axis=-1)
+    v = np.var(both, axis=-1, ddof=1)
+    # Centring leaves both estimators unbiased (E[f(AB⁽ⁱ⁾) − f(A)] = 0) and removes the
+    # variance that a large mean would add to S1's product.
+    mu = np.mean(both, axis=-1, keepdims=True)
+    fa, fb, fab = fa - mu, fb - mu, fab - mu[..., None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         s1 = np.mean(fb[..., None, :] * (fab - fa[..., None, :]), axis=-1) / v[..., None]
         st = 0.5 * np.mean((fa[..., None, :] - fab) ** 2, axis=-1) / v[..., None]
