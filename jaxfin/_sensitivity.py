@@ -379,6 +379,6 @@ def plot_sensitivity(r: SensitivityResult) -> bytes:
             ax.set_ylim(-0.05, 1.1)
             ax.set_title(f"{m} ({r.dropped[m]} rows dropped)" if r.dropped[m] else m)
         axes[0].set_ylabel("Sobol index")
-        axes[0].legend(loc="upper left")
+        axes[0].legend(loc="upper right")
         fig.suptitle(f"Sobol indices, N = {r.n_base} ({r.n_runs} runs), bars: 95 % bootstrap CI")
         return _png_bytes(fig)

@@ -162,10 +162,35 @@ def test_cli_short_form(small, tmp_path, capsys):
     assert j["indices"]["mu_star"]["zeta"]["ST"] > 10 * j["indices"]["mu_star"]["p_a"]["ST"]
     assert "S1 95% CI" in capsys.readouterr().out
     out2 = tmp_path / "w"
-    assert main(["worst-case", "--config", str(small), "--metric", "spr_margin", "--starts", "2", "--steps", "5",
+    assert main(["worst-case", "--config", str(small), "--metric", "spr_margin", "--starts", "2", "--steps", "30",
                  "--out", str(out2)]) == 0
     w = json.loads((out2 / "worst_case.json").read_text())
     assert set(w) >= {"metric", "direction", "value", "params", "mc_best", "n_evals", "status", "spr_margin"}
-    assert w["n_evals"] == 12 and w["direction"] == "min" and w["value"] <= w["mc_best"]
+    assert w["n_evals"] == 62 and w["direction"] == "min" and w["value"] <= w["mc_best"]
     assert w["params"]["zeta"] == pytest.approx(0.003)
     assert main(["sensitivity", "--config", str(small), "--metrics", "nope", "--out", str(out)]) == 2
+
+
+@pytest.mark.slow
+def test_fin_gradients_vs_finite_differences(small):
+    """The DGSM's gradients through the solve (forward mode, or reverse mode where the
+    solver's loop allows only that) against central differences of a tight-tolerance solve
+    (differences of the default-tolerance solve would be dominated by its step-size
+    changes). Slow: the reverse-mode compile of the solve takes ~1 min of CPU."""
+    import dataclasses
+
+    from jaxfin import DiffraxSolver
+    from jaxfin._sensitivity import fin_gradients
+
+    sc, _ = load_sweep_config(small)
+    pts = {"zeta": np.array([0.0045]), "p_a": np.array([0.31])}
+    metrics = ("peak_voltage", "ise_theta", "mu_star")
+    g = fin_gradients(metrics, lambda fn: run_points(fn, sc, pts, batch_size=1))
+    tight = dataclasses.replace(sc, options=dataclasses.replace(sc.options, rtol=1e-10, atol=1e-13, solver=DiffraxSolver()))
+    f = jax.jit(jax.vmap(lambda p: FinValues(metrics)(tight, p)["values"]))
+    for name in ("zeta", "p_a"):
+        h = 1e-3 * pts[name][0]
+        shifted = {k: jnp.asarray(v[0] + (np.array([h, -h]) if k == name else np.zeros(2))) for k, v in pts.items()}
+        up, dn = np.asarray(f(shifted))
+        fd = (up - dn) / (2 * h)
+        np.testing.assert_allclose(g[f"grad:{name}"][0], fd, rtol=2e-2)
