@@ -358,7 +358,7 @@ def plot_sensitivity(r: SensitivityResult) -> bytes:
     import matplotlib
     from matplotlib.figure import Figure
 
-    from ._plot import STYLE
+    from ._plot import STYLE  # deferred: importing _plot selects matplotlib's Agg backend
 
     with matplotlib.rc_context(STYLE):
         fig = Figure(figsize=(3.2 * len(r.metrics) + 0.5, 3.4), constrained_layout=True)

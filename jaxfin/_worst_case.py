@@ -19,6 +19,7 @@ the same box with `n_evals` runs gives `mc_best`, which the search should beat.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from typing import Callable
@@ -34,7 +35,7 @@ from ._ensemble import run_points
 from ._io import ensure_writable_dir
 from ._modal import spr_certificate
 from ._solver import DiffraxSolver
-from ._sensitivity import FinGradients, FinValues, check_metrics, fin_gradients, load_study, run_key
+from ._sensitivity import FinValues, check_metrics, fin_gradients, load_study, run_key
 from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, _atomic_write, _png_bytes, evaluate_params
 from ._validate import check_int, check_range
 
@@ -258,8 +259,6 @@ def worst_case(
         nominal_theta=r["theta"][1], nominal_u=r["u"][1],
     )
     if out is not None:
-        import json
-
         out = ensure_writable_dir(out)
         _atomic_write(out / "worst_case.json", (json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n").encode())
         _atomic_write(out / "worst_case.png", plot_worst_case(result))
@@ -276,7 +275,7 @@ def plot_worst_case(r: WorstCaseResult) -> bytes:
     import matplotlib
     from matplotlib.figure import Figure
 
-    from ._plot import STYLE
+    from ._plot import STYLE  # deferred: importing _plot selects matplotlib's Agg backend
 
     with matplotlib.rc_context(STYLE):
         fig = Figure(figsize=(10.0, 3.8), constrained_layout=True)

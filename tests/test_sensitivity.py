@@ -153,7 +153,7 @@ def test_cli_short_form(small, tmp_path, capsys):
     """The README's commands in a short form (--no-dgsm: the gradient compile takes minutes)."""
     out = tmp_path / "s"
     assert main(["sensitivity", "--config", str(small), "--n-base", "8", "--n-boot", "50", "--no-dgsm",
-                 "--metrics", "mu_star,peak_voltage", "--batch-size", "2", "--out", str(out)]) == 0
+                 "--metrics", "peak_voltage,mu_star", "--batch-size", "2", "--out", str(out)]) == 0
     j = json.loads((out / "sensitivity.json").read_text())
     assert j["n_base"] == 8 and j["n_runs"] == 8 * 4 and (out / "sensitivity.png").exists()
     e = j["indices"]["mu_star"]["zeta"]

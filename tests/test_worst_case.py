@@ -91,3 +91,21 @@ def test_fin_worst_mu_star_vs_grid(tmp_path):
     assert r.value <= r.mc_best and r.beats_mc
     assert r.status == "spr_violated" and r.spr_margin == pytest.approx(r.value - 0.5, rel=1e-9)
     assert (tmp_path / "out" / "worst_case.json").exists() and (tmp_path / "out" / "worst_case.png").exists()
+
+
+def test_bad_inputs_raise_before_tracing():
+    import jaxfin
+
+    cfg = "examples/sweep_paper.toml"
+    with pytest.raises(ValueError, match="metric 'peak_volt' is invalid"):
+        jaxfin.worst_case(cfg, metric="peak_volt")
+    with pytest.raises(ValueError, match="direction = 'up' is invalid"):
+        jaxfin.worst_case(cfg, metric="peak_voltage", direction="up")
+    with pytest.raises(ValueError, match=r"starts = 0 is invalid"):
+        jaxfin.worst_case(cfg, starts=0)
+    with pytest.raises(ValueError, match=r"n_base = 1 is invalid"):
+        jaxfin.sensitivity(cfg, n_base=1)
+    with pytest.raises(TypeError, match="uncertain="):
+        jaxfin.sensitivity(jaxfin.Scenario.paper(), n_base=4)
+    with pytest.raises(ValueError, match="metrics is empty"):
+        jaxfin.sensitivity(cfg, n_base=4, metrics=())
