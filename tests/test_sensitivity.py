@@ -139,8 +139,9 @@ def test_ensemble_equals_loop_and_resumes(small, tmp_path):
     fn = FinValues(("peak_voltage", "mu_star"))
     store = tmp_path / "store"
     r = run_points(fn, sc, pts, batch_size=2, store=store, chunk_size=2, key="k")
+    single = jax.jit(lambda p: evaluate_params(sc, p, 2))  # the reference: one point at a time
     for i in range(3):
-        one = jax.jit(lambda p: evaluate_params(sc, p, 2))({k: jnp.asarray(v[i]) for k, v in pts.items()})
+        one = single({k: jnp.asarray(v[i]) for k, v in pts.items()})
         np.testing.assert_allclose(r["values"][i], [one["metrics"]["peak_voltage"], one["mu_star"]], rtol=1e-10)
     # A corrupt chunk is recomputed, an intact one is reused: the results are the same.
     path = _chunk_path(store, 1)
