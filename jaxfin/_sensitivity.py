@@ -160,8 +160,7 @@ def metric_value(r: dict, name: str):
     """Metric `name` of an `evaluate_params` result (NaN unless the run finished)."""
     if name in r["metrics"]:
         return r["metrics"][name]
-    good = r["status"] <= 1  # ok or spr_violated
-    return jnp.where(good, r[name], jnp.nan)
+    return jnp.where(r["status"] <= SPR_VIOLATED, r[name], jnp.nan)
 
 
 class FinValues(eqx.Module):
@@ -176,7 +175,8 @@ class FinValues(eqx.Module):
 
 class FinGradients(eqx.Module):
     """Per-point function: the metrics "values" (m,), their gradients "grad:<param>"
-    ∂metric/∂param (m,) and the status. `mode` "fwd": `jax.jacfwd` (d directions); "rev": `jax.jacrev` (one pass per metric)."""
+    ∂metric/∂param (m,) and the status. `mode` "fwd": `jax.jacfwd` (d directions);
+    "rev": `jax.jacrev` (one pass per metric)."""
 
     metrics: tuple[str, ...] = eqx.field(static=True)
     mode: str = eqx.field(static=True, default="fwd")
