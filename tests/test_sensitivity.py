@@ -162,6 +162,13 @@ def test_cli_short_form(small, tmp_path, capsys):
     # mu* = min 2ζω: ζ enters linearly, p_a only through ω₁'s small aerodynamic stiffness shift
     assert j["indices"]["mu_star"]["zeta"]["ST"] > 10 * j["indices"]["mu_star"]["p_a"]["ST"]
     assert "S1 95% CI" in capsys.readouterr().out
+    # The README's API snippet, short form: the same numbers as the command's JSON.
+    import jaxfin
+
+    api = jaxfin.sensitivity(small, n_base=8, n_boot=50, gradients=False, metrics=("peak_voltage", "mu_star"),
+                             batch_size=2)
+    assert api.indices["peak_voltage"]["p_a"]["ST"] == j["indices"]["peak_voltage"]["p_a"]["ST"]
+    assert api.indices["peak_voltage"]["p_a"]["ST_ci"] == j["indices"]["peak_voltage"]["p_a"]["ST_ci"]
     out2 = tmp_path / "w"
     assert main(["worst-case", "--config", str(small), "--metric", "spr_margin", "--starts", "2", "--steps", "30",
                  "--out", str(out2)]) == 0
