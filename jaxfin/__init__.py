@@ -42,5 +42,7 @@ from ._results import (
     TuneOutput as TuneOutput,
     load as load,
 )
+from ._sensitivity import SensitivityResult as SensitivityResult, sensitivity as sensitivity
+from ._worst_case import WorstCaseResult as WorstCaseResult, worst_case as worst_case
 
 __version__ = "0.1.0"
