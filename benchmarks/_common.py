@@ -29,6 +29,15 @@ RESULTS = Path(__file__).resolve().parent / "results"
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# The same ensemble as the sweep's [uncertain] table (what `jaxfin sweep` draws from).
+UNCERTAIN = {
+    "zeta": {"dist": "uniform", "low": 0.003, "high": 0.008},
+    "p_a": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
+    "m_a0": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
+    "E_b": {"dist": "uniform", "rel_low": -0.05, "rel_high": 0.05},
+}
+
+
 def nominal(**options) -> jaxfin.Scenario:
     return jaxfin.Scenario.paper(-10.0, **options)
 

@@ -17,6 +17,7 @@ from ._control import (
     piecewise_linear as piecewise_linear,
 )
 from ._metrics import Metrics as Metrics, compute_metrics as compute_metrics
+from ._online import OnlineResult as OnlineResult, forward_mode as forward_mode, simulate_metrics as simulate_metrics
 from ._modal import (
     ModalModel as ModalModel,
     SPRCertificate as SPRCertificate,

@@ -1,4 +1,4 @@
-"""Aerodynamic hinge moment m_a = m_a0(α) + p_a(α)·θ (paper eq 14, MODEL.md §3)."""
+"""Aerodynamic hinge moment m_a = m_a0(α) + p_a(α)·θ (paper eq 14, docs/model.md §3)."""
 
 from __future__ import annotations
 

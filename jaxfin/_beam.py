@@ -1,6 +1,6 @@
 """Composite piezo beam: section properties and Hermite finite elements (paper eqs 1-12).
 
-See MODEL.md §1-2. The beam is clamped at x = 0; its tip x = L is hinged to the rigid fin.
+See docs/model.md §1-2. The beam is clamped at x = 0; its tip x = L is hinged to the rigid fin.
 All physical parameters are array leaves, so `jax.vmap` and `jax.grad` act on them;
 only `n_elements` is static (it fixes the shapes).
 """
@@ -17,7 +17,7 @@ _Scalar = Float[Array, ""]
 
 
 class SectionProperties(eqx.Module):
-    """Equivalent two-layer section (MODEL.md §1).
+    """Equivalent two-layer section (docs/model.md §1).
 
     **Fields:**
     - `EI`: bending stiffness about the composite neutral axis [N·m²].
@@ -59,7 +59,7 @@ class Beam(eqx.Module):
     Defaults are the paper's values (Section IV). `J_f` is not printed in the paper: the
     default 2.0e-4 kg·m² is inferred as the value at which the paper's statement "the
     minimum value of μ obtained is 0.5" holds (μ* = min 2ζω_i ≈ 0.50 at α = −10°, ζ = 0.005);
-    see MODEL.md §1.
+    see docs/model.md §1.
 
     **Fields (SI units):**
     - `rho_b`, `rho_p`: substrate / piezo density [kg/m³].
@@ -97,7 +97,7 @@ class Beam(eqx.Module):
             )
 
     def section(self) -> SectionProperties:
-        """Composite section properties (MODEL.md §1, eq 2)."""
+        """Composite section properties (docs/model.md §1, eq 2)."""
         Ebh_b = self.E_b * self.h_b
         Eph_p = self.E_p * self.h_p
         # Neutral axis from the substrate's bottom face (modulus-weighted centroid).
@@ -146,7 +146,7 @@ class Beam(eqx.Module):
         M_full = jnp.zeros((n_dof, n_dof)).at[rows, cols].add(jnp.broadcast_to(m_e, (n, 4, 4)))
         K_full = jnp.zeros((n_dof, n_dof)).at[rows, cols].add(jnp.broadcast_to(k_e, (n, 4, 4)))
         # Piezo load: each element gets −(∫N'' dx)·c·u with ∫N'' dx = (0, −1, 0, +1)ᵀ. The
-        # paper prints (0, −1, 0, −1)ᵀ, a sign typo (MODEL.md §2); the interior moments cancel.
+        # paper prints (0, −1, 0, −1)ᵀ, a sign typo (docs/model.md §2); the interior moments cancel.
         intN2 = jnp.array([0.0, -1.0, 0.0, 1.0])
         B_full = jnp.zeros(n_dof).at[idx].add(jnp.broadcast_to(-sec.c * intN2, (n, 4)))
         M = M_full[2:, 2:]

@@ -1,7 +1,7 @@
 """The closed loop: modal plant (eq 19, with the disturbance d) + CGT controller (eqs 20-41).
 
 Flat ODE state y = (η ∈ R^{2n}, η̇ ∈ R^{2n}, z ∈ R^{n_z}), z = (ν̂, x_m) for the paper's law:
-4n + 4 = 24 states for n = 5 (MODEL.md §6).
+4n + 4 = 24 states for n = 5 (docs/model.md §6).
 """
 
 from __future__ import annotations

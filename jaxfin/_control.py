@@ -1,4 +1,4 @@
-"""Reference model and the CGT model reference adaptive law (eqs 20-41, MODEL.md §6), and the
+"""Reference model and the CGT model reference adaptive law (eqs 20-41, docs/model.md §6), and the
 robust modifications beyond the paper (σ/e-modification, projection, saturation with
 anti-windup, amplifier lag, command schedules, measurement noise and delay).
 
@@ -221,13 +221,13 @@ def _check_positive_or_inf(name, x):
 
 
 class CGTController(eqx.Module):
-    """u = ν̂ᵀΦ + ν_pᵀΦ, ν_p = Γ_p Φ ỹ, ν̂̇ = Γ Φ ỹ (eqs 34, 38, 39, with Γ as gain: MODEL.md §6).
+    """u = ν̂ᵀΦ + ν_pᵀΦ, ν_p = Γ_p Φ ỹ, ν̂̇ = Γ Φ ỹ (eqs 34, 38, 39, with Γ as gain: docs/model.md §6).
 
     Φ = (ỹ, x_m, u_m), ỹ = y_m − y, y = θ̇ + μθ. The dead-zone of eq (41) freezes ν̂ when
     |ỹ| ≤ δ; `deadzone_width > 0` replaces the hard switch by a smooth one, g = σ((|ỹ| − δ)/w)
     with σ the logistic function, so gradients exist.
 
-    Two readings of the reference output (MODEL.md §6):
+    Two readings of the reference output (docs/model.md §6):
     - `"paper"`: y_m = C_m x_m with u_m = μ·θ_cmd; θ → θ_cmd with time constant ≈ 1/μ.
     - `"angle"`: θ_m = C_m x_m is the angle trajectory, y_m = θ̇_m + μθ_m with u_m = θ_cmd.
 
@@ -339,7 +339,7 @@ class CGTController(eqx.Module):
         if self.cmd_times.size or self.cmd_values.size:
             check_schedule("command.schedule", self.cmd_times, self.cmd_values)
         if not _is_tracer(self.Gamma):
-            # Γ is the adaptation gain (MODEL.md §6): a negative direction makes ν̂ climb the
+            # Γ is the adaptation gain (docs/model.md §6): a negative direction makes ν̂ climb the
             # error instead of descending it, so the stability proof (eq 38) needs Γ ⪰ 0.
             G = np.asarray(self.Gamma)
             lam_min = float(np.linalg.eigvalsh(0.5 * (G + G.T)).min())

@@ -4,8 +4,8 @@ The sensitivity and worst-case studies evaluate points they chose themselves (Sa
 matrices, ascent iterates, a Monte Carlo over a box), not the sweep's seeded draws. This
 runs such a list the way the sweep engine runs its samples (`_sweep.py`): padded to a
 multiple of `batch_size × n_devices` (the padding repeats the last point and is cut off
-again), `vmap`ped over a microbatch per device and `shard_map`ped over the devices under one
-`jit`. Each device runs its own solver loop.
+again), `vmap`ped over a microbatch per device, the same compiled program dispatched to every
+device. Each device runs its own solver loop.
 
 **The per-point function** `fn(scenario, params) -> dict[str, Array]` acts on one point
 (`params`: {name: scalar}) and returns a flat dict of arrays. It is a static argument of the
@@ -29,7 +29,6 @@ from typing import Callable
 import equinox as eqx
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ._progress import Progress
 from ._sweep import _chunk_path, _read_chunk, _write_chunk
@@ -39,46 +38,19 @@ PointFn = Callable[..., dict]
 
 
 @eqx.filter_jit
-def _run_sharded(fn, scenario, points, mesh):
-    dyn, static = eqx.partition(scenario, eqx.is_array)
-
-    def per_device(dyn, pts):
-        sc = eqx.combine(dyn, static)
-        return jax.vmap(lambda p: fn(sc, p))(pts)
-
-    f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P("s")), out_specs=P("s"), check_vma=False)
-    return f(dyn, points)
-
-
-@eqx.filter_jit
 def _run_plain(fn, scenario, points):
     return jax.vmap(lambda p: fn(scenario, p))(points)
 
 
-# Solvers that cannot be traced under shard_map (see `_sweep._BACKEND`) fall back to one
-# plain jit dispatch per device; keyed by the point function's and solver's types.
-_PLAIN: set = set()
-
-
 class _Runner:
+    """Every device runs the same single-device program on its slice (as `_sweep._Engine`:
+    results do not depend on the device count)."""
+
     def __init__(self, fn, scenario, batch_size: int, devices):
         self.fn, self.scenario, self.batch_size, self.devices = fn, scenario, batch_size, devices
-        self.mesh = Mesh(np.asarray(devices), ("s",))
-        self.sharding = NamedSharding(self.mesh, P("s"))
         self.width = batch_size * len(devices)
-        self.which = (type(fn).__qualname__, type(scenario.options.solver).__qualname__)
 
     def _dispatch(self, part: dict[str, np.ndarray]) -> list:
-        if self.which not in _PLAIN:
-            try:
-                arrs = {k: jax.make_array_from_callback(v.shape, self.sharding, lambda sl, v=v: v[sl]) for k, v in part.items()}
-                return [_run_sharded(self.fn, self.scenario, arrs, self.mesh)]
-            except ValueError as e:
-                # lineax's operator structure, or equinox's checkpointed loop (reverse mode):
-                # closure conversion sees the manual mesh's types on one side only.
-                if not ("structure" in str(e) or "Closure-converted" in str(e)) or jax.process_count() > 1:
-                    raise
-                _PLAIN.add(self.which)
         outs = []
         dyn, static = eqx.partition(self.scenario, eqx.is_array)
         for j, d in enumerate(self.devices):

@@ -179,7 +179,7 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
     alpha = float(aero_t.get("alpha_deg", -10.0))
     check_finite("aero.alpha_deg", alpha)  # before the polynomial, whose m_a0/p_a would be blamed
     point = poly(alpha)
-    # m_a0 / p_a given directly override the polynomial's value at alpha (MODEL.md §3).
+    # m_a0 / p_a given directly override the polynomial's value at alpha (docs/model.md §3).
     point = type(point)(m_a0=aero_t.get("m_a0", point.m_a0), p_a=aero_t.get("p_a", point.p_a))
 
     maneuver = None

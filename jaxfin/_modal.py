@@ -1,6 +1,6 @@
 """Modal model (eqs 15-19) and the strict-positive-realness certificate (eqs 24-28).
 
-MODEL.md §4-5. The generalized symmetric eigenproblem K_m v = ω² M v is solved through the
+docs/model.md §4-5. The generalized symmetric eigenproblem K_m v = ω² M v is solved through the
 Cholesky factor of M, so it runs under `jit` and is differentiable (distinct eigenvalues).
 """
 
@@ -67,7 +67,7 @@ class ModalModel(eqx.Module):
 def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
     """Modal decomposition of the aero-stiffened FE model (eqs 16-18).
 
-    K_m = K − (p_a/L²)·e* e*ᵀ (eq 16, MODEL.md §3) is symmetric, so K_m v = ω² M v is a
+    K_m = K − (p_a/L²)·e* e*ᵀ (eq 16, docs/model.md §3) is symmetric, so K_m v = ω² M v is a
     symmetric-definite problem: with M = R Rᵀ, R⁻¹ K_m R⁻ᵀ = U Λ Uᵀ and V = R⁻ᵀ U, which
     gives Vᵀ M V = I and V⁻¹ = Vᵀ M.
     """
@@ -92,7 +92,7 @@ def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
 
 
 class SPRCertificate(eqx.Module):
-    """Modal SPR test of y = θ̇ + μθ (eqs 24-28, MODEL.md §5).
+    """Modal SPR test of y = θ̇ + μθ (eqs 24-28, docs/model.md §5).
 
     Each term c_{0i}b_{1i}(s + μ)/(s² + 2ζ_iω_i s + ω_i²) is SPR iff c_{0i}b_{1i} > 0 and
     0 < μ < 2ζ_iω_i, and a sum of SPR terms is SPR.

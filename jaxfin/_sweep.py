@@ -88,6 +88,9 @@ STATUS = ("ok", "spr_violated", "solver_failed", "nonfinite", "unstable_plant", 
 OK, SPR_VIOLATED, SOLVER_FAILED, NONFINITE, UNSTABLE, INVALID = range(len(STATUS))
 PERCENTILES = (1, 5, 50, 95, 99)
 HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
+# Samples vmapped per device: large enough that the per-sample cost has flattened out
+# (benchmarks/README.md), small enough that a microbatch is a few MiB.
+DEFAULT_BATCH_SIZE = 8
 FORMAT = "jaxfin-sweep/1"
 _MAGIC = b"JAXFIN-CHUNK 1 "
 FINAL_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
@@ -739,7 +742,8 @@ def sweep(
     - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²); required unless resuming.
     - `seed`: the one seed all samples derive from (integer ≥ 0; default 0).
     - `chunk_size`: samples per checkpointed chunk (default 256).
-    - `batch_size`: samples vmapped together per device (default 8; part of the config).
+    - `batch_size`: samples vmapped together per device (default `DEFAULT_BATCH_SIZE`; part of
+      the config).
     - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2; default 101).
     On resume every one of these five left out (None) is taken from the manifest, and one
     given must equal the manifest's (else a `ValueError` naming it).
@@ -805,7 +809,7 @@ def sweep(
                     f"cannot resume in {str(out_path)!r}: {name} = {v} differs from the {old[name]} this sweep was "
                     f"started with; leave {flag} out (resume takes it from the manifest) or give {old[name]}"
                 )
-    defaults = {"seed": 0, "batch_size": 8, "n_traj": 101}
+    defaults = {"seed": 0, "batch_size": DEFAULT_BATCH_SIZE, "n_traj": 101}
     for name, v in defaults.items():
         if given[name] is None:
             given[name] = v

@@ -7,11 +7,11 @@ The loss, for a batch of scenarios s_1..s_N (same distributions as the sweep):
 
 - E_i: ∫(θ − θ_cmd)² dt (objective `"command"`) or ∫(θ − θ_ref)² dt (objective
   `"reference"`, the tracking error of the reference angle trajectory; the natural target of
-  the `"angle"` reading, MODEL.md §6), on the save grid (trapezoid) up to the horizon T.
+  the `"angle"` reading, docs/model.md §6), on the save grid (trapezoid) up to the horizon T.
 - U_i: ∫u² dt (`voltage = "ise_u"`) or a smooth peak voltage, the p-norm
   max|u|·(mean (|u|/max|u|)^p)^(1/p) (`voltage = "peak"`; → max|u| as p → ∞).
 - E_0, U_0: the ensemble means at the initial parameters, so the weights are dimensionless.
-- P: the SPR penalty (eqs 24-28, MODEL.md §5). With g_i = μ/(μ*_i(1 − margin)) − 1 it is
+- P: the SPR penalty (eqs 24-28, docs/model.md §5). With g_i = μ/(μ*_i(1 − margin)) − 1 it is
   τ·softplus(smoothmax_i(g_i)/τ) where smoothmax is τ·logsumexp(·/τ) ≥ max: a smooth hinge
   on the worst sample, so the condition is enforced for every sample, not on average.
 

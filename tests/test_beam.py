@@ -11,7 +11,7 @@ from . import reference as ref
 
 def test_section_properties_match_model_md():
     sec = jaxfin.Beam().section()
-    # MODEL.md §1 prints EI ≈ 0.03450, ρA ≈ 0.12756, c ≈ −7.234e-5.
+    # docs/model.md §1 prints EI ≈ 0.03450, ρA ≈ 0.12756, c ≈ −7.234e-5.
     assert float(sec.EI) == pytest.approx(0.03450, rel=2e-4)
     assert float(sec.rhoA) == pytest.approx(0.12756, rel=1e-4)
     assert float(sec.c) == pytest.approx(-7.234e-5, rel=1e-4)
@@ -27,7 +27,7 @@ def test_fem_matrices_equal_independent_assembly(n):
     np.testing.assert_allclose(fe.M, M, rtol=1e-13, atol=1e-16)
     np.testing.assert_allclose(fe.K, K, rtol=1e-13, atol=1e-10)
     np.testing.assert_allclose(fe.B0, B0, rtol=1e-13, atol=0)
-    # Corrected piezo load (MODEL.md §2): a pure tip moment |c|·u on φ_{n+1}.
+    # Corrected piezo load (docs/model.md §2): a pure tip moment |c|·u on φ_{n+1}.
     c = float(jaxfin.Beam().section().c)
     np.testing.assert_allclose(fe.B0, np.r_[np.zeros(2 * n - 1), -c], atol=1e-18)
     assert np.allclose(fe.M, fe.M.T) and np.allclose(fe.K, fe.K.T)

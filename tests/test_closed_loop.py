@@ -49,7 +49,7 @@ def test_default_solve_meets_accuracy_standard_vs_scipy_radau(alpha):
     np.testing.assert_allclose(sol.nu, r["nu"], rtol=1e-5, atol=1e-3)
     # x_m between solver steps comes from the dense output (interpolation), hence 1e-5.
     np.testing.assert_allclose(sol.x_m, r["x_m"], rtol=1e-5, atol=1e-10)
-    # MODEL.md §7: ≈ 9.31° at 6 s, ≈ 9.89° at 10 s, ≈ 1.18 kV at 10 s.
+    # docs/model.md §7: ≈ 9.31° at 6 s, ≈ 9.89° at 10 s, ≈ 1.18 kV at 10 s.
     m = compute_metrics(sol)
     assert float(m.theta_6s_deg) == pytest.approx(9.31, abs=0.01)
     assert float(m.theta_final_deg) == pytest.approx(9.89, abs=0.01)
@@ -90,7 +90,7 @@ def test_modal_response_equals_full_fem_response():
 
 
 def _lyapunov_trajectory(sc, sol):
-    """V = x̃ᵀPx̃ + ν̃ᵀΓ⁻¹ν̃ of eq (36) (Γ as the gain, MODEL.md §6), with P from the
+    """V = x̃ᵀPx̃ + ν̃ᵀΓ⁻¹ν̃ of eq (36) (Γ as the gain, docs/model.md §6), with P from the
     mode-wise KYP solution and x* = S₁₁x_m + S₁₂u_m from the CGT equations (31)."""
     m = sc.modal()
     om, ze, b, c = (np.asarray(v) for v in (m.omega, m.zeta, m.b1, m.c0))

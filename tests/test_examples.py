@@ -34,6 +34,8 @@ SHORT = {
     "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
+    "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
+    "worst-case": ["--starts", "2", "--steps", "2"],
 }
 
 

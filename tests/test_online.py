@@ -186,5 +186,6 @@ def test_rodas4_observed_order_is_four():
 def test_max_steps_is_a_result_code_with_nan_metrics():
     run = _sim_metrics(jaxfin.Scenario.paper(-10.0, T=300.0, max_steps=600), 301)
     assert run.result == diffrax.RESULTS.max_steps_reached
-    assert all(math.isnan(float(getattr(run.metrics, k))) for k in SCALAR_METRICS)
+    assert all(math.isnan(float(getattr(run.metrics, k))) for k in SCALAR_METRICS if k != "settled")
+    assert not bool(run.metrics.settled)
     assert np.all(np.isnan(np.asarray(run.theta)))

@@ -20,7 +20,7 @@ from jaxfin._cli import main
 from jaxfin._io import JOB_MARKER, read_scenario, scenario_from_dict, scenario_to_toml, to_jsonable
 from jaxfin._metrics import _first_crossing, settling_time
 from jaxfin._sweep import INVALID, OK, SPR_VIOLATED, STATUS, SweepResult, _summary
-from helpers import tree_allclose
+from .helpers import tree_allclose
 
 SHORT = "[simulation]\nT = 0.3\nn_save = 31\n"
 

@@ -24,7 +24,7 @@ from jaxfin._metrics import NOT_REACHED_NAN, SCALAR_METRICS, compute_metrics
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow])
 
-# The physical box: around the paper's values (MODEL.md §1, §3), wide enough to move μ*, the
+# The physical box: around the paper's values (docs/model.md §1, §3), wide enough to move μ*, the
 # mode shapes and (through p_a) the stability margin of the first mode.
 BOX = dict(
     E_b=st.floats(40e9, 120e9),

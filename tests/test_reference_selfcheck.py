@@ -1,7 +1,7 @@
 """Self-checks of the independent numpy/scipy reference (tests/reference.py).
 
 These test the reference against closed-form results and against the numbers that
-MODEL.md prints, so that the reference can then be trusted to check jaxfin.
+docs/model.md gives, so that the reference can then be trusted to check jaxfin.
 """
 
 import math
