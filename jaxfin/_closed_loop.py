@@ -39,7 +39,7 @@ class Maneuver(eqx.Module):
     times: Float[Array, " k"] = eqx.field(converter=as_float)
     alpha_deg: Float[Array, " k"] = eqx.field(converter=as_float)
     alpha_nominal_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
-    poly: AeroPolynomial = AeroPolynomial()
+    poly: AeroPolynomial = eqx.field(default_factory=AeroPolynomial)
 
     def __check_init__(self):
         check_schedule("aero.alpha_schedule", self.times, self.alpha_deg)

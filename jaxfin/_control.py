@@ -291,7 +291,7 @@ class CGTController(eqx.Module):
     deadzone: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)
     deadzone_width: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)
     theta_cmd: Float[Array, ""] = eqx.field(default=math.radians(10.0), converter=as_float)
-    ref: ReferenceModel = ReferenceModel()
+    ref: ReferenceModel = eqx.field(default_factory=ReferenceModel)
     reference: Literal["paper", "angle"] = eqx.field(default="paper", static=True)
     modification: Literal["none", "sigma", "e"] = eqx.field(default="none", static=True)
     sigma: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)

@@ -38,7 +38,7 @@ class SimulationOptions(eqx.Module):
     rtol: float | None = eqx.field(default=None, static=True)
     atol: float | None = eqx.field(default=None, static=True)
     max_steps: int = eqx.field(default=100_000, static=True)
-    solver: AbstractSolver = RosenbrockSolver()
+    solver: AbstractSolver = eqx.field(default_factory=RosenbrockSolver)
 
     def __check_init__(self):
         check_range("simulation.T", self.T, low=0.0)
@@ -73,12 +73,14 @@ class Scenario(eqx.Module):
     `maneuver` (a `Maneuver` α(t), simulated in the modal basis of `alpha_deg`; None: constant α).
     """
 
-    beam: Beam = Beam()
+    beam: Beam = eqx.field(default_factory=Beam)
     alpha_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
-    aero_poly: AeroPolynomial = AeroPolynomial()
-    aero: AeroPoint = AeroPolynomial()(-10.0)
-    controller: CGTController = CGTController()
-    options: SimulationOptions = SimulationOptions()
+    # Factories, not instances: a default instance would create jax arrays when the module
+    # is imported, which initializes the backend before `jax.distributed.initialize` can run.
+    aero_poly: AeroPolynomial = eqx.field(default_factory=AeroPolynomial)
+    aero: AeroPoint = eqx.field(default_factory=lambda: AeroPolynomial()(-10.0))
+    controller: CGTController = eqx.field(default_factory=CGTController)
+    options: SimulationOptions = eqx.field(default_factory=SimulationOptions)
     maneuver: Maneuver | None = None
 
     def __check_init__(self):
