@@ -73,6 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from . import _distributed as _dist
 from ._distributions import (
     UncertainSpec,
     _draw_one,
@@ -244,11 +245,8 @@ class _Engine:
 
 
 def _to_host(tree):
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    return jax.tree.map(np.asarray, tree)
+    """The whole microbatch output on every process (an all-gather across processes)."""
+    return _dist.gather(tree)
 
 
 def _flatten(out: dict) -> dict[str, np.ndarray]:
@@ -660,6 +658,82 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
     return None
 
 
+def _chunk_indices(k: int, chunk_size: int, n_samples: int) -> np.ndarray:
+    """The indices chunk k holds (chunk 0 also the nominal scenario, index −1)."""
+    idx = np.arange(k * chunk_size, min((k + 1) * chunk_size, n_samples), dtype=np.int64)
+    return np.concatenate([[-1], idx]) if k == 0 else idx
+
+
+def _open_out(out: Path | None, *, resume, force, chunk_size, n_samples, config_hash, config_dict, seed, batch_size, n_traj):
+    """Process 0's side of the output directory: check it, write the manifest of a new sweep,
+    read the finished chunks of a resumed one. **Returns** `(chunk_size, {k: arrays} of the
+    good finished chunks, number of corrupt/partial chunk files to recompute)`."""
+    if out is None:
+        return (256 if chunk_size is None else chunk_size), {}, 0
+    old = _prepare_out(out, resume=resume, force=force)
+    if old is not None:
+        if old.get("config_hash") != config_hash:
+            raise ValueError(
+                f"cannot resume in {str(out)!r}: it holds a sweep of a different configuration "
+                f"(config hash {str(old.get('config_hash'))[:12]}… ≠ {config_hash[:12]}…: seed, N, batch size, "
+                "scenario or [uncertain] differ); use --force to overwrite it or choose another --out"
+            )
+        if chunk_size is not None and chunk_size != old.get("chunk_size"):
+            raise ValueError(
+                f"chunk_size = {chunk_size} differs from the {old.get('chunk_size')} this sweep was started with; "
+                "resume with the same --chunk-size (or leave it out)"
+            )
+        chunk_size = int(old["chunk_size"])
+    from ._io import ensure_writable_dir
+
+    ensure_writable_dir(out)
+    ensure_writable_dir(out / "chunks")
+    chunk_size = 256 if chunk_size is None else chunk_size
+    n_chunks = -(-n_samples // chunk_size)
+    if old is None:
+        manifest = {
+            "format": FORMAT,
+            "config_hash": config_hash,
+            "seed": seed,
+            "n_samples": n_samples,
+            "chunk_size": chunk_size,
+            "n_chunks": n_chunks,
+            "batch_size": batch_size,
+            "n_traj": n_traj,
+            "config": config_dict,
+        }
+        _atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+        return chunk_size, {}, 0
+    reused, n_bad = {}, 0
+    for k in range(n_chunks):
+        path = _chunk_path(out, k)
+        arrays = _read_chunk(path, config_hash, _chunk_indices(k, chunk_size, n_samples))
+        if arrays is not None:
+            reused[k] = arrays
+        elif path.exists():
+            n_bad += 1
+    return chunk_size, reused, n_bad
+
+
+def _share_plan(chunk_size, reused: dict, n_recomputed: int, error: BaseException | None):
+    """Process 0's plan (or its error) on every process: `(chunk_size, reused, n_recomputed,
+    error message or None)`."""
+    data = None
+    if _dist.is_writer():
+        plan = {"chunk_size": chunk_size, "reused": sorted(reused), "recomputed": n_recomputed,
+                "error": None if error is None else " ".join(str(error).split())}
+        arrays = {f"{k}/{name}": v for k, a in reused.items() for name, v in a.items()}
+        data = _npz_bytes({"plan": np.asarray(json.dumps(plan)), **arrays})
+    with np.load(io.BytesIO(_dist.broadcast_bytes(data)), allow_pickle=False) as z:
+        plan = json.loads(str(z["plan"].reshape(-1)[0]))
+        out: dict[int, dict] = {k: {} for k in plan["reused"]}
+        for key in z.files:
+            if key != "plan":
+                k, name = key.split("/", 1)
+                out[int(k)][name] = z[key]
+    return plan["chunk_size"], out, plan["recomputed"], plan["error"]
+
+
 # ---------------------------------------------------------------------------------------
 # The API.
 
@@ -742,69 +816,53 @@ def sweep(
         warn("the nominal plant is unstable: unstable samples will be integrated at full cost (no stable stand-in)")
 
     out_path = Path(out) if out is not None else None
-    writer = jax.process_index() == 0
-    old = None
-    if out_path is not None:
-        old = _prepare_out(out_path, resume=resume, force=force)
-        if old is not None:
-            if old.get("config_hash") != config_hash:
-                raise ValueError(
-                    f"cannot resume in {str(out_path)!r}: it holds a sweep of a different configuration "
-                    f"(config hash {str(old.get('config_hash'))[:12]}… ≠ {config_hash[:12]}…: seed, N, batch size, "
-                    "scenario or [uncertain] differ); use --force to overwrite it or choose another --out"
-                )
-            if chunk_size is not None and chunk_size != old.get("chunk_size"):
-                raise ValueError(
-                    f"chunk_size = {chunk_size} differs from the {old.get('chunk_size')} this sweep was started with; "
-                    "resume with the same --chunk-size (or leave it out)"
-                )
-            chunk_size = int(old["chunk_size"])
-        if writer:
-            from ._io import ensure_writable_dir
-
-            ensure_writable_dir(out_path)
-            ensure_writable_dir(out_path / "chunks")
-    chunk_size = 256 if chunk_size is None else chunk_size
+    # Only process 0 touches the disk; in a multi-process run it broadcasts what the others
+    # need: the chunk size, which chunks are finished, and those chunks' arrays.
+    writer = _dist.is_writer()
+    reused: dict[int, dict] = {}
+    n_recomputed = 0
+    error = None
+    if writer:
+        try:
+            chunk_size, reused, n_recomputed = _open_out(
+                out_path, resume=resume, force=force, chunk_size=chunk_size, n_samples=n_samples,
+                config_hash=config_hash, config_dict=config_dict, seed=seed, batch_size=batch_size, n_traj=n_traj,
+            )
+        except (ValueError, TypeError, OSError) as e:
+            if not _dist.is_multiprocess():
+                raise
+            error = e
+    if _dist.is_multiprocess():
+        chunk_size, reused, n_recomputed, message = _share_plan(chunk_size, reused, n_recomputed, error)
+        if error is not None:
+            raise error
+        if message is not None:
+            raise ValueError(f"process 0 stopped the sweep: {message}")
     n_chunks = -(-n_samples // chunk_size)
-    if out_path is not None and writer and old is None:
-        manifest = {
-            "format": FORMAT,
-            "config_hash": config_hash,
-            "seed": seed,
-            "n_samples": n_samples,
-            "chunk_size": chunk_size,
-            "n_chunks": n_chunks,
-            "batch_size": batch_size,
-            "n_traj": n_traj,
-            "config": config_dict,
-        }
-        _atomic_write(out_path / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
 
     engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
     chunks: list[dict] = []
     nominal_row = None
-    n_reused = n_recomputed = n_skipped = 0
+    n_reused = n_skipped = 0
     t_start = time.perf_counter()
-    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress)
+    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress if writer else False)
     with bar:
         for k in range(n_chunks):
-            idx = np.arange(k * chunk_size, min((k + 1) * chunk_size, n_samples), dtype=np.int64)
-            # Chunk 0 also carries the nominal scenario as index −1.
-            expected = np.concatenate([[-1], idx]) if k == 0 else idx
-            arrays = None
-            path = _chunk_path(out_path, k) if out_path is not None else None
-            if path is not None and resume:
-                arrays = _read_chunk(path, config_hash, expected)
-                if arrays is not None:
-                    n_reused += 1
-                    n_skipped += idx.size
-                    bar.skip(idx.size)
-                elif path.exists():
-                    n_recomputed += 1
-            if arrays is None:
-                arrays = {"index": expected, **engine.run(expected)}
-                if path is not None and writer:
-                    _write_chunk(path, arrays, config_hash)
+            expected = _chunk_indices(k, chunk_size, n_samples)
+            idx = expected[expected >= 0]
+            arrays = reused.get(k)
+            if arrays is not None:
+                n_reused += 1
+                n_skipped += idx.size
+                bar.skip(idx.size)
+            else:
+                try:
+                    arrays = {"index": expected, **engine.run(expected)}
+                except _dist.ProcessLostError as e:
+                    kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
+                    raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
+                if out_path is not None and writer:
+                    _write_chunk(_chunk_path(out_path, k), arrays, config_hash)
                 bar.update(idx.size)
             if k == 0:
                 nominal_row = {name: v[0] for name, v in arrays.items()}

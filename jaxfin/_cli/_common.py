@@ -27,3 +27,25 @@ def out_dir(path: str) -> Path:
     from .._io import ensure_writable_dir
 
     return ensure_writable_dir(path)
+
+
+def add_distributed(p: argparse.ArgumentParser) -> None:
+    """`--distributed` and the three explicit `jax.distributed` settings (multi-process runs)."""
+    g = p.add_argument_group("multi-process (jax.distributed; run the same command in every process)")
+    g.add_argument("--distributed", action="store_true",
+                   help="join a multi-process run with the cluster's settings, detected by JAX (SLURM, Open MPI)")
+    g.add_argument("--coordinator-address", metavar="HOST:PORT", default=None,
+                   help="address of process 0 and a free port on it (implies --distributed)")
+    g.add_argument("--num-processes", type=int, metavar="K", default=None, help="number of processes K")
+    g.add_argument("--process-id", type=int, metavar="I", default=None, help="this process's id, 0 .. K-1")
+
+
+def start_distributed(args) -> None:
+    """Join the multi-process run the flags ask for (before anything initializes a backend)."""
+    explicit = (args.coordinator_address, args.num_processes, args.process_id)
+    if not args.distributed and all(v is None for v in explicit):
+        return
+    from .._distributed import initialize
+
+    initialize(auto=args.distributed, coordinator_address=args.coordinator_address,
+               num_processes=args.num_processes, process_id=args.process_id)

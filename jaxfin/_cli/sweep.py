@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import add_config
+from ._common import add_config, add_distributed, start_distributed
 
 
 def _int_at_least(low: int):
@@ -49,23 +49,20 @@ def add_parser(sub):
     g.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     g.add_argument("--force", action="store_true", help="overwrite a previous sweep in --out")
     p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-host; run the same command on every host)")
     p.add_argument("--solver", choices=("default", "diffrax", "rosenbrock"), default="default",
                    help="time integrator: the scenario's default, diffrax Kvaerno5, or the structured RODAS4 "
                    "(RosenbrockSolver, much faster under vmap); part of the sweep's identity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                    help="progress bar on stderr (default auto: only on a terminal)")
+    add_distributed(p)
     return p
 
 
 def run(args) -> int:
     if args.n_traj < 2:
         raise ValueError(f"--n-traj = {args.n_traj} is invalid: must be an integer >= 2")
+    start_distributed(args)  # before anything initializes a JAX backend
     import jax
-
-    if args.distributed:
-        jax.distributed.initialize()
 
     from .._sweep import _LAST_RUN, load_sweep_config, sweep
 

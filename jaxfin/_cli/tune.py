@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir
+from ._common import add_config, add_distributed, add_out, out_dir, start_distributed
 
 
 def add_parser(sub):
@@ -21,6 +21,7 @@ def add_parser(sub):
     p.add_argument("--n-samples", type=int, default=None, metavar="N", help="training samples per step (overrides tune.n_samples)")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
     add_out(p, default="jaxfin-tune")
+    add_distributed(p)
     return p
 
 
