@@ -159,3 +159,29 @@ def global_tree(tree, sharding):
 
     dyn, static = eqx.partition(tree, eqx.is_array)
     return eqx.combine(jax.tree.map(lambda x: global_array(x, sharding), dyn), static)
+
+
+def local_part(tree, device):
+    """The shard on `device` (one of this process's) of every global array leaf of `tree`."""
+    import equinox as eqx
+
+    def part(x):
+        for shard in x.addressable_shards:
+            if shard.device == device:
+                return shard.data
+        raise ValueError(f"no shard of the array on {device}")
+
+    dyn, static = eqx.partition(tree, eqx.is_array)
+    return eqx.combine(jax.tree.map(part, dyn), static)
+
+
+def stack_over_mesh(trees: list, devices: list, sharding):
+    """Per-device results (`trees[j]` on `devices[j]`, this process's devices of a 1-D mesh)
+    as global arrays with a leading device axis sharded by `sharding`."""
+    n = sharding.mesh.size
+
+    def stack(*xs):
+        parts = [jax.device_put(x[None], d) for x, d in zip(xs, devices)]
+        return jax.make_array_from_single_device_arrays((n, *xs[0].shape), sharding, parts)
+
+    return jax.tree.map(stack, *trees)

@@ -43,7 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 
+from . import _distributed as _dist
 from ._metrics import Metrics, compute_metrics
 from ._modal import spr_certificate
 from ._scenario import Scenario, SimulationOptions, simulate
@@ -395,21 +397,80 @@ class StepInfo(NamedTuple):
     gains: dict  # user-unit gains at the parameters before the update
 
 
-def loss_and_grad(params, consts, cfg, batch):
-    """Ensemble loss and its gradient, with per-sample gradients masked (module doc)."""
+class _Sums(NamedTuple):
+    """Sums over (a shard of) the training batch; `psum` makes them global (`_sharded_sums`)."""
+
+    n_ok: jax.Array  # () samples kept by the mask
+    n_failed: jax.Array  # () real samples dropped by the mask
+    J: jax.Array  # () Σ_ok J_i
+    grad: dict  # Σ_ok ∇J_i
+
+
+def _batch_sums(params, consts, cfg, batch, real) -> tuple[_Sums, jax.Array, jax.Array]:
+    """Per-sample losses and gradients of `batch`, masked (module doc) and summed; `real`
+    marks the samples that are not padding. **Returns** `(sums, mu_star, certifiable)`, the
+    latter two per sample (padding: not certifiable, so the penalty ignores it)."""
     (J, terms), g = eqx.filter_vmap(
         lambda sc: jax.value_and_grad(_sample_loss, has_aux=True)(params, consts, cfg, sc)
     )(batch)
     g_ok = jax.vmap(lambda gi: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(gi)])))(g)
-    ok = terms.ok & jnp.isfinite(J) & g_ok
-    g_data = masked_mean(g, ok)
+    ok = real & terms.ok & jnp.isfinite(J) & g_ok
+    mask = lambda x: jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0)
+    sums = _Sums(
+        n_ok=jnp.sum(ok),
+        n_failed=jnp.sum(real & ~ok),
+        J=jnp.sum(jnp.where(ok, J, 0.0)),
+        grad=jax.tree.map(lambda x: jnp.sum(mask(x), axis=0), g),
+    )
     mu_star, certifiable = eqx.filter_vmap(mu_star_of)(batch)
+    return sums, mu_star, certifiable & real
+
+
+def _finish(params, consts, cfg, sums: _Sums, mu_star, certifiable, mu_fixed) -> StepInfo:
+    """The ensemble loss and gradient from the (global) sums and per-sample certificates."""
+    n_ok = jnp.maximum(sums.n_ok, 1)
+    g_data = jax.tree.map(lambda x: x / n_ok, sums.grad)
     pen, g_pen = jax.value_and_grad(spr_penalty)(params, consts, cfg, mu_star, certifiable)
     grad = jax.tree.map(lambda a, b: a + cfg.w_spr * b, g_data, g_pen)
-    loss, data = combine(J, ok, pen, cfg)
-    gains = params_to_gains(params, consts, cfg, jnp.zeros(()) if cfg.tune_mu else batch.controller.mu[0])
+    data = sums.J / n_ok
+    loss = data + cfg.w_spr * pen  # = combine(J, ok, pen, cfg)
+    gains = params_to_gains(params, consts, cfg, mu_fixed)
     gn = optax.global_norm(grad)
-    return StepInfo(loss=loss, data_loss=data, penalty=pen, n_failed=jnp.sum(~ok), grad=grad, grad_norm=gn, gains=gains)
+    return StepInfo(loss=loss, data_loss=data, penalty=pen, n_failed=sums.n_failed, grad=grad, grad_norm=gn, gains=gains)
+
+
+def _mu_fixed(cfg, batch):
+    return jnp.zeros(()) if cfg.tune_mu else batch.controller.mu[0]
+
+
+def loss_and_grad(params, consts, cfg, batch):
+    """Ensemble loss and its gradient, with per-sample gradients masked (module doc)."""
+    real = jnp.ones(batch_size(batch), dtype=bool)
+    sums, mu_star, certifiable = _batch_sums(params, consts, cfg, batch, real)
+    return _finish(params, consts, cfg, sums, mu_star, certifiable, _mu_fixed(cfg, batch))
+
+
+def reduce_over_mesh(params, consts, cfg, per_device, mu_fixed, mesh):
+    """`loss_and_grad` of a batch sharded over `mesh`'s axis "s" (all devices of all
+    processes), from each device's `_batch_sums` of its own samples (`per_device`: every leaf
+    stacked on a leading device axis, sharded over "s"): the sums, gradient included, are
+    `psum`med and the per-sample SPR certificates all-gathered inside `shard_map`, so every
+    device finishes with the same global loss and gradient (`loss_and_grad`'s up to the
+    rounding of the sums).
+
+    The per-device sums are computed outside `shard_map` (one dispatch per device): the
+    checkpointed adjoint loop of diffrax/equinox (equinox ≤ 0.13.8) fails there with
+    "Closure-converted function called with different dynamic arguments" (sharding
+    metadata of the manual mesh on one side only; equinox PR 1261)."""
+    from jax.sharding import PartitionSpec as P
+
+    def reduce(sums, mu_star, certifiable):
+        gather = lambda x: jax.lax.all_gather(x, "s", tiled=True)
+        return jax.lax.psum(jax.tree.map(lambda x: x[0], sums), "s"), gather(mu_star), gather(certifiable)
+
+    f = jax.shard_map(reduce, mesh=mesh, in_specs=P("s"), out_specs=P(), check_vma=False)
+    sums, mu_star, certifiable = f(*per_device)
+    return _finish(params, consts, cfg, sums, mu_star.reshape(-1), certifiable.reshape(-1), mu_fixed)
 
 
 def make_optimizer(cfg: TuneConfig) -> optax.GradientTransformation:
@@ -441,7 +502,7 @@ class Tuner:
     assert that nothing recompiles between steps.
     """
 
-    def __init__(self, base: Scenario, cfg: TuneConfig, uncertain: dict | None = None):
+    def __init__(self, base: Scenario, cfg: TuneConfig, uncertain: dict | None = None, *, devices=None):
         from ._distributions import parse_uncertain
 
         self.cfg = cfg
@@ -455,11 +516,27 @@ class Tuner:
         self.trace_count = 0
         self.forward_trace_count = 0
 
-        def _step(params, opt_state, consts, batch):
-            self.trace_count += 1  # Python side effect: runs once per (re)compilation
-            info = loss_and_grad(params, consts, cfg, batch)
+        # Devices: one (a plain vmap), or all devices of all processes (`jax.devices()`; a
+        # multi-process run after `jax.distributed.initialize`): the ensembles are sharded
+        # over a mesh and the gradient sums psummed (`sharded_loss_and_grad`).
+        devices = list(jax.devices() if devices is None else devices)
+        self.mesh = Mesh(np.asarray(devices), ("s",)) if len(devices) > 1 else None
+
+        def _update(params, opt_state, info):
             updates, opt_state = self.optimizer.update(info.grad, opt_state, params)
             return optax.apply_updates(params, updates), opt_state, info
+
+        def _step(params, opt_state, consts, batch):
+            self.trace_count += 1  # Python side effect: runs once per (re)compilation
+            return _update(params, opt_state, loss_and_grad(params, consts, cfg, batch))
+
+        def _device_sums(params, consts, batch, real):  # one device's shard (mesh only)
+            self.trace_count += 1
+            return _batch_sums(params, consts, cfg, batch, real)
+
+        def _reduce_step(params, opt_state, consts, per_device, mu_fixed):
+            info = reduce_over_mesh(params, consts, cfg, per_device, mu_fixed, self.mesh)
+            return _update(params, opt_state, info)
 
         def _forward(params, consts, batch):
             self.forward_trace_count += 1
@@ -470,10 +547,43 @@ class Tuner:
                 ms, cert = mu_star_of(sc)
                 return J, terms, m, ms, cert, sol.t, sol.theta, sol.u
 
-            return EnsembleEval(*eqx.filter_vmap(one)(batch))
+            if self.mesh is None:
+                return EnsembleEval(*eqx.filter_vmap(one)(batch))
+            from jax.sharding import PartitionSpec as P
+
+            dyn, static = eqx.partition(batch, eqx.is_array)
+            local = lambda params, consts, dyn: EnsembleEval(*eqx.filter_vmap(one)(eqx.combine(dyn, static)))
+            f = jax.shard_map(local, mesh=self.mesh, in_specs=(P(), P(), P("s")), out_specs=P("s"), check_vma=False)
+            return f(params, consts, dyn)
 
         self._step = eqx.filter_jit(_step)
+        self._device_sums = eqx.filter_jit(_device_sums)
+        self._reduce_step = eqx.filter_jit(_reduce_step)
         self._forward = eqx.filter_jit(_forward)
+
+    # -- placement on the mesh (no-ops on one device)
+    def _replicated(self, tree):
+        if self.mesh is None:
+            return tree
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        return _dist.global_tree(tree, NamedSharding(self.mesh, P()))
+
+    def _sharded(self, batch: Scenario) -> tuple[Scenario, Any, int]:
+        """`batch` padded (repeating its last sample) to a multiple of the device count and
+        sharded over the mesh; with the mask of its real samples and its size."""
+        n = batch_size(batch)
+        if self.mesh is None:
+            return batch, None, n
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        width = self.mesh.size
+        n_pad = -(-n // width) * width
+        idx = np.minimum(np.arange(n_pad), n - 1)
+        dyn, static = eqx.partition(batch, eqx.is_array)
+        padded = eqx.combine(jax.tree.map(lambda x: np.asarray(x)[idx], dyn), static)
+        sharding = NamedSharding(self.mesh, P("s"))
+        return _dist.global_tree(padded, sharding), _dist.global_array(np.arange(n_pad) < n, sharding), n
 
     # -- ensembles
     def samples(self, start: int, n: int) -> Scenario:
@@ -559,10 +669,42 @@ class Tuner:
         return params, consts, self.optimizer.init(params)
 
     def step(self, params, opt_state, consts, batch):
-        return self._step(params, opt_state, consts, batch)
+        if self.mesh is None:
+            return self._step(params, opt_state, consts, batch)
+        try:
+            return self._mesh_step(params, opt_state, consts, batch)
+        except Exception as e:
+            if _dist.is_lost_peer(e):
+                raise _dist.lost(e, "a tuning step") from None
+            raise
+
+    def _mesh_step(self, params, opt_state, consts, batch):
+        """The step over the mesh: each local device differentiates its shard (own dispatch),
+        then one jitted `shard_map` psums the sums and applies the update (replicated)."""
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        mu_fixed = _mu_fixed(self.cfg, batch)
+        sharded, real, _ = self._sharded(batch)
+        rep = self._replicated
+        params, opt_state, consts, mu_fixed = rep(params), rep(opt_state), rep(consts), rep(mu_fixed)
+        on = lambda tree, d: _dist.local_part(tree, d)
+        devices = [d for d in self.mesh.devices.reshape(-1) if d.process_index == jax.process_index()]
+        outs = [self._device_sums(on(params, d), on(consts, d), on(sharded, d), on(real, d)) for d in devices]
+        stacked = _dist.stack_over_mesh(outs, devices, NamedSharding(self.mesh, P("s")))
+        return self._reduce_step(params, opt_state, consts, stacked, mu_fixed)
 
     def forward(self, params, consts, batch) -> EnsembleEval:
-        return self._forward(params, consts, batch)
+        """Per-sample results of `batch` (numpy on every process when sharded)."""
+        if self.mesh is None:
+            return self._forward(params, consts, batch)
+        batch, _, n = self._sharded(batch)
+        try:
+            ev = self._forward(self._replicated(params), self._replicated(consts), batch)
+        except Exception as e:
+            if _dist.is_lost_peer(e):
+                raise _dist.lost(e, "an ensemble evaluation") from None
+            raise
+        return jax.tree.map(lambda x: x[:n], _dist.gather(ev))
 
     def gains(self, params, consts) -> dict:
         return params_to_gains(params, consts, self.cfg, self.base.controller.mu)

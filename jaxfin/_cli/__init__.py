@@ -2,14 +2,18 @@
 
 Exit codes: 0 success; 1 a run finished but some solve failed (see its output); 2 bad input
 (one line naming the parameter, the value and what is valid; `--debug` shows the traceback);
-130 interrupted (Ctrl-C; finished work is kept).
+130 interrupted (Ctrl-C; finished work is kept); 3 a multi-process run lost a process (one line;
+finished chunks are kept: rerun every process with --resume).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from .._distributed import ProcessLostError
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
 COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare")
@@ -66,6 +70,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("jaxfin: interrupted; finished work is kept (use --resume where offered)", file=sys.stderr)
         return 130
+    except ProcessLostError as e:
+        if getattr(args, "debug", False):
+            raise
+        print(f"jaxfin {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        # Skip the interpreter's exit: jax.distributed's shutdown barrier would wait for the
+        # lost process and then abort this one.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(3)
     except (ValueError, TypeError, OSError) as e:
         if getattr(args, "debug", False):
             raise

@@ -96,14 +96,19 @@ def report(result: dict) -> str:
 def run(args) -> int:
     import sys
 
+    start_distributed(args)  # before anything initializes a JAX backend
+    from .._distributed import is_writer
     from .._io import load_scenario
     from .._tune import Tuner, run_tuning, tune_config_from_dict
 
     sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
     cfg = tune_config_from_dict(extras.get("tune", {}), steps=args.steps, n_samples=args.n_samples, seed=args.seed)
-    out = out_dir(args.out)
+    writer = is_writer()  # in a multi-process run only process 0 writes and reports
+    out = out_dir(args.out) if writer else None
     tuner = Tuner(sc, cfg, extras.get("uncertain"))
-    result = run_tuning(tuner, log=lambda msg: print(msg, file=sys.stderr))
+    result = run_tuning(tuner, progress=None if writer else False, log=lambda msg: print(msg, file=sys.stderr) if writer else None)
+    if not writer:
+        return 0
     write_outputs(result, out)
     print(report(result))
     print(f"wrote {out / 'tune.json'} and {out / 'tuning.png'}")
