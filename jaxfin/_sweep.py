@@ -715,13 +715,13 @@ def _open_out(out: Path | None, *, resume, force, chunk_size, n_samples, config_
     return chunk_size, reused, n_bad
 
 
-def _share_plan(chunk_size, reused: dict, n_recomputed: int, error: BaseException | None):
+def _share_plan(chunk_size, reused: dict, n_recomputed: int, error: BaseException | None, config_hash: str):
     """Process 0's plan (or its error) on every process: `(chunk_size, reused, n_recomputed,
-    error message or None)`."""
+    error message or None)`. A process whose sweep differs from process 0's gets an error."""
     data = None
     if _dist.is_writer():
         plan = {"chunk_size": chunk_size, "reused": sorted(reused), "recomputed": n_recomputed,
-                "error": None if error is None else " ".join(str(error).split())}
+                "config_hash": config_hash, "error": None if error is None else " ".join(str(error).split())}
         arrays = {f"{k}/{name}": v for k, a in reused.items() for name, v in a.items()}
         data = _npz_bytes({"plan": np.asarray(json.dumps(plan)), **arrays})
     with np.load(io.BytesIO(_dist.broadcast_bytes(data)), allow_pickle=False) as z:
@@ -731,6 +731,11 @@ def _share_plan(chunk_size, reused: dict, n_recomputed: int, error: BaseExceptio
             if key != "plan":
                 k, name = key.split("/", 1)
                 out[int(k)][name] = z[key]
+    if plan["error"] is None and plan["config_hash"] != config_hash:
+        raise ValueError(
+            f"process {jax.process_index()} runs a different sweep than process 0 (config hash {config_hash[:12]}… ≠ "
+            f"{plan['config_hash'][:12]}…): start every process with the same command and files"
+        )
     return plan["chunk_size"], out, plan["recomputed"], plan["error"]
 
 
@@ -833,7 +838,7 @@ def sweep(
                 raise
             error = e
     if _dist.is_multiprocess():
-        chunk_size, reused, n_recomputed, message = _share_plan(chunk_size, reused, n_recomputed, error)
+        chunk_size, reused, n_recomputed, message = _share_plan(chunk_size, reused, n_recomputed, error, config_hash)
         if error is not None:
             raise error
         if message is not None:
