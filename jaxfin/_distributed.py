@@ -112,8 +112,9 @@ def lost(e: BaseException, what: str) -> ProcessLostError:
 
 
 def gather(tree):
-    """Every process's shards of the global arrays in `tree`, as numpy arrays on every process."""
-    if not is_multiprocess():
+    """Every process's shards of the global arrays in `tree`, as numpy arrays on every process
+    (arrays that live on this process's devices only are just fetched)."""
+    if not is_multiprocess() or all(getattr(x, "is_fully_addressable", True) for x in jax.tree.leaves(tree)):
         return jax.tree.map(np.asarray, tree)
     from jax.experimental import multihost_utils
 

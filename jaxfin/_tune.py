@@ -672,7 +672,7 @@ class Tuner:
         if self.mesh is None:
             return self._step(params, opt_state, consts, batch)
         try:
-            return self._mesh_step(params, opt_state, consts, batch)
+            return jax.block_until_ready(self._mesh_step(params, opt_state, consts, batch))
         except Exception as e:
             if _dist.is_lost_peer(e):
                 raise _dist.lost(e, "a tuning step") from None

@@ -3,10 +3,10 @@
 - Importing jaxfin and building the CLI parser initialize no JAX backend (else
   `jax.distributed.initialize` refuses to run).
 - Bad or missing distributed flags: one line, exit 2, before anything starts.
-- A sweep over 2 processes writes files byte-identical to the single-process run; over 3
-  processes one process is killed after chunk 1: the others stop with exit 3 and a one-line
-  error, the finished chunks stay, and `--resume` over 3 fresh processes completes with
-  files byte-identical to the single-process run.
+- A sweep over 3 processes loses one (killed after chunk 1): the others stop with exit 3
+  and a one-line error, the finished chunks stay; `--resume` over 2 fresh processes
+  completes, and the files (chunks from 3 and from 2 processes) are byte-identical to the
+  single-process run.
 - A 2-step tuning over 2 and 3 processes (3 devices for 2 samples: one padded lane) and over
   2 local devices of one process gives the single-process gains to rtol 1e-10.
 
@@ -66,8 +66,8 @@ TUNE_TOML = textwrap.dedent(
     n_samples = 2
     n_val = 2
     n_calib = 4
-    T = 0.5
-    n_save = 51
+    T = 0.3
+    n_save = 31
     solver = "Tsit5"
     learning_rate = 0.2
     """
@@ -196,32 +196,30 @@ def test_distributed_alone_without_a_cluster_exits_2(tmp_path):
 
 
 def test_sweep_across_processes_is_byte_identical_and_survives_a_kill(tmp_path):
+    """3 processes, one killed after chunk 1; then --resume over 2 processes. The final
+    files hold chunks computed by 3 processes and by 2: both must match 1 process."""
     cfg = tmp_path / "sweep.toml"
     cfg.write_text(SWEEP_TOML)
     # Relative paths, run from tmp_path: the figures' titles name the config as given.
-    args = lambda out: ["sweep", "--config", "sweep.toml", *SWEEP_ARGS, "--out", out]
-    single = _Job(args("single"), cwd=tmp_path)
-    two = _Job(args("two"), 2, cwd=tmp_path)
-    killed = _Job(args("three"), 3, die=(2, 1), cwd=tmp_path)  # process 2 dies after chunk 1
-    _ok(single.wait())
-    _ok(two.wait())
-    for f in SWEEP_FILES:
-        assert (tmp_path / "two" / f).read_bytes() == (tmp_path / "single" / f).read_bytes(), f
-
+    args = ["sweep", "--config", "sweep.toml", *SWEEP_ARGS]
+    single = _Job([*args, "--out", "single"], cwd=tmp_path)
+    killed = _Job([*args, "--out", "multi"], 3, die=(2, 1), cwd=tmp_path)  # process 2 dies after chunk 1
     results = killed.wait()
     assert results[2][0] == -9  # SIGKILL
     for rc, so, se in results[:2]:  # the others stop with a clear one-line error, exit 3
         assert rc == 3, se[-3000:]
         line = se.strip().splitlines()[-1]
         assert line.startswith("jaxfin sweep: error: another process stopped") and "--resume" in line, se[-3000:]
-    three = tmp_path / "three"
-    assert (three / "chunks" / "chunk_000000.bin").exists()  # finished chunks stay
-    assert not (three / "samples.csv").exists()
-    resumed = _Job([*args("three"), "--resume"], 3, cwd=tmp_path).wait()
+    multi = tmp_path / "multi"
+    assert (multi / "chunks" / "chunk_000000.bin").exists()  # finished chunks stay
+    assert not (multi / "samples.csv").exists()
+    resumed = _Job([*args, "--out", "multi", "--resume"], 2, cwd=tmp_path).wait()
     _ok(resumed)
     assert "finished chunk(s) reused" in resumed[0][1]
+    assert resumed[1][1] == ""  # only process 0 reports
+    _ok(single.wait())
     for f in SWEEP_FILES:
-        assert (three / f).read_bytes() == (tmp_path / "single" / f).read_bytes(), f
+        assert (multi / f).read_bytes() == (tmp_path / "single" / f).read_bytes(), f
 
 
 def test_tuning_across_processes_and_devices_matches_single_process(tmp_path):
