@@ -41,11 +41,13 @@ no timestamps. `manifest.json` and `chunks/` describe how the run was made.
 
 **Devices and hosts.** All of `jax.devices()` are used (or `devices=`). On one host with
 CPUs only, `XLA_FLAGS=--xla_force_host_platform_device_count=K` splits the CPU into K
-devices (one solver loop per core). Across hosts, call `jax.distributed.initialize()`
-(the CLI's `--distributed`) in every process before the sweep, run the same command on
-every host with the same `--out` on a shared filesystem: the mesh spans all processes'
-devices, every process computes its shards, results are all-gathered, and only process 0
-writes files. Where the solver cannot be traced under `shard_map` (the diffrax/lineax
+devices (one solver loop per core). Across processes or hosts, join them first with
+`jaxfin._distributed.initialize` (the CLI's `--distributed` or `--coordinator-address`,
+`--num-processes`, `--process-id`) and run the same sweep in every process: the mesh spans
+all processes' devices, every process computes its shards, results are all-gathered, and
+only process 0 touches `out` (it broadcasts the chunk size and the finished chunks of a
+resume to the others), so `out` needs to be visible to process 0 only. A lost process makes
+the others raise `jaxfin._distributed.ProcessLostError` at their next collective. Where the solver cannot be traced under `shard_map` (the diffrax/lineax
 `Kvaerno5` path with lineax ≤ 0.1.1 on jax 0.10, see `_BACKEND`), a single process falls
 back to one `jit` dispatch per device (same numbers, no collectives either); multi-host
 then needs a shard_map-capable solver such as `RosenbrockSolver`.

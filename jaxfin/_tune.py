@@ -26,6 +26,14 @@ whose loss or per-sample gradient is not finite is dropped from the mean by a ma
 gradient is zeroed with `where` on the gradient itself, so NaNs cannot leak) and counted
 in `StepInfo.n_failed`.
 
+Devices and processes: with more than one device (`jax.devices()`: all local devices, and
+after `jax.distributed.initialize` those of every process) the ensembles are padded to a
+multiple of the device count (padding masked out) and sharded over a 1-D mesh. Forward
+evaluations run under `shard_map` and are all-gathered; a step has each device sum its
+samples' masked losses and gradients, then `psum`s the sums inside `shard_map` and
+all-gathers the per-sample μ* for the SPR penalty (`reduce_over_mesh`), so every process
+applies the same update, equal to the one-device step up to rounding.
+
 Gradients use the solver's adjoint: `DiffraxSolver` defaults to diffrax's
 `RecursiveCheckpointAdjoint` (discretise-then-optimise, exact gradients of the discrete
 solve), which is what the finite-difference test checks.
@@ -398,7 +406,7 @@ class StepInfo(NamedTuple):
 
 
 class _Sums(NamedTuple):
-    """Sums over (a shard of) the training batch; `psum` makes them global (`_sharded_sums`)."""
+    """Sums over (a shard of) the training batch; `psum` makes them global (`reduce_over_mesh`)."""
 
     n_ok: jax.Array  # () samples kept by the mask
     n_failed: jax.Array  # () real samples dropped by the mask
@@ -499,7 +507,8 @@ class Tuner:
 
     `step(params, opt_state, batch)` is `eqx.filter_jit`-ed once; `trace_count` counts how
     often it has been traced (a Python side effect runs only while tracing), so a test can
-    assert that nothing recompiles between steps.
+    assert that nothing recompiles between steps. `devices` (default `jax.devices()`): more
+    than one shards the ensembles over them (module doc).
     """
 
     def __init__(self, base: Scenario, cfg: TuneConfig, uncertain: dict | None = None, *, devices=None):

@@ -7,8 +7,9 @@
   and a one-line error, the finished chunks stay; `--resume` over 2 fresh processes
   completes, and the files (chunks from 3 and from 2 processes) are byte-identical to the
   single-process run.
-- A 2-step tuning over 2 and 3 processes (3 devices for 2 samples: one padded lane) and over
-  2 local devices of one process gives the single-process gains to rtol 1e-10.
+- A 2-step tuning over 2 processes (`--distributed` with the environment `srun` sets: JAX's
+  SLURM detection), over 3 processes (3 devices for 2 samples: one padded lane) and over 2
+  local devices of one process gives the single-process gains to rtol 1e-10.
 
 Every process is a `python -m jaxfin` subprocess with a timeout, so a hang fails the test.
 Jobs run concurrently (the cost is one compilation per process) to keep the wall time low.
@@ -105,19 +106,42 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-class _Job:
-    """One command in K processes (the distributed flags appended), or in one plain process."""
+def _slurm_env(k: int, i: int) -> dict:
+    """What `srun` sets for task i of k on one node, for JAX's SLURM detection: the
+    coordinator is the first node of SLURM_STEP_NODELIST, its port 61440 + job id mod 4096."""
+    port = next(p for p in np.random.default_rng().permutation(np.arange(61440, 65536)) if _port_is_free(int(p)))
+    return {"SLURM_JOB_ID": str(int(port) - 61440), "SLURM_STEP_NODELIST": "127.0.0.1", "SLURM_NTASKS": str(k),
+            "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i), "SLURM_STEP_NUM_NODES": "1"}
 
-    def __init__(self, args, k=None, *, die=None, env=None, cwd=None):
+
+def _port_is_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+class _Job:
+    """One command in K processes (the distributed flags appended; `slurm`: `--distributed`
+    with srun's environment instead), or in one plain process."""
+
+    def __init__(self, args, k=None, *, die=None, env=None, cwd=None, slurm=False):
         self.procs = []
         flags = [] if k is None else ["--coordinator-address", f"127.0.0.1:{_free_port()}", "--num-processes", str(k)]
+        slurm_env = _slurm_env(k, 0) if slurm else None
         for i in range(k or 1):
             argv = [*args, *flags, *(["--process-id", str(i)] if k is not None else [])]
+            proc_env = env or _env()
+            if slurm:
+                argv = [*args, "--distributed"]
+                proc_env = {**proc_env, **slurm_env, "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i)}
             cmd = [sys.executable, "-m", "jaxfin", *argv]
             if die is not None and i == die[0]:
                 cmd = [sys.executable, "-c", DIE, str(die[1]), *argv]
             self.procs.append(
-                subprocess.Popen(cmd, env=env or _env(), cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                subprocess.Popen(cmd, env=proc_env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             )
 
     def wait(self):
@@ -216,7 +240,7 @@ def test_sweep_across_processes_is_byte_identical_and_survives_a_kill(tmp_path):
     resumed = _Job([*args, "--out", "multi", "--resume"], 2, cwd=tmp_path).wait()
     _ok(resumed)
     assert "finished chunk(s) reused" in resumed[0][1]
-    assert resumed[1][1] == ""  # only process 0 reports
+    assert [l for l in resumed[1][1].splitlines() if not l.startswith("[Gloo]")] == []  # only process 0 reports
     _ok(single.wait())
     for f in SWEEP_FILES:
         assert (multi / f).read_bytes() == (tmp_path / "single" / f).read_bytes(), f
@@ -228,7 +252,7 @@ def test_tuning_across_processes_and_devices_matches_single_process(tmp_path):
     args = lambda out: ["tune", "--config", str(cfg), "--out", str(tmp_path / out)]
     jobs = {
         "single": _Job(args("single")),
-        "two_processes": _Job(args("two_processes"), 2),
+        "two_processes": _Job(args("two_processes"), 2, slurm=True),  # the README's srun recipe
         "three_processes": _Job(args("three_processes"), 3),
         "two_devices": _Job(args("two_devices"), env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")),
     }
