@@ -1,11 +1,12 @@
 """Multi-process runs on JAX's own runtime (`jax.distributed`): start-up, and the few
 host-side collectives that sweeps and tuning need.
 
-Every process runs the same program. Process 0 is the only one that reads or writes files;
-what the others need from the disk (a resume plan, finished chunks) process 0 broadcasts.
-A process that dies makes the next collective of the others fail ("connection closed by
-peer", gloo on CPU) or, if it hangs, the coordinator's heartbeat check stop them: both end
-in a `ProcessLostError`, never a hang.
+Every process runs the same program (and reads the same config files). Process 0 is the
+only one that touches the output directory; what the others need from it (a resume plan,
+finished chunks) process 0 broadcasts. A process that dies makes the next collective of the
+others fail ("connection closed by peer", gloo on CPU), which they raise as a
+`ProcessLostError`; one that hangs stops sending heartbeats, and after
+`HEARTBEAT_TIMEOUT_S` the coordinator has JAX's runtime end the others. Never a hang.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def initialize(
         raise ValueError("no distributed settings given: pass --distributed or the three flags")
     from jax._src import xla_bridge
 
-    if xla_bridge.backends_are_initialized():
+    if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
         raise RuntimeError("jax.distributed must be initialized before any JAX computation (a backend is already up)")
     # CPU collectives across processes (the default CPU client has none).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
