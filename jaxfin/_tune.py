@@ -28,11 +28,13 @@ in `StepInfo.n_failed`.
 
 Devices and processes: with more than one device (`jax.devices()`: all local devices, and
 after `jax.distributed.initialize` those of every process) the ensembles are padded to a
-multiple of the device count (padding masked out) and sharded over a 1-D mesh. Forward
-evaluations run under `shard_map` and are all-gathered; a step has each device sum its
-samples' masked losses and gradients, then `psum`s the sums inside `shard_map` and
-all-gathers the per-sample μ* for the SPR penalty (`reduce_over_mesh`), so every process
-applies the same update, equal to the one-device step up to rounding.
+multiple of the device count (padding masked out) and sharded over a 1-D mesh. Each device
+evaluates its own shard (one jitted dispatch per device, no collective inside the solve);
+forward results are all-gathered; for a step each device sums its samples' masked losses
+and gradients, then one `shard_map` `psum`s the sums and all-gathers the per-sample μ* for
+the SPR penalty (`reduce_over_mesh`), so every process applies the same update, equal to
+the one-device step up to rounding. (The solves stay outside `shard_map`: see
+`reduce_over_mesh` for the equinox limitation; lineax ≤ 0.1.1 fails there too.)
 
 Gradients use the solver's adjoint: `DiffraxSolver` defaults to diffrax's
 `RecursiveCheckpointAdjoint` (discretise-then-optimise, exact gradients of the discrete
@@ -556,14 +558,7 @@ class Tuner:
                 ms, cert = mu_star_of(sc)
                 return J, terms, m, ms, cert, sol.t, sol.theta, sol.u
 
-            if self.mesh is None:
-                return EnsembleEval(*eqx.filter_vmap(one)(batch))
-            from jax.sharding import PartitionSpec as P
-
-            dyn, static = eqx.partition(batch, eqx.is_array)
-            local = lambda params, consts, dyn: EnsembleEval(*eqx.filter_vmap(one)(eqx.combine(dyn, static)))
-            f = jax.shard_map(local, mesh=self.mesh, in_specs=(P(), P(), P("s")), out_specs=P("s"), check_vma=False)
-            return f(params, consts, dyn)
+            return EnsembleEval(*eqx.filter_vmap(one)(batch))  # on a mesh: one device's shard
 
         self._step = eqx.filter_jit(_step)
         self._device_sums = eqx.filter_jit(_device_sums)
@@ -696,8 +691,8 @@ class Tuner:
         sharded, real, _ = self._sharded(batch)
         rep = self._replicated
         params, opt_state, consts, mu_fixed = rep(params), rep(opt_state), rep(consts), rep(mu_fixed)
-        on = lambda tree, d: _dist.local_part(tree, d)
-        devices = [d for d in self.mesh.devices.reshape(-1) if d.process_index == jax.process_index()]
+        on = _dist.local_part
+        devices = self._local_devices()
         outs = [self._device_sums(on(params, d), on(consts, d), on(sharded, d), on(real, d)) for d in devices]
         stacked = _dist.stack_over_mesh(outs, devices, NamedSharding(self.mesh, P("s")))
         return self._reduce_step(params, opt_state, consts, stacked, mu_fixed)
@@ -706,14 +701,20 @@ class Tuner:
         """Per-sample results of `batch` (numpy on every process when sharded)."""
         if self.mesh is None:
             return self._forward(params, consts, batch)
-        batch, _, n = self._sharded(batch)
-        try:
-            ev = self._forward(self._replicated(params), self._replicated(consts), batch)
-        except Exception as e:
-            if _dist.is_lost_peer(e):
-                raise _dist.lost(e, "an ensemble evaluation") from None
-            raise
-        return jax.tree.map(lambda x: x[:n], _dist.gather(ev))
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        sharded, _, n = self._sharded(batch)
+        params, consts = self._replicated(params), self._replicated(consts)
+        devices = self._local_devices()
+        on = _dist.local_part
+        outs = [self._forward(on(params, d), on(consts, d), on(sharded, d)) for d in devices]
+        stacked = _dist.stack_over_mesh(outs, devices, NamedSharding(self.mesh, P("s")))
+        ev = _dist.gather(stacked)  # (devices, samples per device, ...) in sample order
+        return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], ev)
+
+    def _local_devices(self) -> list:
+        """This process's devices of the mesh, in mesh order."""
+        return [d for d in self.mesh.devices.reshape(-1) if d.process_index == jax.process_index()]
 
     def gains(self, params, consts) -> dict:
         return params_to_gains(params, consts, self.cfg, self.base.controller.mu)
