@@ -47,10 +47,11 @@ devices (one solver loop per core). Across processes or hosts, join them first w
 all processes' devices, every process computes its shards, results are all-gathered, and
 only process 0 touches `out` (it broadcasts the chunk size and the finished chunks of a
 resume to the others), so `out` needs to be visible to process 0 only. A lost process makes
-the others raise `jaxfin._distributed.ProcessLostError` at their next collective. Where the solver cannot be traced under `shard_map` (the diffrax/lineax
-`Kvaerno5` path with lineax ≤ 0.1.1 on jax 0.10, see `_BACKEND`), a single process falls
-back to one `jit` dispatch per device (same numbers, no collectives either); multi-host
-then needs a shard_map-capable solver such as `RosenbrockSolver`.
+the others raise `jaxfin._distributed.ProcessLostError` at their next collective. Where the
+solver cannot be traced under `shard_map` (the diffrax/lineax `Kvaerno5` path with lineax
+≤ 0.1.1 on jax 0.10, see `_BACKEND`), the engine falls back to one `jit` dispatch per
+device (same numbers, no collectives either), in a multi-process run too (each process
+dispatches to its own devices; the results are all-gathered).
 
 **Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
 (≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
@@ -67,7 +68,7 @@ import os
 import time
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import equinox as eqx
 import jax
@@ -188,7 +189,7 @@ def _run_on_one_device(scenario, spec, seed, indices, n_traj):
 # jax 0.10 fails there with "pytree does not match out_structure" (the eval_shape structure
 # of its operator carries the manual mesh's sharding on one side only). Both give the same
 # numbers: each device runs the same microbatch program on its own slice. Keyed by solver
-# type; decided by the first microbatch of a process (multi-process runs need shard_map).
+# type; decided by the first microbatch of a process (the same in every process).
 _BACKEND: dict[str, str] = {}
 
 
@@ -210,14 +211,19 @@ class _Engine:
         return _run_microbatch(self.scenario, self.spec, self.seed, arr, self.n_traj, self.mesh)
 
     def _dispatch_per_device(self, part):
-        outs = []
+        outs, local = [], []
         for j, d in enumerate(self.devices):
+            if d.process_index != jax.process_index():
+                continue  # another process computes that slice
+            local.append(d)
             if d not in self._placed:
                 dyn, static = eqx.partition(self.scenario, eqx.is_array)
                 self._placed[d] = (eqx.combine(jax.device_put(dyn, d), static), jax.device_put(self.seed, d))
             sc, seed = self._placed[d]
             sl = jax.device_put(part[j * self.batch_size : (j + 1) * self.batch_size], d)
             outs.append(_run_on_one_device(sc, self.spec, seed, sl, self.n_traj))
+        if len(local) < len(self.devices):  # multi-process: one global (device, lane) array
+            return [_Stacked(_dist.stack_over_mesh(outs, local, self.sharding))]
         return outs
 
     def _dispatch(self, part):
@@ -229,7 +235,7 @@ class _Engine:
             try:
                 return [self._dispatch_shard_map(part)]
             except ValueError as e:
-                if "structure" not in str(e) or jax.process_count() > 1:
+                if "structure" not in str(e):
                     raise
                 _BACKEND[which] = "per_device"
         return self._dispatch_per_device(part)
@@ -241,9 +247,18 @@ class _Engine:
         outs = []
         for s in range(0, n_pad, self.width):  # dispatch all, then fetch (async dispatch)
             outs.extend(self._dispatch(idx[s : s + self.width]))
-        outs = [_to_host(o) for o in outs]
+        outs = [
+            jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), _to_host(o.tree)) if isinstance(o, _Stacked) else _to_host(o)
+            for o in outs
+        ]
         flat = jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
         return _flatten(flat)
+
+
+class _Stacked(NamedTuple):
+    """Per-device microbatch outputs of all processes as one tree with a leading device axis."""
+
+    tree: Any
 
 
 def _to_host(tree):
