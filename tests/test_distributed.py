@@ -94,7 +94,9 @@ DIE = textwrap.dedent(
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COORDINATOR_ADDRESS")}
+    # No cluster settings of the machine running the tests (a CI job under SLURM) leak in.
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAX_COORDINATOR_ADDRESS") and not k.startswith(("SLURM_", "OMPI_", "PMI_"))}
     env.update(PYTHONPATH=str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""), JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
     env.update(extra)
     return env
@@ -106,12 +108,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _slurm_env(k: int, i: int) -> dict:
-    """What `srun` sets for task i of k on one node, for JAX's SLURM detection: the
-    coordinator is the first node of SLURM_STEP_NODELIST, its port 61440 + job id mod 4096."""
+def _slurm_env(k: int) -> dict:
+    """What `srun` sets for k tasks on one node (task ids added per process), for JAX's SLURM
+    detection: the coordinator is the first node of SLURM_STEP_NODELIST, its port
+    61440 + (job id mod 4096), so the job id picks a free port."""
     port = next(p for p in np.random.default_rng().permutation(np.arange(61440, 65536)) if _port_is_free(int(p)))
     return {"SLURM_JOB_ID": str(int(port) - 61440), "SLURM_STEP_NODELIST": "127.0.0.1", "SLURM_NTASKS": str(k),
-            "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i), "SLURM_STEP_NUM_NODES": "1"}
+            "SLURM_STEP_NUM_NODES": "1"}
 
 
 def _port_is_free(port: int) -> bool:
@@ -130,7 +133,7 @@ class _Job:
     def __init__(self, args, k=None, *, die=None, env=None, cwd=None, slurm=False):
         self.procs = []
         flags = [] if k is None else ["--coordinator-address", f"127.0.0.1:{_free_port()}", "--num-processes", str(k)]
-        slurm_env = _slurm_env(k, 0) if slurm else None
+        slurm_env = _slurm_env(k) if slurm else None
         for i in range(k or 1):
             argv = [*args, *flags, *(["--process-id", str(i)] if k is not None else [])]
             proc_env = env or _env()
@@ -209,9 +212,7 @@ def test_bad_distributed_flags_exit_2_with_one_line(tmp_path, capsys, flags, wor
 def test_distributed_alone_without_a_cluster_exits_2(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text(SWEEP_TOML)
-    env = _env()
-    for k in [k for k in env if k.startswith(("SLURM_", "OMPI_", "PMI_"))]:
-        del env[k]
+    env = _env()  # no cluster variables
     r = subprocess.run([sys.executable, "-m", "jaxfin", "sweep", "--config", str(cfg), "--n-samples", "2",
                         "--out", str(tmp_path / "o"), "--distributed"], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
