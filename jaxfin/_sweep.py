@@ -41,11 +41,13 @@ no timestamps. `manifest.json` and `chunks/` describe how the run was made.
 
 **Devices and hosts.** All of `jax.devices()` are used (or `devices=`). On one host with
 CPUs only, `XLA_FLAGS=--xla_force_host_platform_device_count=K` splits the CPU into K
-devices (one solver loop per core). Across hosts, call `jax.distributed.initialize()`
-(the CLI's `--distributed`) in every process before the sweep, run the same command on
-every host with the same `--out` on a shared filesystem: the mesh spans all processes'
-devices, every process computes its shards, results are all-gathered, and only process 0
-writes files.
+devices (one solver loop per core). Across processes or hosts, join them first with
+`jaxfin._distributed.initialize` (the CLI's `--distributed` or `--coordinator-address`,
+`--num-processes`, `--process-id`) and run the same sweep in every process: every process
+computes the microbatch slices of its own devices, results are all-gathered, and only process
+0 writes to `out` (it broadcasts the chunk size and the finished chunks of a resume to the
+others). A lost process makes the others raise `jaxfin._distributed.ProcessLostError` at
+their next collective.
 
 **Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
 (≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
@@ -62,13 +64,15 @@ import os
 import time
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from . import _distributed as _dist
 from ._distributions import (
     UncertainSpec,
     _draw_one,
@@ -185,17 +189,24 @@ class _Engine:
         self.devices = devices
         self.batch_size = batch_size
         self.width = batch_size * len(devices)
+        # Only to gather the per-device outputs of several processes (`_dist.stack_over_mesh`).
+        self.sharding = NamedSharding(Mesh(np.asarray(devices), ("s",)), P("s"))
         self._placed: dict = {}
 
     def _dispatch(self, part):
-        outs = []
+        outs, local = [], []
         for j, d in enumerate(self.devices):
+            if d.process_index != jax.process_index():
+                continue  # another process computes that slice
+            local.append(d)
             if d not in self._placed:
                 dyn, static = eqx.partition(self.scenario, eqx.is_array)
                 self._placed[d] = (eqx.combine(jax.device_put(dyn, d), static), jax.device_put(self.seed, d))
             sc, seed = self._placed[d]
             sl = jax.device_put(part[j * self.batch_size : (j + 1) * self.batch_size], d)
             outs.append(_run_on_one_device(sc, self.spec, seed, sl, self.n_traj))
+        if len(local) < len(self.devices):  # multi-process: one global (device, lane) array
+            return [_Stacked(_dist.stack_over_mesh(outs, local, self.sharding))]
         return outs
 
     def run(self, indices: np.ndarray) -> dict:
@@ -205,17 +216,23 @@ class _Engine:
         outs = []
         for s in range(0, n_pad, self.width):  # dispatch all, then fetch (async dispatch)
             outs.extend(self._dispatch(idx[s : s + self.width]))
-        outs = [_to_host(o) for o in outs]
+        outs = [
+            jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), _to_host(o.tree)) if isinstance(o, _Stacked) else _to_host(o)
+            for o in outs
+        ]
         flat = jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
         return _flatten(flat)
 
 
-def _to_host(tree):
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+class _Stacked(NamedTuple):
+    """Per-device microbatch outputs of all processes as one tree with a leading device axis."""
 
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    return jax.tree.map(np.asarray, tree)
+    tree: Any
+
+
+def _to_host(tree):
+    """The whole microbatch output on every process (an all-gather across processes)."""
+    return _dist.gather(tree)
 
 
 def _flatten(out: dict) -> dict[str, np.ndarray]:
@@ -658,6 +675,14 @@ def _remove_stale_temporaries(out: Path) -> None:
                     pass
 
 
+def _read_manifest(out: Path) -> dict | None:
+    """The manifest of the sweep in `out`, or None (read-only)."""
+    try:
+        return json.loads((out / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
     """Check the output directory's state. Returns the old manifest when resuming."""
     if resume and force:
@@ -708,6 +733,86 @@ def _prepare_out(out: Path, *, resume: bool, force: bool) -> dict | None:
             if (out / name).exists():
                 (out / name).unlink()
     return None
+
+
+def _chunk_indices(k: int, chunk_size: int, n_samples: int) -> np.ndarray:
+    """The indices chunk k holds (chunk 0 also the nominal scenario, index −1)."""
+    idx = np.arange(k * chunk_size, min((k + 1) * chunk_size, n_samples), dtype=np.int64)
+    return np.concatenate([[-1], idx]) if k == 0 else idx
+
+
+def _open_out(out: Path | None, old: dict | None, *, chunk_size, n_samples, config_hash, config_dict, seed, batch_size,
+              n_traj, job_config):
+    """Process 0's side of the output directory (`old`: the manifest being resumed, from
+    `_prepare_out`): check it, write the marker and manifest of a new sweep, read the finished
+    chunks of a resumed one. **Returns** `(chunk_size, {k: arrays} of the good finished
+    chunks, number of corrupt/partial chunk files to recompute)`."""
+    if out is None:
+        return (256 if chunk_size is None else chunk_size), {}, 0
+    if old is not None:
+        if old.get("config_hash") != config_hash:
+            diff = _config_difference(old.get("config") or {}, config_dict)
+            made = read_job_marker(out)
+            by = f" (it was made by `jaxfin sweep --config {made['config']}`)" if made and made.get("config") else ""
+            raise ValueError(
+                f"cannot resume in {str(out)!r}: it holds a sweep of a different configuration{by}: {diff}; "
+                "use --force to overwrite it or choose another --out"
+            )
+        chunk_size = int(old["chunk_size"])
+    from ._io import ensure_writable_dir
+
+    ensure_writable_dir(out)
+    ensure_writable_dir(out / "chunks")
+    chunk_size = 256 if chunk_size is None else chunk_size
+    n_chunks = -(-n_samples // chunk_size)
+    if old is None:
+        manifest = {
+            "format": FORMAT,
+            "config_hash": config_hash,
+            "seed": seed,
+            "n_samples": n_samples,
+            "chunk_size": chunk_size,
+            "n_chunks": n_chunks,
+            "batch_size": batch_size,
+            "n_traj": n_traj,
+            "config": config_dict,
+        }
+        write_json(out / JOB_MARKER, {"command": "sweep", "config": job_config, "jaxfin": _version()})
+        _atomic_write(out / "manifest.json", json_bytes(manifest, sort_keys=True))
+        return chunk_size, {}, 0
+    reused, n_bad = {}, 0
+    for k in range(n_chunks):
+        path = _chunk_path(out, k)
+        arrays = _read_chunk(path, config_hash, _chunk_indices(k, chunk_size, n_samples))
+        if arrays is not None:
+            reused[k] = arrays
+        elif path.exists():
+            n_bad += 1
+    return chunk_size, reused, n_bad
+
+
+def _share_plan(chunk_size, reused: dict, n_recomputed: int, error: BaseException | None, config_hash: str):
+    """Process 0's plan (or its error) on every process: `(chunk_size, reused, n_recomputed,
+    error message or None)`. A process whose sweep differs from process 0's gets an error."""
+    data = None
+    if _dist.is_writer():
+        plan = {"chunk_size": chunk_size, "reused": sorted(reused), "recomputed": n_recomputed,
+                "config_hash": config_hash, "error": None if error is None else " ".join(str(error).split())}
+        arrays = {f"{k}/{name}": v for k, a in reused.items() for name, v in a.items()}
+        data = _npz_bytes({"plan": np.asarray(json.dumps(plan)), **arrays})
+    with np.load(io.BytesIO(_dist.broadcast_bytes(data)), allow_pickle=False) as z:
+        plan = json.loads(str(z["plan"].reshape(-1)[0]))
+        out: dict[int, dict] = {k: {} for k in plan["reused"]}
+        for key in z.files:
+            if key != "plan":
+                k, name = key.split("/", 1)
+                out[int(k)][name] = z[key]
+    if plan["error"] is None and plan["config_hash"] != config_hash:
+        raise ValueError(
+            f"process {jax.process_index()} runs a different sweep than process 0 (config hash {config_hash[:12]}… ≠ "
+            f"{plan['config_hash'][:12]}…): start every process with the same command and files"
+        )
+    return plan["chunk_size"], out, plan["recomputed"], plan["error"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -790,10 +895,12 @@ def sweep(
         if v is not None:
             check_int(name, v, low=low, high=high)
     out_path = Path(out) if out is not None else None
-    writer = jax.process_index() == 0
+    writer = _dist.is_writer()
     old = None
-    if out_path is not None:
-        old = _prepare_out(out_path, resume=resume, force=force)
+    if out_path is not None and (writer or resume):
+        # Only process 0 checks and cleans the directory; the others (resuming) read its
+        # manifest for the settings left out.
+        old = _prepare_out(out_path, resume=resume, force=force) if writer else _read_manifest(out_path)
     # The fixed settings of a sweep: on resume, each one left out is the manifest's, and
     # each one given must equal it.
     given = {"n_samples": n_samples, "seed": seed, "batch_size": batch_size, "n_traj": n_traj, "chunk_size": chunk_size}
@@ -832,65 +939,50 @@ def sweep(
     if not bool(nominal_cert.stable):
         warn("the nominal plant is unstable: unstable samples will be integrated at full cost (no stable stand-in)")
 
-    if out_path is not None:
-        if old is not None:
-            if old.get("config_hash") != config_hash:
-                diff = _config_difference(old.get("config") or {}, config_dict)
-                made = read_job_marker(out_path)
-                by = f" (it was made by `jaxfin sweep --config {made['config']}`)" if made and made.get("config") else ""
-                raise ValueError(
-                    f"cannot resume in {str(out_path)!r}: it holds a sweep of a different configuration{by}: {diff}; "
-                    "use --force to overwrite it or choose another --out"
-                )
-            chunk_size = int(old["chunk_size"])
-        if writer:
-            from ._io import ensure_writable_dir
-
-            ensure_writable_dir(out_path)
-            ensure_writable_dir(out_path / "chunks")
-            if old is None:
-                write_json(out_path / JOB_MARKER, {"command": "sweep", "config": job_config, "jaxfin": _version()})
-    chunk_size = 256 if chunk_size is None else chunk_size
+    reused: dict[int, dict] = {}
+    n_recomputed = 0
+    error = None
+    if writer:
+        try:
+            chunk_size, reused, n_recomputed = _open_out(
+                out_path, old, chunk_size=chunk_size, n_samples=n_samples, config_hash=config_hash,
+                config_dict=config_dict, seed=seed, batch_size=batch_size, n_traj=n_traj, job_config=job_config,
+            )
+        except (ValueError, TypeError, OSError) as e:
+            if not _dist.is_multiprocess():
+                raise
+            error = e
+    if _dist.is_multiprocess():
+        chunk_size, reused, n_recomputed, message = _share_plan(chunk_size, reused, n_recomputed, error, config_hash)
+        if error is not None:
+            raise error
+        if message is not None:
+            raise ValueError(f"process 0 stopped the sweep: {message}")
     n_chunks = -(-n_samples // chunk_size)
-    if out_path is not None and writer and old is None:
-        manifest = {
-            "format": FORMAT,
-            "config_hash": config_hash,
-            "seed": seed,
-            "n_samples": n_samples,
-            "chunk_size": chunk_size,
-            "n_chunks": n_chunks,
-            "batch_size": batch_size,
-            "n_traj": n_traj,
-            "config": config_dict,
-        }
-        _atomic_write(out_path / "manifest.json", json_bytes(manifest, sort_keys=True))
 
     engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
     chunks: list[dict] = []
     nominal_row = None
-    n_reused = n_recomputed = n_skipped = 0
+    n_reused = n_skipped = 0
     t_start = time.perf_counter()
-    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress)
+    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress if writer else False)
     with bar:
         for k in range(n_chunks):
-            idx = np.arange(k * chunk_size, min((k + 1) * chunk_size, n_samples), dtype=np.int64)
-            # Chunk 0 also carries the nominal scenario as index −1.
-            expected = np.concatenate([[-1], idx]) if k == 0 else idx
-            arrays = None
-            path = _chunk_path(out_path, k) if out_path is not None else None
-            if path is not None and resume:
-                arrays = _read_chunk(path, config_hash, expected)
-                if arrays is not None:
-                    n_reused += 1
-                    n_skipped += idx.size
-                    bar.skip(idx.size)
-                elif path.exists():
-                    n_recomputed += 1
-            if arrays is None:
-                arrays = {"index": expected, **engine.run(expected)}
-                if path is not None and writer:
-                    _write_chunk(path, arrays, config_hash)
+            expected = _chunk_indices(k, chunk_size, n_samples)
+            idx = expected[expected >= 0]
+            arrays = reused.get(k)
+            if arrays is not None:
+                n_reused += 1
+                n_skipped += idx.size
+                bar.skip(idx.size)
+            else:
+                try:
+                    arrays = {"index": expected, **engine.run(expected)}
+                except _dist.ProcessLostError as e:
+                    kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
+                    raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
+                if out_path is not None and writer:
+                    _write_chunk(_chunk_path(out_path, k), arrays, config_hash)
                 bar.update(idx.size)
             if k == 0:
                 nominal_row = {name: v[0] for name, v in arrays.items()}

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir
+from ._common import add_config, add_distributed, add_out, out_dir, start_distributed
 from .sweep import _int_at_least
 
 
@@ -26,6 +26,7 @@ def add_parser(sub):
                    help="held-out validation samples (overrides tune.n_val)")
     p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
     add_out(p, "tune")
+    add_distributed(p)
     return p
 
 
@@ -104,6 +105,8 @@ def report(result: dict) -> str:
 def run(args) -> int:
     import sys
 
+    start_distributed(args)  # before anything initializes a JAX backend
+    from .._distributed import is_writer
     from .._io import load_scenario
     from .._scenario import Scenario
     from .._tune import Tuner, run_tuning, tune_config_from_dict
@@ -116,9 +119,12 @@ def run(args) -> int:
     if args.n_val is not None:
         overrides["n_val"] = args.n_val
     cfg = tune_config_from_dict(extras.get("tune", {}), **overrides)
-    out = out_dir(args, "tune")
+    writer = is_writer()  # in a multi-process run only process 0 writes and reports
+    out = out_dir(args, "tune") if writer else None
     tuner = Tuner(sc, cfg, extras.get("uncertain"))
-    result = run_tuning(tuner, log=lambda msg: print(msg, file=sys.stderr))
+    result = run_tuning(tuner, progress=None if writer else False, log=lambda msg: print(msg, file=sys.stderr) if writer else None)
+    if not writer:
+        return 0
     write_outputs(result, out)
     print(report(result))
     print(f"wrote {out / 'tune.json'} and {out / 'tuning.png'}")
