@@ -77,6 +77,18 @@ def batched_simulate(sc: jaxfin.Scenario, outputs=("theta", "u")):
     return jax.jit(jax.vmap(one))
 
 
+def batched_metrics(sc: jaxfin.Scenario, n_traj: int = 101):
+    """jit(vmap(simulate_metrics)) over the four uncertain parameters, solver in forward mode
+    (the per-sample unit of `jaxfin.sweep`, without its status bookkeeping)."""
+
+    def one(p):
+        r = jaxfin.simulate_metrics(jaxfin.forward_mode(with_params(sc, p)), n_traj)
+        return dict(ise_theta=r.metrics.ise_theta, theta=r.theta, result=r.result._value, num_steps=r.num_steps,
+                    num_rejected=r.num_rejected)
+
+    return jax.jit(jax.vmap(one))
+
+
 def block(x):
     return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
 

@@ -1,4 +1,5 @@
-"""Per-sample cost vs batch size N and vs n_elements (model size), peak RSS.
+"""Per-sample cost of the online-metrics path (what sweeps run) vs batch size N and vs
+n_elements (model size), peak RSS.
 
 Each configuration runs in a fresh subprocess so that peak RSS is its own.
 Usage: python benchmarks/scaling.py [--smoke] [--ns 1,16,256,4096] [--elements 2,5,10,20]
@@ -23,7 +24,7 @@ def one(N, n_el, T, n_save, rep):
 
     sc = C.nominal(T=T, n_save=n_save)
     sc = eqx.tree_at(lambda s: s.beam, sc, jaxfin.Beam(n_elements=n_el))
-    comp, t, out = C.time_call(C.batched_simulate(sc, outputs=("theta",)), C.sample_params(N), repeats=rep)
+    comp, t, out = C.time_call(C.batched_metrics(sc), C.sample_params(N), repeats=rep)
     return dict(N=N, n_elements=n_el, n_state=4 * n_el + 4, compile_s=comp, batch_s=t, per_sample_ms=t / N * 1e3,
                 samples_per_s=N / t, steps_max=int(np.max(out["num_steps"])), steps_mean=float(np.mean(out["num_steps"])),
                 ok=bool(np.all(out["result"] == 0)), peak_rss_mib=C.peak_rss_mib())
@@ -32,7 +33,7 @@ def one(N, n_el, T, n_save, rep):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--smoke", action="store_true")
-    ap.add_argument("--ns", default="1,16,256,4096")
+    ap.add_argument("--ns", default="1,8,64,256,1024,4096")
     ap.add_argument("--elements", default="2,5,10,20")
     ap.add_argument("--n-for-elements", type=int, default=256)
     ap.add_argument("--child", default=None)
@@ -42,8 +43,8 @@ def main(argv=None):
         N, n_el = map(int, a.child.split(","))
         print("RESULT" + json.dumps(one(N, n_el, T, n_save, rep)))
         return
-    ns = [1, 4] if a.smoke else [int(x) for x in a.ns.split(",")]
-    els = [2] if a.smoke else [int(x) for x in a.elements.split(",")]
+    ns = [2] if a.smoke else [int(x) for x in a.ns.split(",")]
+    els = [] if a.smoke else [int(x) for x in a.elements.split(",")]
     Ne = 2 if a.smoke else a.n_for_elements
     cfgs = [(n, 5) for n in ns] + [(Ne, e) for e in els if e != 5 or Ne not in ns]
     rows = []

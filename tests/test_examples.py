@@ -165,7 +165,7 @@ def python_snippets() -> list[str]:
 README_SHORT = [
     # the short form of the sweep example (test_example_runs): the same compiled batch
     ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
-    ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=31)"),
+    ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=4)"),
 ]
 
 
