@@ -94,7 +94,7 @@ PERCENTILES = (1, 5, 50, 95, 99)
 HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
 # Samples vmapped per device: large enough that the per-sample cost has flattened out
 # (benchmarks/README.md), small enough that a microbatch is a few MiB.
-DEFAULT_BATCH_SIZE = 8
+DEFAULT_BATCH_SIZE = 64
 FORMAT = "jaxfin-sweep/1"
 _MAGIC = b"JAXFIN-CHUNK 1 "
 FINAL_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")

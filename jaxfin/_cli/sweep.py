@@ -44,7 +44,7 @@ def add_parser(sub):
     p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="C",
                    help="samples per checkpointed chunk (default 256; on --resume, the manifest's)")
     p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
-                   help="samples vmapped together per device (default 8; part of the sweep's identity; on --resume, "
+                   help="samples vmapped together per device (default 64; part of the sweep's identity; on --resume, "
                    "the manifest's)")
     p.add_argument("--n-traj", type=_positive_int, default=None, metavar="K",
                    help="points of the coarse θ(t), u(t) grid kept per sample (default 101; on --resume, the manifest's)")
