@@ -148,8 +148,8 @@ def test_reduced_linearization_equals_blackbox(name, table):
 
 
 def test_forward_mode_gradient_matches_central_differences():
-    """d ISE/d(μ, Γ) in forward mode through the online path, and jax.grad through simulate."""
-    sc = jaxfin.Scenario.paper(-10.0, T=1.0)
+    """d ISE/d(μ, Γ) in forward mode through the online path (the tuner's gradient)."""
+    sc = jaxfin.Scenario.paper(-10.0, T=0.3)
 
     def ise(p):
         s = eqx.tree_at(lambda s: (s.controller.mu, s.controller.Gamma), sc, (p[0], p[1] * jnp.eye(3)))

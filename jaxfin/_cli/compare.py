@@ -123,6 +123,7 @@ def run(args) -> int:
 
     from .._io import load_scenario, scenario_to_dict, write_json
     from .._metrics import compute_metrics, metrics_to_dict
+    from .._online import forward_mode
     from .._scenario import simulate
 
     sc, extra = load_scenario(args.config, extra_tables=("compare",))
@@ -131,7 +132,7 @@ def run(args) -> int:
     out = out_dir(args, "compare")
     sols, summary, rows, status = {}, {}, [], 0
     for name, v in variants(sc, params).items():
-        s = simulate(v)
+        s = simulate(forward_mode(v))  # no derivatives: the cheaper plain loop
         sols[name] = s
         m = metrics_to_dict(compute_metrics(s))
         nu = np.asarray(s.nu)

@@ -30,6 +30,7 @@ def run(args) -> int:
     from .._metrics import compute_metrics, metrics_to_dict
     from .._modal import warn_if_unsafe
     from .._plot import plot_case
+    from .._online import forward_mode
     from .._scenario import Scenario, simulate
 
     from .._validate import check_finite, check_range
@@ -46,7 +47,7 @@ def run(args) -> int:
         cert = sc.spr()
         warn_if_unsafe(cert)
         t0 = time.perf_counter()
-        sol = simulate(sc)
+        sol = simulate(forward_mode(sc))  # no derivatives: the cheaper plain loop
         sol.theta.block_until_ready()
         wall = time.perf_counter() - t0
         m = metrics_to_dict(compute_metrics(sol))

@@ -30,6 +30,7 @@ def run(args) -> int:
     from .._metrics import compute_metrics, metrics_to_dict
     from .._modal import warn_if_unsafe
     from .._plot import plot_case
+    from .._online import forward_mode
     from .._scenario import Scenario, simulate
     from ._common import with_horizon
 
@@ -38,7 +39,7 @@ def run(args) -> int:
     out = out_dir(args, "simulate")
     cert = sc.spr()
     warn_if_unsafe(cert)
-    sol = simulate(sc)
+    sol = simulate(forward_mode(sc))  # no derivatives: the cheaper plain loop
     ok = bool(sol.ok)
     if not ok:  # the failure first: nothing below is a result
         print(f"jaxfin simulate: the solver failed: {sol.result} after {int(sol.num_steps)} steps; "
