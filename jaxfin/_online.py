@@ -103,15 +103,18 @@ def _gap(lo):
 
 
 def _bisect(g, lo, hi):
-    """A root of g in [lo, hi] with g(lo) > 0 ≥ g(hi): bisection, then one secant step on
-    the final bracket."""
-    g_lo, g_hi = g(lo), g(hi)
-    for _ in range(_BISECTIONS):
+    """A root of g in [lo, hi] with g(lo) > 0 ≥ g(hi): bisection (a `fori_loop`, traced
+    once), then one secant step on the final bracket."""
+
+    def halve(_, c):
+        lo, hi, g_lo, g_hi = c
         mid = 0.5 * (lo + hi)
         g_mid = g(mid)
         pos = g_mid > 0
-        lo, hi = jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
-        g_lo, g_hi = jnp.where(pos, g_mid, g_lo), jnp.where(pos, g_hi, g_mid)
+        return jnp.where(pos, mid, lo), jnp.where(pos, hi, mid), jnp.where(pos, g_mid, g_lo), jnp.where(pos, g_hi, g_mid)
+
+    lo, hi = jnp.asarray(lo, dtype=float), jnp.asarray(hi, dtype=float)
+    lo, hi, g_lo, g_hi = jax.lax.fori_loop(0, _BISECTIONS, halve, (lo, hi, g(lo), g(hi)))
     w = g_lo / jnp.where(g_lo != g_hi, g_lo - g_hi, 1.0)
     return lo + jnp.clip(w, 0.0, 1.0) * (hi - lo)
 

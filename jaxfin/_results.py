@@ -188,6 +188,28 @@ def _load_tune(p: Path) -> TuneOutput:
     )
 
 
+@dataclass
+class StudyOutput:
+    """A sensitivity or worst-case study as written (`sensitivity.json` / `worst_case.json`,
+    nulls read as NaN). **Fields:** `kind` ("sensitivity" or "worst-case"), `data` (the JSON)."""
+
+    kind: str
+    data: dict
+
+    def to_pandas(self):
+        """Sensitivity: one row per (metric, parameter); worst case: one row per parameter."""
+        pd = _pandas()
+        if self.kind == "sensitivity":
+            rows = [{"metric": m, "param": k, **{f: _num(v.get(f)) for f in ("S1", "ST", "dgsm")}}
+                    for m, per in self.data["indices"].items() for k, v in per.items()]
+            return pd.DataFrame(rows)
+        return pd.DataFrame([{"param": k, "value": _num(v)} for k, v in self.data["params"].items()])
+
+
+def _load_study(p: Path, kind: str, name: str) -> StudyOutput:
+    return StudyOutput(kind=kind, data=_nulls_to_nan(_read_json(p / name)))
+
+
 def _load_sweep(p: Path):
     """The `SweepResult` of a finished sweep directory, from its verified chunks (so θ(t),
     u(t) come back too, with or without trajectories.npz)."""
@@ -241,17 +263,20 @@ _LOADERS = {
     "compare": _load_compare,
     "tune": _load_tune,
     "sweep": _load_sweep,
+    "sensitivity": lambda p: _load_study(p, "sensitivity", "sensitivity.json"),
+    "worst-case": lambda p: _load_study(p, "worst-case", "worst_case.json"),
 }
 # Directories without a marker: the file that identifies each kind.
-_SIGNATURES = (("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
+_SIGNATURES = (("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
                ("metrics.json", "simulate"), ("summary.json", "reproduce"))
 
 
 def load(path: str | os.PathLike):
-    """Read a jaxfin output directory (reproduce, simulate, compare, sweep or tune).
+    """Read a jaxfin output directory (reproduce, simulate, compare, sweep, tune,
+    sensitivity or worst-case).
 
     **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
-    `jaxfin.SweepResult`; each has `.to_pandas()` (pandas optional).
+    `jaxfin.SweepResult` or `StudyOutput`; each has `.to_pandas()` (pandas optional).
 
     **Raises:** `FileNotFoundError` / `NotADirectoryError` for the path, `ValueError` for a
     directory that is not a jaxfin output (or an unfinished sweep).
@@ -270,4 +295,4 @@ def load(path: str | os.PathLike):
     return _LOADERS[kind](p)
 
 
-__all__ = ["load", "SimulateOutput", "CaseTable", "TuneOutput"]
+__all__ = ["load", "SimulateOutput", "CaseTable", "TuneOutput", "StudyOutput"]

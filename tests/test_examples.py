@@ -135,6 +135,12 @@ def check_load_round_trip(out: Path, argv: list[str]):
         data = strict_json(out / "tune.json")
         assert nan_equal(r.loss_per_step, [null_to_nan(v) for v in data["loss_per_step"]])
         assert r.tuned["mu"] == data["tuned"]["mu"]
+    elif command in ("sensitivity", "worst-case"):
+        name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
+        data = strict_json(out / name)
+        assert r.kind == command
+        key = "n_runs" if command == "sensitivity" else "n_evals"
+        assert r.data[key] == data[key]
     elif command == "reproduce":
         data = strict_json(out / "summary.json")["cases"]
         assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
@@ -195,6 +201,10 @@ def readme_commands() -> list[str]:
             fence = line[3:].strip() if fence is None else None
             continue
         if fence in ("bash", "sh", ""):
+            if line.rstrip().endswith("\\"):
+                # A multi-line command: the multi-process recipes of "Sweeps and tuning on a
+                # cluster", which need several processes; tests/test_distributed.py runs them.
+                continue
             for part in line.split("#")[0].split("&&"):
                 if part.strip().startswith("jaxfin "):
                     cmds.append(part.strip())

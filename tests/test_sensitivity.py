@@ -187,18 +187,16 @@ def test_fin_gradients_vs_finite_differences(small):
     changes). Slow: the reverse-mode compile of the solve takes ~1 min of CPU."""
     import dataclasses
 
-    from jaxfin import DiffraxSolver
     from jaxfin._sensitivity import fin_gradients
 
     sc, _ = load_sweep_config(small)
     pts = {"zeta": np.array([0.0045]), "p_a": np.array([0.31])}
     metrics = ("peak_voltage", "ise_theta", "mu_star")
-    # The derivative of the discrete solution tends to the true one as the tolerance does:
-    # differentiate a solve at rtol 1e-7 (the default 1e-4 puts ~4 % on the weak ζ-dependence
-    # of ise_theta).
-    sc_g = dataclasses.replace(sc, options=dataclasses.replace(sc.options, rtol=1e-7, atol=1e-11))
-    g = fin_gradients(metrics, lambda fn: run_points(fn, sc_g, pts, batch_size=1))
-    tight = dataclasses.replace(sc, options=dataclasses.replace(sc.options, rtol=1e-10, atol=1e-13, solver=DiffraxSolver()))
+    g = fin_gradients(metrics, lambda fn: run_points(fn, sc, pts, batch_size=1))
+    # The reference: central differences of the same metrics (computed online, Lobatto
+    # quadrature on each step) from a tight-tolerance solve. (Kvaerno5 would fall back to the
+    # trapezoidal rule on the save grid, whose error is ~4 % of ise_theta's weak ζ-dependence.)
+    tight = dataclasses.replace(sc, options=dataclasses.replace(sc.options, rtol=1e-9, atol=1e-13, max_steps=200_000))
     f = jax.jit(jax.vmap(lambda p: FinValues(metrics)(tight, p)["values"]))
     for name in ("zeta", "p_a"):
         h = 1e-3 * pts[name][0]

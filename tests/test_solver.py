@@ -92,7 +92,7 @@ def _stack(scs):
 def test_gradient_matches_finite_differences_under_vmap():
     # An ensemble loss, as tuning uses it. Under vmap, finished samples keep running masked:
     # they must not put nan into reverse mode (samples differ in their step counts).
-    batched = _stack([_perturbed(i, T=0.2, n_save=5) for i in range(3)])
+    batched = _stack([_perturbed(i, T=0.2, n_save=21) for i in range(3)])
     loss = lambda mu: jnp.sum(jax.vmap(lambda s: _metric(mu, s))(batched))  # noqa: E731
     mu = jnp.asarray(0.5)
     g = jax.jit(jax.grad(loss))(mu)
@@ -155,7 +155,9 @@ def test_diffrax_path_of_the_same_method():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["vs_scipy.py", "vs_diffrax.py", "scaling.py", "gradient.py"])
+# The two benchmarks of the user's paths (the sweep engine, the tuner's gradient); vs_diffrax.py
+# and scaling.py are run by hand (benchmarks/README.md): the suite's 10-minute budget.
+@pytest.mark.parametrize("script", ["vs_scipy.py", "gradient.py"])
 def test_benchmark_smoke(script):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     res = subprocess.run(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, print_table
+from ._common import add_config, add_out, out_dir, print_table
 from .sweep import _int_at_least
 
 _DEFAULT = "mu_star,spr_margin,settling_time,peak_voltage,ise_theta"
@@ -26,7 +26,7 @@ def add_parser(sub):
     p.add_argument("--n-boot", type=_int_at_least(10), default=1000, metavar="B", help="bootstrap resamples (default 1000)")
     p.add_argument("--no-dgsm", action="store_true", help="skip the gradient runs (no DGSM)")
     p.add_argument("--batch-size", type=_int_at_least(1), default=8, metavar="B", help="points vmapped per device (default 8)")
-    p.add_argument("--out", default="jaxfin-sensitivity", metavar="DIR", help="output directory (default: jaxfin-sensitivity)")
+    add_out(p, "sensitivity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto", help="progress bars on stderr")
     return p
 
@@ -37,6 +37,7 @@ def run(args) -> int:
 
     scenario, spec = load_sweep_config(args.config)  # validate before any tracing
     metrics = check_metrics([m.strip() for m in args.metrics.split(",") if m.strip()])
+    args.out = str(out_dir(args, "sensitivity"))
     r = sensitivity(scenario, spec, n_base=args.n_base, seed=args.seed, metrics=metrics, n_boot=args.n_boot,
                     gradients=not args.no_dgsm, batch_size=args.batch_size, out=args.out,
                     progress={"auto": None, "always": True, "never": False}[args.progress])

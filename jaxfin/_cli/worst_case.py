@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, print_table
+from ._common import add_config, add_out, out_dir, print_table
 from .sweep import _int_at_least
 
 
@@ -26,7 +26,7 @@ def add_parser(sub):
     p.add_argument("--steps", type=_int_at_least(0), default=30, metavar="S", help="ascent steps (default 30)")
     p.add_argument("--learning-rate", type=float, default=0.05, metavar="LR", help="Adam step in box units (default 0.05)")
     p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
-    p.add_argument("--out", default="jaxfin-worst-case", metavar="DIR", help="output directory (default: jaxfin-worst-case)")
+    add_out(p, "worst-case")
     return p
 
 
@@ -40,6 +40,7 @@ def run(args) -> int:
     lo, hi = uncertainty_box(spec)
     print_table([[n, f"{a:.6g}", f"{b:.6g}"] for n, a, b in zip(spec.names, lo, hi)], ["param", "low", "high"])
     direction = "min" if args.minimize else "max" if args.maximize else None
+    args.out = str(out_dir(args, "worst-case"))
     r = worst_case(scenario, spec, metric=metric, direction=direction, starts=args.starts, steps=args.steps,
                    seed=args.seed, learning_rate=args.learning_rate, out=args.out)
     j = r.to_json()
