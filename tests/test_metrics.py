@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from jaxfin import Metrics, Solution, compute_metrics
+from jaxfin import Solution, compute_metrics
 
 TH_C = math.radians(10.0)
 T_END = 10.0
@@ -124,12 +124,6 @@ def test_second_order_step(zeta, wn):
     assert float(m.ise_theta) == pytest.approx(TH_C**2 * (1 + 4 * zeta**2) / (4 * zeta * wn), rel=1e-6)
 
 
-# MERGE NOTE (lead): written for the "NaN when never reached" semantics of compute_metrics that
-# another branch lands (a `settled` flag). Until that branch is merged, the xfail below expects
-# the old semantics (settling_time = T) to fail this test; once `Metrics` has `settled`, the
-# test must pass (strict). Drop the marker at merge.
-@pytest.mark.xfail("settled" not in Metrics.__dataclass_fields__, reason="NaN semantics not merged yet", raises=AssertionError,
-                   strict=True)
 def test_never_settles_is_nan():
     # τ = 5 s over T = 10 s: the final error θ_c e^{−2} is 13.5 % of the command, outside 2 %.
     m = compute_metrics(_solution(_first_order(5.0)))
