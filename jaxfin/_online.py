@@ -35,6 +35,7 @@ from ._metrics import Metrics, compute_metrics
 from ._scenario import Scenario, simulate
 from ._solver import AbstractObserver
 from ._solver.rodas4 import _msum
+from ._solver.rosenbrock import points_per_step
 
 # Gauss–Lobatto 5-point rule on [0, 1].
 _R = math.sqrt(3.0 / 7.0)
@@ -59,15 +60,16 @@ class _Node(eqx.Module):
 
 def _node(cl: ClosedLoop, frac_scale, t, y) -> _Node:
     sig = cl.signals(t, y)
-    theta = _msum(cl.split(y)[0] * cl.plant.c0)
+    eta, _, z = cl.split(y)
+    theta = _msum(eta * cl.plant.c0)
     return _Node(
         e=theta - sig.theta_cmd,
-        e_ref=theta - cl.reference_angle(cl.split(y)[2]),
+        e_ref=theta - cl.reference_angle(z),
         y_tilde=sig.y_tilde,
         u=sig.u,
         sat=(jnp.abs(sig.u_cmd) >= cl.controller.u_max).astype(y.dtype),
         frac=frac_scale * theta,
-        eta_abs=jnp.abs(cl.split(y)[0]),
+        eta_abs=jnp.abs(eta),
     )
 
 
@@ -333,8 +335,7 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
             num_rejected=sol.num_rejected,
         )
     cl = scenario.closed_loop(plant)
-    dt_c = T / (n_traj - 1)
-    per_step = int(min(n_traj, math.floor(solver.h_max / dt_c) + 2))
+    per_step = points_per_step(solver.h_max, ts_c)
     obs = MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c), per_step=per_step)
     rtol, atol = opts.tolerances
     y0 = cl.init()

@@ -164,7 +164,6 @@ def _linearize(closed_loop, t, y) -> _Linearization:
     x = jnp.concatenate([jnp.stack([jnp.asarray(t, dtype=y.dtype), theta, theta_dot]), z])
     g0, lin = jax.linearize(g, x)
     J = jax.vmap(lin, out_axes=1)(jnp.eye(3 + nz, dtype=y.dtype))  # (2 + n_z, 3 + n_z)
-    col = lambda k: plant.b1 * J[0, k] + plant.ba * J[1, k]
     f0 = closed_loop.assemble(eta, eta_dot, g0[0], g0[1], g0[2:])
     has_aero = closed_loop.maneuver is not None
     col = (lambda k: plant.b1 * J[0, k] + plant.ba * J[1, k]) if has_aero else (lambda k: plant.b1 * J[0, k])
@@ -259,9 +258,7 @@ class RodasInterpolation(diffrax.AbstractLocalInterpolation):
         del left
         if t1 is not None:
             return self.evaluate(t1) - self.evaluate(t0)
-        s = (t0 - self.t0) / (self.t1 - self.t0)
-        s1 = 1.0 - s
-        return s1 * self.y0 + s * (self.y1 + s1 * (self.k2 + s * self.k3))
+        return dense(self.y0, self.y1, self.k2, self.k3, (t0 - self.t0) / (self.t1 - self.t0))
 
 
 class StructuredRodas4(diffrax.AbstractAdaptiveSolver):

@@ -7,7 +7,9 @@ import math
 from typing import ClassVar, Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .base import AbstractSolver, RawSolution
 from .loop import ADJOINTS, AbstractObserver, SaveGrid, integrate
@@ -85,22 +87,19 @@ class RosenbrockSolver(AbstractSolver):
     def solve(self, closed_loop, y0, ts, *, rtol, atol, max_steps) -> RawSolution:
         # ts is the uniform grid of SimulationOptions.ts: Δt = (T − t0)/(n − 1).
         n = ts.shape[0]
-        per_step = _points_per_step(self.h_max, ts)
+        per_step = points_per_step(self.h_max, ts)
         ys, result, n_acc, n_rej = self.observe(
             closed_loop, y0, ts[0], ts[-1], SaveGrid(ts=jnp.asarray(ts), per_step=per_step), rtol=rtol, atol=atol, max_steps=max_steps
         )
         return RawSolution(ys=ys, result=result, num_steps=n_acc, num_rejected=n_rej)
 
 
-def _points_per_step(h_max: float, ts) -> int:
-    """Most points of a uniform grid `ts` that one step of at most h_max can cover."""
-    import numpy as np
-
-    try:
-        tv = np.asarray(ts)
-    except Exception:  # traced ts: the grid spacing must come from somewhere static
-        raise TypeError("RosenbrockSolver.solve needs a concrete save grid ts (SimulationOptions.ts)")
+def points_per_step(h_max: float, ts) -> int:
+    """Most points of a uniform grid `ts` (concrete) that one step of at most h_max can cover:
+    ⌊h_max/Δt⌋ + 2, capped at the grid's length."""
+    if isinstance(ts, jax.core.Tracer):
+        raise TypeError("RosenbrockSolver needs a concrete, uniform save grid (SimulationOptions.ts)")
+    tv = np.asarray(ts)
     if tv.shape[0] < 2:
         return 1
-    dt = float(np.min(np.diff(tv)))
-    return int(min(tv.shape[0], math.floor(h_max / dt) + 2)) if dt > 0 else tv.shape[0]
+    return int(min(tv.shape[0], math.floor(h_max / float(np.min(np.diff(tv)))) + 2))
