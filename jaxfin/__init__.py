@@ -46,4 +46,4 @@ from ._results import (
 from ._sensitivity import SensitivityResult as SensitivityResult, sensitivity as sensitivity
 from ._worst_case import WorstCaseResult as WorstCaseResult, worst_case as worst_case
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__

@@ -81,6 +81,7 @@ from ._distributions import (
     parameters_valid,
     parse_uncertain,
 )
+from ._version import __version__
 from ._io import JOB_MARKER, json_bytes, read_job_marker, write_json
 from ._metrics import NOT_REACHED_NAN, SCALAR_METRICS
 from ._modal import spr_certificate
@@ -577,7 +578,6 @@ def write_outputs(r: SweepResult, out: str | os.PathLike, *, save_trajectories: 
 
 
 def _config_hash(scenario: Scenario, spec: UncertainSpec, *, seed, n_samples, batch_size, n_traj) -> tuple[str, dict]:
-    from . import __version__
     from ._io import scenario_to_dict, to_jsonable
 
     h = hashlib.sha256()
@@ -608,8 +608,6 @@ def _config_hash(scenario: Scenario, spec: UncertainSpec, *, seed, n_samples, ba
 
 
 def _version() -> str:
-    from . import __version__
-
     return __version__
 
 

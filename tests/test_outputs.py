@@ -305,7 +305,7 @@ def test_simulate_accepts_a_sweep_file(tmp_path, capsys):
 
 def test_paper_reading_target_is_the_first_order_response():
     """θ̇ + μθ = y_m, solved exactly for a ramp y_m = t: θ = t/μ − 1/μ² + e^{−μt}/μ² (θ(0) = 0)."""
-    from jaxfin._plot import paper_reading_target
+    from jaxfin._plot.case import paper_reading_target
 
     mu, t = 0.5, np.linspace(0.0, 5.0, 51)
     got = paper_reading_target(t, t.copy(), mu, 0.0)

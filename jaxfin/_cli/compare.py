@@ -30,7 +30,7 @@ def add_parser(sub):
 
 
 def _compare_table(extra: dict) -> dict:
-    from .._io import _check_keys, _check_type
+    from .._io.scenario_file import _check_keys, _check_type
 
     t = dict(extra.get("compare", {}))
     _check_keys("[compare]", t, COMPARE_KEYS)
@@ -57,65 +57,6 @@ def variants(sc, params: dict) -> dict:
         ),
     }
     return {name: dataclasses.replace(sc, controller=c) for name, c in laws.items()}
-
-
-def plot_compare(sols: dict, path, *, title: str) -> None:
-    import warnings
-
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    from .._io import write_figure
-    from .._plot import STYLE, plt
-
-    with plt.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore", RuntimeWarning)
-        fig = Figure(figsize=(10.0, 6.6), constrained_layout=True)
-        axes = fig.subplots(2, 2, sharex=True)
-        first = next(iter(sols.values()))
-        t = np.asarray(first.t)
-        ax = axes[0, 0]
-        ax.plot(t, np.rad2deg(np.asarray(first.theta_cmd_t)), color="0.3", lw=1.0, ls=":", label="command θ_cmd(t)")
-        for i, (name, s) in enumerate(sols.items()):
-            ax.plot(t, np.rad2deg(np.asarray(s.theta)), color=f"C{i}", lw=1.4, label=name)
-        alpha = np.asarray(first.alpha_deg)
-        if np.all(np.isfinite(alpha)):
-            tw = ax.twinx()
-            tw.plot(t, alpha, color="0.6", lw=0.9, ls="-.")
-            tw.set_ylabel("angle of attack α(t) [deg] (grey dash-dot)", color="0.45")
-            tw.grid(False)
-        ax.set_ylabel("fin angle θ [deg]")
-        ax.set_title("(a) fin angle")
-        ax.legend(loc="lower left", fontsize=7)
-
-        ax = axes[0, 1]
-        u_max = float(np.asarray(first.u_max))
-        for i, (name, s) in enumerate(sols.items()):
-            ax.plot(t, np.asarray(s.u), color=f"C{i}", lw=1.3)
-        if np.isfinite(u_max):
-            for sgn in (1, -1):
-                ax.axhline(sgn * u_max, color="k", lw=0.8, ls="--")
-            ax.text(t[-1], u_max, " ±u_max", va="bottom", ha="right", fontsize=7)
-        ax.set_ylabel("applied voltage u [V]")
-        ax.set_title("(b) control input (saturated)")
-
-        ax = axes[1, 0]
-        for i, (name, s) in enumerate(sols.items()):
-            ax.plot(t, np.asarray(s.nu)[:, 0], color=f"C{i}", lw=1.3)
-        ax.set_ylabel("ν̂₁ (output-feedback gain)")
-        ax.set_xlabel("time [s]")
-        ax.set_title("(c) adaptive parameter ν̂₁")
-
-        ax = axes[1, 1]
-        for i, (name, s) in enumerate(sols.items()):
-            nu = np.asarray(s.nu)
-            ax.plot(t, nu[:, 1], color=f"C{i}", lw=1.3)
-            ax.plot(t, nu[:, 2], color=f"C{i}", lw=1.0, ls="--")
-        ax.set_ylabel("ν̂₂ (solid), ν̂₃ (dashed)")
-        ax.set_xlabel("time [s]")
-        ax.set_title("(d) feed-forward gains ν̂₂, ν̂₃")
-        fig.suptitle(title)
-        write_figure(path, fig)
 
 
 def run(args) -> int:
@@ -160,6 +101,8 @@ def run(args) -> int:
     if failed:  # the failure first
         print(f"jaxfin compare: the solver failed for {len(failed)} of {len(sols)} laws: "
               + "; ".join(f"{n}: {sols[n].result}" for n in failed))
+    from .._plot.compare import plot_compare
+
     plot_compare(sols, out / "compare.png", title=f"jaxfin compare: {args.config}")
     write_json(out / "compare.json", {"laws": summary, "compare": params, "scenario": scenario_to_dict(sc)})
     print_table(rows, ["law", "IAE θ [rad·s]", "peak |u| [V]", "saturated [s]", "max|ν̂₁|", "max|ν̂₂,₃|", "solver"])

@@ -29,7 +29,7 @@ def run(args) -> int:
     from .._io import scenario_to_dict, write_json
     from .._metrics import compute_metrics, metrics_to_dict
     from .._modal import warn_if_unsafe
-    from .._plot import plot_case
+    from .._plot.case import plot_case
     from .._online import forward_mode
     from .._scenario import Scenario, simulate
 

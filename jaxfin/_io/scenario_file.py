@@ -1,4 +1,4 @@
-"""Scenario files (TOML, stdlib `tomllib`) in; results (JSON, NPZ, CSV) out.
+"""Scenario files: TOML (stdlib `tomllib`) in, and the same form out.
 
 A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]`,
 `[measurement]` and `[simulation]`; every key is optional with the paper's value as default; SI units except the
@@ -6,13 +6,7 @@ A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]`,
 Commands that take more (a sweep's `[uncertain]`, a tuning's `[tune]`) pass `extra_tables`;
 `load_scenario` reads the scenario part of any of these files and ignores the rest with a note.
 
-**Outputs.** Every file jaxfin writes goes through this module: atomically (temporary file,
-fsync, rename), mode 0644 (umask applied), and JSON is strict (RFC 8259): a non-finite number
-is written as `null`, which means "not reached" for `settling_time` / `rise_time` (see
-`jaxfin.Metrics`: then `settled` is false), "no limit" for an infinite bound such as
-`controller.u_max`, and "not a number" (a failed solve, an empty set of samples) elsewhere.
-Each output directory carries a job marker (`.jaxfin-job.json`: the command and its config)
-and is never overwritten by another job without `force` (`prepare_out_dir`).
+Files out go through `jaxfin._io.files`; the scenario's TOML form is written here.
 """
 
 from __future__ import annotations
@@ -21,20 +15,21 @@ import difflib
 import json
 import math
 import os
-import tempfile
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ._aero import AeroPolynomial
-from ._beam import Beam
-from ._closed_loop import Maneuver
-from ._control import CGTController, Measurement, ReferenceModel
-from ._scenario import Scenario, SimulationOptions
-from ._solver import DiffraxSolver, RosenbrockSolver
-from ._validate import check_choice, check_finite, warn
+from .._aero import AeroPolynomial
+from .._beam import Beam
+from .._closed_loop import Maneuver
+from .._control import CGTController, Measurement, ReferenceModel
+from .._scenario import Scenario, SimulationOptions
+from .._solver import DiffraxSolver, RosenbrockSolver
+from .._validate import check_choice, check_finite, warn
+from .files import atomic_write_bytes, to_jsonable
 
 # table -> key -> expected python type(s) (validation of values happens in the modules).
 _NUM = (int, float)
@@ -300,33 +295,12 @@ def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
     **Raises:** `ValueError` / `TypeError` naming the key, its value and what is valid;
     `FileNotFoundError` / `IsADirectoryError` / `PermissionError` for the path.
     """
-    import sys
-
     data = read_toml(path)
     sc, extras = scenario_from_dict(data, extra_tables=OTHER_TABLES, source=str(path))
     if extras:
         msg = f"{path}: ignoring {', '.join(f'[{t}]' for t in extras)} (the scenario part is read)"
         (note or (lambda m: print(f"jaxfin: note: {m}", file=sys.stderr)))(msg)
     return sc
-
-
-def to_jsonable(x: Any) -> Any:
-    """Plain Python values for `json`: arrays → (nested) lists, numpy scalars → Python
-    scalars, and every non-finite float → None (strict JSON; see the module doc)."""
-    if isinstance(x, dict):
-        return {k: to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if hasattr(x, "shape") or isinstance(x, (np.floating, np.integer, np.bool_)):
-        return to_jsonable(np.asarray(x).tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def json_bytes(obj: Any, *, sort_keys: bool = False) -> bytes:
-    """Strict JSON (never NaN/Infinity), indented, with a final newline."""
-    return (json.dumps(to_jsonable(obj), indent=2, sort_keys=sort_keys, allow_nan=False) + "\n").encode()
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
@@ -394,74 +368,6 @@ def scenario_to_dict(sc: Scenario) -> dict:
     return out
 
 
-def ensure_writable_dir(path: str | os.PathLike) -> Path:
-    """Create `path` if needed and check that files can be written in it."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise NotADirectoryError(f"output directory {str(p)!r} cannot be written: it exists and is not a directory")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=p, prefix=".jaxfin-probe-", delete=True)
-        probe.close()
-    except OSError as e:
-        raise PermissionError(f"output directory {str(p)!r} cannot be written: {e.strerror or e}") from None
-    return p
-
-
-def _file_mode() -> int:
-    """0644 under the usual umask 022 (what `open` would give), never the 0600 of mkstemp."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask & 0o777 if umask & 0o022 else 0o644
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write via a temporary file, fsync and rename: readers see the old or the new file.
-    The file gets mode 0644 (less if the umask is stricter)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _file_mode())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> None:
-    """Strict JSON (non-finite → null, see the module doc), atomically, mode 0644."""
-    atomic_write_bytes(path, json_bytes(obj, sort_keys=sort_keys))
-
-
-def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
-    """A numpy .npz archive (no pickles), atomically, mode 0644."""
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def write_figure(path: str | os.PathLike, fig) -> None:
-    """A `matplotlib.figure.Figure` as PNG (no timestamp metadata), atomically, mode 0644.
-    Matplotlib's RuntimeWarnings about degenerate data (all-NaN axes of a failed run) are
-    kept off the console: the command reports the failure itself."""
-    import io
-    import warnings
-
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        warnings.simplefilter("ignore", UserWarning)
-        fig.savefig(buf, format="png", metadata={"Software": None})
-    atomic_write_bytes(path, buf.getvalue())
-
-
 # ------------------------------------------------------------------ TOML out
 
 
@@ -509,49 +415,3 @@ def write_scenario_toml(path: str | os.PathLike, sc: Scenario, *, header: str = 
     atomic_write_bytes(path, text.encode())
 
 
-# ------------------------------------------------------------------ output directories
-
-JOB_MARKER = ".jaxfin-job.json"
-
-
-def read_job_marker(path: str | os.PathLike) -> dict | None:
-    """The job marker of an output directory (`{"command", "config", "jaxfin"}`), or None."""
-    try:
-        data = json.loads((Path(path) / JOB_MARKER).read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
-def _job_text(job: dict) -> str:
-    cfg = job.get("config")
-    return f"jaxfin {job.get('command')}" + (f" --config {cfg}" if cfg else " (no --config)")
-
-
-def prepare_out_dir(path: str | os.PathLike, *, command: str, config: str | os.PathLike | None = None, force: bool = False) -> Path:
-    """Make (or reuse) the output directory of one job and mark it.
-
-    A job is a command and its config file (`config=None`: its defaults). The directory is
-    used if it does not exist, is empty, or holds the marker of the same job (a rerun
-    replaces its own files); any other non-empty directory is refused with a
-    `FileExistsError` naming what it holds, unless `force` (which overwrites only the files
-    this command writes). Then the marker `.jaxfin-job.json` is written.
-    """
-    from . import __version__
-
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise NotADirectoryError(f"output directory {str(p)!r} cannot be written: it exists and is not a directory")
-    job = {"command": command, "config": str(Path(config).resolve()) if config is not None else None}
-    if p.is_dir() and any(p.iterdir()) and not force:
-        old = read_job_marker(p)
-        same = old is not None and old.get("command") == job["command"] and old.get("config") == job["config"]
-        if not same:
-            held = f"the outputs of `{_job_text(old)}`" if old else "files that jaxfin did not make for this job"
-            raise FileExistsError(
-                f"output directory {str(p)!r} is not empty: it holds {held}; "
-                "choose another --out or pass --force to overwrite"
-            )
-    p = ensure_writable_dir(p)
-    write_json(p / JOB_MARKER, {**job, "jaxfin": __version__})
-    return p

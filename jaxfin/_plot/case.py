@@ -1,30 +1,16 @@
-"""Figures (matplotlib, Agg backend: no display needed)."""
+"""The single-run figure: the paper's Fig 2/3 layout (`jaxfin simulate`, `reproduce`)."""
 
 from __future__ import annotations
 
 import warnings
 
-import matplotlib
+import matplotlib as mpl
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from ._closed_loop import Solution  # noqa: E402
-from ._io import write_figure  # noqa: E402
-
-STYLE = {
-    "figure.dpi": 110,
-    "axes.grid": True,
-    "grid.alpha": 0.3,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "font.size": 9,
-    "axes.titlesize": 10,
-    "legend.fontsize": 8,
-    "legend.frameon": False,
-}
+from .._closed_loop import Solution
+from .._io import write_figure
+from .style import STYLE
 
 
 def paper_reading_target(t: np.ndarray, y_m: np.ndarray, mu: float, theta0: float) -> np.ndarray:
@@ -57,7 +43,7 @@ def plot_case(sol: Solution, path, *, title: str, n_modes_shown: int = 4, refere
 
 def _plot_case(sol, path, *, title, n_modes_shown, reference, mu) -> None:
     t = np.asarray(sol.t)
-    with plt.rc_context(STYLE):
+    with mpl.rc_context(STYLE):
         fig = Figure(figsize=(9.0, 6.2), constrained_layout=True)
         axes = fig.subplots(2, 2, sharex=True)
         ax = axes[0, 0]
