@@ -49,7 +49,6 @@ The public pieces, for the sweep and for the tuning's training ensembles:
 
 from __future__ import annotations
 
-import difflib
 import math
 from typing import Any
 
@@ -58,7 +57,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._validate import warn
+from ._validate import did_you_mean, warn
 
 # name -> (unit, valid low, valid high, low closed?) ; None = unbounded. Append only.
 PARAMETERS: dict[str, tuple[str, float | None, float | None, bool]] = {
@@ -203,11 +202,6 @@ class UncertainSpec(eqx.Module):
         return {n: {**d.describe(), "nominal": x0} for n, d, x0 in zip(self.names, self.dists, self.nominal)}
 
 
-def _did_you_mean(word: str, options) -> str:
-    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _scalar_nominal(scenario, name: str):
     """The nominal value as a float, or None if it is not a scalar (a per-mode ζ)."""
     v = _get(scenario, name)
@@ -265,7 +259,7 @@ def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: s
     kind = entry["dist"]
     if not isinstance(kind, str) or kind not in DISTRIBUTIONS:
         raise ValueError(
-            f"{where}.dist = {kind!r} is invalid{_did_you_mean(str(kind), DISTRIBUTIONS)}: "
+            f"{where}.dist = {kind!r} is invalid{did_you_mean(str(kind), DISTRIBUTIONS)}: "
             f"must be one of {', '.join(map(repr, DISTRIBUTIONS))}"
         )
     base = _KEYS[kind]
@@ -273,7 +267,7 @@ def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: s
     for key in entry:
         if key not in allowed:
             raise ValueError(
-                f"unknown key {key!r} in {where}{_did_you_mean(key, allowed)}; "
+                f"unknown key {key!r} in {where}{did_you_mean(key, allowed)}; "
                 f"valid keys for dist = {kind!r}: {', '.join(allowed[1:])}"
             )
     vals: dict[str, float] = {}
@@ -356,7 +350,7 @@ def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> Uncer
     for name in table:
         if name not in PARAMETERS:
             raise ValueError(
-                f"unknown uncertain parameter {name!r} in [uncertain] of {source}{_did_you_mean(name, PARAMETERS)}; "
+                f"unknown uncertain parameter {name!r} in [uncertain] of {source}{did_you_mean(name, PARAMETERS)}; "
                 f"valid: {', '.join(PARAMETER_NAMES)}"
             )
     names = tuple(n for n in PARAMETER_NAMES if n in table)
@@ -413,7 +407,7 @@ def apply_parameters(scenario, params: dict[str, Array]):
     """
     for n in params:
         if n not in PARAMETERS:
-            raise ValueError(f"unknown parameter {n!r}{_did_you_mean(n, PARAMETERS)}; valid: {', '.join(PARAMETER_NAMES)}")
+            raise ValueError(f"unknown parameter {n!r}{did_you_mean(n, PARAMETERS)}; valid: {', '.join(PARAMETER_NAMES)}")
     f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
     sc = scenario
     beam_names = [n for n in _BEAM if n in params]

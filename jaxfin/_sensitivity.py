@@ -37,13 +37,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._distributions import Distribution, UncertainSpec, _did_you_mean, parse_uncertain
+from ._distributions import Distribution, UncertainSpec, parse_uncertain
 from ._ensemble import run_points
 from ._io import ensure_writable_dir
 from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
 from ._sweep import SPR_VIOLATED, STATUS, _atomic_write, _config_hash, _png_bytes, evaluate_params, load_sweep_config
-from ._validate import check_int
+from ._validate import check_int, did_you_mean
 
 LEVEL = 0.95
 
@@ -214,7 +214,7 @@ def check_metrics(metrics) -> tuple[str, ...]:
         raise ValueError("metrics is empty: give at least one of " + ", ".join(METRIC_NAMES))
     for m in metrics:
         if m not in METRIC_NAMES:
-            raise ValueError(f"metric {m!r} is invalid{_did_you_mean(str(m), METRIC_NAMES)}: must be one of {', '.join(METRIC_NAMES)}")
+            raise ValueError(f"metric {m!r} is invalid{did_you_mean(str(m), METRIC_NAMES)}: must be one of {', '.join(METRIC_NAMES)}")
     return metrics
 
 

@@ -7,6 +7,7 @@ the edge where they entered, e.g. when a scenario file or a sweep distribution w
 
 from __future__ import annotations
 
+import difflib
 import math
 import warnings
 from typing import Any
@@ -22,6 +23,12 @@ class JaxfinWarning(UserWarning):
 
 def warn(msg: str) -> None:
     warnings.warn(msg, JaxfinWarning, stacklevel=3)
+
+
+def did_you_mean(word: str, options) -> str:
+    """' (did you mean 'x'?)' for the closest of `options` to a mistyped `word`, or ''."""
+    close = difflib.get_close_matches(str(word), list(options), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _is_concrete(x: Any) -> bool:

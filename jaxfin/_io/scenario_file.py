@@ -11,7 +11,6 @@ Files out go through `jaxfin._io.files`; the scenario's TOML form is written her
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import os
@@ -28,7 +27,7 @@ from .._closed_loop import Maneuver
 from .._control import CGTController, Measurement, ReferenceModel
 from .._scenario import Scenario, SimulationOptions
 from .._solver import DiffraxSolver, RosenbrockSolver
-from .._validate import check_choice, check_finite, warn
+from .._validate import check_choice, check_finite, did_you_mean, warn
 from .files import atomic_write_bytes, to_jsonable
 
 # table -> key -> expected python type(s) (validation of values happens in the modules).
@@ -91,16 +90,11 @@ def solver_name(solver) -> str:
     return type(solver).__name__
 
 
-def _did_you_mean(word: str, options) -> str:
-    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _check_keys(where: str, given: dict, allowed) -> None:
     for key in given:
         if key not in allowed:
             raise ValueError(
-                f"unknown key {key!r} in {where}{_did_you_mean(key, allowed)}; valid keys: {', '.join(sorted(allowed))}"
+                f"unknown key {key!r} in {where}{did_you_mean(key, allowed)}; valid keys: {', '.join(sorted(allowed))}"
             )
 
 
@@ -156,7 +150,7 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
     for table, content in data.items():
         if table not in allowed_tables:
             raise ValueError(
-                f"unknown table [{table}] in {source}{_did_you_mean(table, allowed_tables)}; "
+                f"unknown table [{table}] in {source}{did_you_mean(table, allowed_tables)}; "
                 f"valid tables: {', '.join(f'[{t}]' for t in allowed_tables)}"
             )
         if not isinstance(content, dict):
