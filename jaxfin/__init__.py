@@ -10,12 +10,9 @@ _jax.config.update("jax_enable_x64", True)
 from ._aero import AeroPoint as AeroPoint, AeroPolynomial as AeroPolynomial
 from ._beam import Beam as Beam, FEModel as FEModel, SectionProperties as SectionProperties
 from ._closed_loop import ClosedLoop as ClosedLoop, Maneuver as Maneuver, Solution as Solution
-from ._control import (
-    CGTController as CGTController,
-    Measurement as Measurement,
-    ReferenceModel as ReferenceModel,
-    piecewise_linear as piecewise_linear,
-)
+from ._control import CGTController as CGTController, ReferenceModel as ReferenceModel
+from ._measurement import Measurement as Measurement
+from ._schedule import piecewise_linear as piecewise_linear
 from ._metrics import Metrics as Metrics, compute_metrics as compute_metrics
 from ._online import OnlineResult as OnlineResult, forward_mode as forward_mode, simulate_metrics as simulate_metrics
 from ._modal import (

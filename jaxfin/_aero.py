@@ -6,7 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import as_float, check_finite
+from ._params import check_fields
+from ._validate import as_float
 
 # The two CFD points of the paper (Section IV): (α [deg], m_a0 [N·m], p_a [N·m/rad]).
 CFD_POINTS = ((-10.0, -0.005, 0.0263), (10.0, 0.005, -0.0286))
@@ -30,8 +31,7 @@ class AeroPoint(eqx.Module):
     p_a: Float[Array, ""] = eqx.field(converter=as_float)
 
     def __check_init__(self):
-        check_finite("aero.m_a0", self.m_a0)
-        check_finite("aero.p_a", self.p_a)
+        check_fields(self, "aero")
 
 
 class AeroPolynomial(eqx.Module):
@@ -53,8 +53,8 @@ class AeroPolynomial(eqx.Module):
         for name in ("p_coeffs", "m_coeffs"):
             value = getattr(self, name)
             if value.ndim != 1 or value.shape[0] < 1:
-                raise ValueError(f"aero.{name} has shape {value.shape}: must be a non-empty list of coefficients")
-            check_finite(f"aero.{name}", value)
+                raise ValueError(f"aero_poly.{name} has shape {value.shape}: must be a non-empty list of coefficients")
+        check_fields(self, "aero_poly")
 
     def __call__(self, alpha_deg) -> AeroPoint:
         alpha = jnp.asarray(alpha_deg, dtype=jnp.float64)

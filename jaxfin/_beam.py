@@ -11,7 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import as_float, check_int, check_positive, check_range
+from ._params import check_fields, field
 
 _Scalar = Float[Array, ""]
 
@@ -56,7 +56,7 @@ class FEModel(eqx.Module):
 class Beam(eqx.Module):
     """Cantilever substrate with a bonded piezo layer, hinged to a rigid fin at its tip.
 
-    Defaults are the paper's values (Section IV). `J_f` is not printed in the paper: the
+    Defaults are the paper's values (Section IV), declared in `jaxfin._params`. `J_f` is not printed in the paper: the
     default 2.0e-4 kg·m² is inferred as the value at which the paper's statement "the
     minimum value of μ obtained is 0.5" holds (μ* = min 2ζω_i ≈ 0.50 at α = −10°, ζ = 0.005);
     see docs/model.md §1.
@@ -71,25 +71,21 @@ class Beam(eqx.Module):
     - `n_elements`: number of equal Euler–Bernoulli elements (static).
     """
 
-    rho_b: _Scalar = eqx.field(default=8300.0, converter=as_float)
-    rho_p: _Scalar = eqx.field(default=7500.0, converter=as_float)
-    E_b: _Scalar = eqx.field(default=70e9, converter=as_float)
-    E_p: _Scalar = eqx.field(default=63e9, converter=as_float)
-    L: _Scalar = eqx.field(default=0.140, converter=as_float)
-    b: _Scalar = eqx.field(default=0.025, converter=as_float)
-    h_b: _Scalar = eqx.field(default=0.5e-3, converter=as_float)
-    h_p: _Scalar = eqx.field(default=0.127e-3, converter=as_float)
-    d31: _Scalar = eqx.field(default=1.8e-10, converter=as_float)
-    J_f: _Scalar = eqx.field(default=2.0e-4, converter=as_float)
-    zeta: Float[Array, "..."] = eqx.field(default=0.005, converter=as_float)
-    n_elements: int = eqx.field(default=5, static=True)
+    rho_b: _Scalar = field("beam.rho_b")
+    rho_p: _Scalar = field("beam.rho_p")
+    E_b: _Scalar = field("beam.E_b")
+    E_p: _Scalar = field("beam.E_p")
+    L: _Scalar = field("beam.L")
+    b: _Scalar = field("beam.b")
+    h_b: _Scalar = field("beam.h_b")
+    h_p: _Scalar = field("beam.h_p")
+    d31: _Scalar = field("beam.d31")
+    J_f: _Scalar = field("beam.J_f")
+    zeta: Float[Array, "..."] = field("beam.zeta")
+    n_elements: int = field("beam.n_elements", static=True)
 
     def __check_init__(self):
-        check_int("beam.n_elements", self.n_elements, low=1, high=200)
-        for name in ("rho_b", "rho_p", "E_b", "E_p", "L", "b", "h_b", "h_p", "d31"):
-            check_positive(f"beam.{name}", getattr(self, name))
-        check_range("beam.J_f", self.J_f, low=0.0, low_open=False)
-        check_range("beam.zeta", self.zeta, low=0.0, high=1.0)
+        check_fields(self, "beam")  # the declared ranges (_params)
         if self.zeta.ndim > 1 or (self.zeta.ndim == 1 and self.zeta.shape[0] not in (1, 2 * self.n_elements)):
             raise ValueError(
                 f"beam.zeta has shape {self.zeta.shape}: must be a scalar or have one value per mode "

@@ -13,8 +13,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ._aero import AeroPolynomial
-from ._control import CGTController, ControlSignals, check_schedule, piecewise_linear
+from ._control import CGTController, ControlSignals
+from ._schedule import check_schedule, piecewise_linear
 from ._modal import ModalModel
+from ._params import field
 from ._small import msum
 from ._validate import as_float, check_finite
 
@@ -39,12 +41,12 @@ class Maneuver(eqx.Module):
 
     times: Float[Array, " k"] = eqx.field(converter=as_float)
     alpha_deg: Float[Array, " k"] = eqx.field(converter=as_float)
-    alpha_nominal_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
+    alpha_nominal_deg: Float[Array, ""] = field("alpha_deg")
     poly: AeroPolynomial = eqx.field(default_factory=AeroPolynomial)
 
     def __check_init__(self):
-        check_schedule("aero.alpha_schedule", self.times, self.alpha_deg)
-        check_finite("aero.alpha_deg", self.alpha_nominal_deg)
+        check_schedule("maneuver", self.times, self.alpha_deg)
+        check_finite("maneuver.alpha_nominal_deg", self.alpha_nominal_deg)
 
     def alpha(self, t):
         """α(t) [deg]."""

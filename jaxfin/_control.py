@@ -1,6 +1,8 @@
 """Reference model and the CGT model reference adaptive law (eqs 20-41, docs/model.md §6), and the
 robust modifications beyond the paper (σ/e-modification, projection, saturation with
-anti-windup, amplifier lag, command schedules, measurement noise and delay).
+anti-windup, amplifier lag, command schedules, measurement noise and delay). The schedules
+live in `_schedule`, the measurement model in `_measurement`; every parameter's default and
+range is declared in `_params`.
 
 The controller sees only the measured fin angle θ and rate θ̇ (paper, Section II), and it
 acts on the plant only through the scalar voltage u. Its state is
@@ -32,18 +34,21 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._measurement import Measurement
+from ._params import BY_PATH, check_fields, field
+from ._schedule import check_schedule, piecewise_linear
 from ._small import dot, matvec
-from ._validate import as_float, check_choice, check_finite, check_range, check_shape
+from ._validate import as_float, check_shape
 
-REFERENCES = ("paper", "angle")
+REFERENCES = BY_PATH["controller.reference"].choices
+MODIFICATIONS = BY_PATH["controller.modification"].choices
+PROJECTIONS = BY_PATH["controller.projection"].choices
+ANTI_WINDUPS = BY_PATH["controller.anti_windup"].choices
 
 
 def _is_tracer(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
-MODIFICATIONS = ("none", "sigma", "e")
-PROJECTIONS = ("none", "box", "ellipsoid")
-ANTI_WINDUPS = ("none", "augmented")
 
 
 class ReferenceModel(eqx.Module):
@@ -52,141 +57,12 @@ class ReferenceModel(eqx.Module):
     **Fields:** `A_m` [1/s] (must be < 0: Hurwitz), `B_m` [1/s], `C_m` [-]. Paper: −6, 6, 1.
     """
 
-    A_m: Float[Array, ""] = eqx.field(default=-6.0, converter=as_float)
-    B_m: Float[Array, ""] = eqx.field(default=6.0, converter=as_float)
-    C_m: Float[Array, ""] = eqx.field(default=1.0, converter=as_float)
+    A_m: Float[Array, ""] = field("controller.ref.A_m")
+    B_m: Float[Array, ""] = field("controller.ref.B_m")
+    C_m: Float[Array, ""] = field("controller.ref.C_m")
 
     def __check_init__(self):
-        check_range("command.A_m", self.A_m, high=0.0)
-        check_finite("command.B_m", self.B_m)
-        check_finite("command.C_m", self.C_m)
-
-
-def piecewise_linear(t, times, values):
-    """Piecewise-linear schedule through (times[i], values[i]), held constant outside.
-
-    `times` must be non-decreasing; two equal consecutive times make a step (the value jumps
-    to the second one at that instant). Differentiable in `values` (and in `times` away from
-    the knots); works on a scalar `t`.
-    """
-    times = jnp.asarray(times)
-    values = jnp.asarray(values)
-    t0, t1 = times[:-1], times[1:]
-    dv = values[1:] - values[:-1]
-    dt = t1 - t0
-    is_step = dt <= 0
-    safe = jnp.where(is_step, 1.0, dt)
-    ramp = dv / safe * (jnp.clip(t, t0, t1) - t0)
-    step = jnp.where(t >= t0, dv, 0.0)
-    return values[0] + jnp.sum(jnp.where(is_step, step, ramp))
-
-
-def check_schedule(name: str, times, values) -> None:
-    """Validate a piecewise-linear schedule (concrete values only)."""
-    if _is_tracer(times) or _is_tracer(values):
-        return
-    tv, vv = np.asarray(times, dtype=float), np.asarray(values, dtype=float)
-    if tv.ndim != 1 or vv.ndim != 1 or tv.shape != vv.shape or tv.size < 1:
-        raise ValueError(
-            f"{name}: times has shape {tv.shape} and values {vv.shape}: must be two equally long, non-empty 1-D lists"
-        )
-    check_finite(f"{name} times", tv)
-    check_finite(f"{name} values", vv)
-    if tv.size > 1 and np.any(np.diff(tv) < 0):
-        i = int(np.flatnonzero(np.diff(tv) < 0)[0])
-        raise ValueError(f"{name}: times must be non-decreasing, got {tv[i]:.6g} then {tv[i + 1]:.6g} (index {i + 1})")
-    if tv.size > 2 and np.any((np.diff(tv)[1:] == 0) & (np.diff(tv)[:-1] == 0)):
-        raise ValueError(f"{name}: at most two equal consecutive times (a step) are allowed")
-
-
-class Measurement(eqx.Module):
-    """What the controller measures: θ_meas = D[θ] + σ_θ n_θ(t), θ̇_meas = D[θ̇] + σ_θ̇ n_θ̇(t).
-
-    **Noise.** n_θ, n_θ̇ are unit-variance Gaussian sequences drawn once from `seed` on the grid
-    t_k = k·`dt` (k = 0 … ⌈`horizon`/dt⌉), independent per channel, and *linearly interpolated*
-    in t (band-limited to about 1/(2 dt); held at the last value past the horizon). The noise
-    is a deterministic, continuous function of t: the ODE stays deterministic and any
-    adaptive solver can integrate it (resolve it with steps ≲ dt). Same seed → same noise.
-
-    **Delay.** D is the first-order Padé approximation of a pure delay τ = `delay`,
-    e^{−sτ} ≈ (1 − sτ/2)/(1 + sτ/2): for each channel x, (τ/2) ẇ = x − w and D[x] = 2w − x.
-    It adds two controller states (only when `delay_states` is True, a static switch so that
-    τ itself can be swept or differentiated). τ = 0 with the states on gives D[x] = x.
-
-    **Fields:** `noise_theta` [rad], `noise_theta_dot` [rad/s] (standard deviations ≥ 0),
-    `delay` τ [s] ≥ 0, `seed` (static int), `dt` (static, s > 0), `horizon` (static, s > 0),
-    `delay_states` (static bool), `unit_noise` (n_k, 2) the drawn sequence (derived).
-    """
-
-    noise_theta: Float[Array, ""]
-    noise_theta_dot: Float[Array, ""]
-    delay: Float[Array, ""]
-    unit_noise: Float[Array, "n_k 2"]
-    seed: int = eqx.field(static=True)
-    dt: float = eqx.field(static=True)
-    horizon: float = eqx.field(static=True)
-    delay_states: bool = eqx.field(static=True)
-
-    def __init__(
-        self,
-        *,
-        noise_theta=0.0,
-        noise_theta_dot=0.0,
-        delay=0.0,
-        seed: int = 0,
-        dt: float = 1e-3,
-        horizon: float = 10.0,
-        delay_states: bool | None = None,
-    ):
-        self.noise_theta = as_float(noise_theta)
-        self.noise_theta_dot = as_float(noise_theta_dot)
-        self.delay = as_float(delay)
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"measurement.noise_seed = {seed!r} is invalid: must be an integer >= 0")
-        for name, v in (("measurement.noise_dt", dt), ("measurement.horizon", horizon)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} = {v!r} is invalid: must be a finite number in (0, inf)")
-        n_k = int(math.ceil(horizon / dt)) + 1
-        if n_k > 2_000_001:
-            raise ValueError(f"measurement.noise_dt = {dt:g} is invalid: horizon/noise_dt = {n_k} samples > 2e6")
-        self.seed, self.dt, self.horizon = int(seed), float(dt), float(horizon)
-        if delay_states is None:
-            # The static switch follows the concrete value; a traced delay needs it given.
-            delay_states = (not _is_tracer(delay)) and bool(np.any(np.asarray(delay, dtype=float) > 0))
-        self.delay_states = bool(delay_states)
-        self.unit_noise = jnp.asarray(np.random.default_rng(self.seed).standard_normal((n_k, 2)))
-
-    def __check_init__(self):
-        check_range("measurement.noise_theta", self.noise_theta, low=0.0, low_open=False)
-        check_range("measurement.noise_theta_dot", self.noise_theta_dot, low=0.0, low_open=False)
-        check_range("measurement.delay", self.delay, low=0.0, low_open=False)
-
-    @property
-    def n_state(self) -> int:
-        return 2 if self.delay_states else 0
-
-    def noise(self, t):
-        """(n_θ(t), n_θ̇(t)) scaled by the standard deviations: linear interpolation."""
-        n_k = self.unit_noise.shape[0]
-        s = jnp.clip(t / self.dt, 0.0, n_k - 1.0)
-        k = jnp.clip(jnp.floor(s), 0, n_k - 2).astype(int)
-        frac = s - k
-        n = self.unit_noise[k] * (1.0 - frac) + self.unit_noise[k + 1] * frac
-        return self.noise_theta * n[0], self.noise_theta_dot * n[1]
-
-    def __call__(self, t, theta, theta_dot, w):
-        """Measured (θ, θ̇) and the delay states' derivative (shape (n_state,))."""
-        if self.delay_states:
-            tau = self.delay
-            x = jnp.stack([theta, theta_dot])
-            has = tau > 0
-            w_dot = jnp.where(has, 2.0 * (x - w) / jnp.where(has, tau, 1.0), jnp.zeros(2))
-            out = jnp.where(has, 2.0 * w - x, x)
-            theta, theta_dot = out[0], out[1]
-        else:
-            w_dot = jnp.zeros(0)
-        n_th, n_thd = self.noise(t)
-        return theta + n_th, theta_dot + n_thd, w_dot
+        check_fields(self, "controller.ref")
 
 
 class ControlSignals(NamedTuple):
@@ -285,59 +161,43 @@ class CGTController(eqx.Module):
     - `measurement`: a `Measurement` or None (perfect measurements, the paper).
     """
 
-    mu: Float[Array, ""] = eqx.field(default=0.5, converter=as_float)
-    Gamma: Float[Array, "3 3"] = eqx.field(default=5e6, converter=_as_gain_matrix)
-    Gamma_p: Float[Array, "3 3"] = eqx.field(default=0.0, converter=_as_gain_matrix)
-    nu0: Float[Array, " 3"] = eqx.field(default=(-10.0, 0.0, 0.0), converter=as_float)
-    deadzone: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)
-    deadzone_width: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)
-    theta_cmd: Float[Array, ""] = eqx.field(default=math.radians(10.0), converter=as_float)
+    mu: Float[Array, ""] = field("controller.mu")
+    Gamma: Float[Array, "3 3"] = field("controller.Gamma", converter=_as_gain_matrix)
+    Gamma_p: Float[Array, "3 3"] = field("controller.Gamma_p", converter=_as_gain_matrix)
+    nu0: Float[Array, " 3"] = field("controller.nu0")
+    deadzone: Float[Array, ""] = field("controller.deadzone")
+    deadzone_width: Float[Array, ""] = field("controller.deadzone_width")
+    theta_cmd: Float[Array, ""] = field("controller.theta_cmd")
     ref: ReferenceModel = eqx.field(default_factory=ReferenceModel)
-    reference: Literal["paper", "angle"] = eqx.field(default="paper", static=True)
-    modification: Literal["none", "sigma", "e"] = eqx.field(default="none", static=True)
-    sigma: Float[Array, ""] = eqx.field(default=0.0, converter=as_float)
-    projection: Literal["none", "box", "ellipsoid"] = eqx.field(default="none", static=True)
-    proj_center: Float[Array, " 3"] = eqx.field(default=0.0, converter=_as_vec3)
-    proj_radius: Float[Array, " 3"] = eqx.field(default=1e6, converter=_as_vec3)
-    proj_eps: Float[Array, ""] = eqx.field(default=0.1, converter=as_float)
-    u_max: Float[Array, ""] = eqx.field(default=math.inf, converter=as_float)
-    anti_windup: Literal["none", "augmented"] = eqx.field(default="none", static=True)
-    aw_gain: Float[Array, ""] = eqx.field(default=4.4e-4, converter=as_float)
+    reference: Literal["paper", "angle"] = field("controller.reference", static=True)
+    modification: Literal["none", "sigma", "e"] = field("controller.modification", static=True)
+    sigma: Float[Array, ""] = field("controller.sigma")
+    projection: Literal["none", "box", "ellipsoid"] = field("controller.projection", static=True)
+    proj_center: Float[Array, " 3"] = field("controller.proj_center", converter=_as_vec3)
+    proj_radius: Float[Array, " 3"] = field("controller.proj_radius", converter=_as_vec3)
+    proj_eps: Float[Array, ""] = field("controller.proj_eps")
+    u_max: Float[Array, ""] = field("controller.u_max")
+    anti_windup: Literal["none", "augmented"] = field("controller.anti_windup", static=True)
+    aw_gain: Float[Array, ""] = field("controller.aw_gain")
     amp_lag: bool = eqx.field(default=False, static=True)
-    amp_tau: Float[Array, ""] = eqx.field(default=1e-3, converter=as_float)
+    amp_tau: Float[Array, ""] = field("controller.amp_tau")
     cmd_times: Float[Array, " k"] = eqx.field(default=(), converter=as_float)
-    cmd_values: Float[Array, " k"] = eqx.field(default=(), converter=as_float)
+    cmd_values: Float[Array, " k"] = field("controller.cmd_values")
     measurement: Measurement | None = None
 
     def __check_init__(self):
-        check_choice("controller.reference", self.reference, REFERENCES)
-        check_range("controller.mu", self.mu, low=0.0)
+        # The declared ranges and choices (_params); then what a range cannot say.
+        if not isinstance(self.amp_lag, bool):
+            raise TypeError(f"controller.amp_lag = {self.amp_lag!r} is invalid: must be a boolean")
         check_shape("controller.Gamma", self.Gamma, ((3, 3),))
         check_shape("controller.Gamma_p", self.Gamma_p, ((3, 3),))
         check_shape("controller.nu0", self.nu0, ((3,),))
-        check_finite("controller.Gamma", self.Gamma)
-        check_range("controller.Gamma_p", self.Gamma_p, low=0.0, low_open=False)
-        check_finite("controller.nu0", self.nu0)
-        check_range("controller.deadzone", self.deadzone, low=0.0, low_open=False)
-        check_range("controller.deadzone_width", self.deadzone_width, low=0.0, low_open=False)
-        check_finite("command.theta_cmd", self.theta_cmd)
-        check_choice("controller.modification", self.modification, MODIFICATIONS)
-        check_range("controller.sigma", self.sigma, low=0.0, low_open=False)
-        check_choice("controller.projection", self.projection, PROJECTIONS)
         check_shape("controller.proj_center", self.proj_center, ((3,),))
         check_shape("controller.proj_radius", self.proj_radius, ((3,),))
-        check_finite("controller.proj_center", self.proj_center)
-        check_range("controller.proj_radius", self.proj_radius, low=0.0)
-        check_range("controller.proj_eps", self.proj_eps, low=0.0)
+        check_fields(self, "controller")
         _check_positive_or_inf("controller.u_max", self.u_max)
-        check_choice("controller.anti_windup", self.anti_windup, ANTI_WINDUPS)
-        check_range("controller.aw_gain", self.aw_gain, low=0.0, low_open=False)
-        if not isinstance(self.amp_lag, bool):
-            raise TypeError(f"controller.amp_lag = {self.amp_lag!r} is invalid: must be a boolean")
-        if self.amp_lag:
-            check_range("controller.amp_tau", self.amp_tau, low=0.0)
         if self.cmd_times.size or self.cmd_values.size:
-            check_schedule("command.schedule", self.cmd_times, self.cmd_values)
+            check_schedule("controller.cmd_values", self.cmd_times, self.cmd_values)
         if not _is_tracer(self.Gamma):
             # Γ is the adaptation gain (docs/model.md §6): a negative direction makes ν̂ climb the
             # error instead of descending it, so the stability proof (eq 38) needs Γ ⪰ 0.

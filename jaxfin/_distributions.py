@@ -57,28 +57,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._params import UNCERTAIN, get, valid
 from ._validate import did_you_mean, warn
 
-# name -> (unit, valid low, valid high, low closed?) ; None = unbounded. Append only.
-PARAMETERS: dict[str, tuple[str, float | None, float | None, bool]] = {
-    "zeta": ("-", 0.0, 1.0, False),
-    "p_a": ("N·m/rad", None, None, False),
-    "m_a0": ("N·m", None, None, False),
-    "alpha_deg": ("deg", None, None, False),
-    "E_b": ("Pa", 0.0, None, False),
-    "E_p": ("Pa", 0.0, None, False),
-    "rho_b": ("kg/m³", 0.0, None, False),
-    "rho_p": ("kg/m³", 0.0, None, False),
-    "h_b": ("m", 0.0, None, False),
-    "h_p": ("m", 0.0, None, False),
-    "b": ("m", 0.0, None, False),
-    "L": ("m", 0.0, None, False),
-    "d31": ("m/V", 0.0, None, False),
-    "J_f": ("kg·m²", 0.0, None, True),
-    "mu": ("1/s", 0.0, None, False),
-}
-PARAMETER_NAMES: tuple[str, ...] = tuple(PARAMETERS)
-_BEAM = ("zeta", "E_b", "E_p", "rho_b", "rho_p", "h_b", "h_p", "b", "L", "d31", "J_f")
+# The uncertain parameters, their units, ranges and random-stream indices: `_params.UNCERTAIN`.
+PARAMETER_NAMES: tuple[str, ...] = tuple(UNCERTAIN)
 
 DISTRIBUTIONS = ("uniform", "normal", "lognormal", "truncnormal")
 _KEYS = {
@@ -217,15 +200,7 @@ def _scalar_nominal(scenario, name: str):
 
 
 def _get(scenario, name: str):
-    if name in _BEAM:
-        return getattr(scenario.beam, name)
-    if name in ("p_a", "m_a0"):
-        return getattr(scenario.aero, name)
-    if name == "alpha_deg":
-        return scenario.alpha_deg
-    if name == "mu":
-        return scenario.controller.mu
-    raise KeyError(name)
+    return get(scenario, UNCERTAIN[name].path)
 
 
 def _number(where: str, key: str, value: Any) -> float:
@@ -235,11 +210,6 @@ def _number(where: str, key: str, value: Any) -> float:
     if not math.isfinite(v):
         raise ValueError(f"{where}.{key} = {v!r} is invalid: must be finite")
     return v
-
-
-def _range_text(name: str) -> str:
-    _, lo, hi, closed = PARAMETERS[name]
-    return f"{'[' if closed else '('}{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'})"
 
 
 def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: str | None = None) -> Distribution:
@@ -319,19 +289,20 @@ def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: s
                 f"{where}: the interval [{lo:.6g}, {hi:.6g}] lies more than 8 std from mean = {mean:.6g} (std {std:.6g})"
             )
         dist = Distribution(kind=kind, loc=mean, scale=std, low=lo, high=hi)
-    _, vlo, vhi, closed = PARAMETERS[name]
+    decl = UNCERTAIN[name]
+    vlo, vhi, closed = decl.low, decl.high, not decl.low_open
     p_out = dist.mass_outside(vlo, vhi)
     if dist.kind in ("uniform", "truncnormal"):
         bad_lo = vlo is not None and (dist.low < vlo or (dist.low == vlo and not closed))
         bad_hi = vhi is not None and dist.high > vhi
         if bad_lo or bad_hi:
             raise ValueError(
-                f"{where}: the interval [{dist.low:.6g}, {dist.high:.6g}] leaves the valid range of {name}, {_range_text(name)}"
+                f"{where}: the interval [{dist.low:.6g}, {dist.high:.6g}] leaves the valid range of {name}, {UNCERTAIN[name].range_text()}"
             )
     elif p_out > 1e-6:
         warn(
             f"{where}: {p_out:.3g} of the {kind} distribution lies outside the valid range of {name}, "
-            f"{_range_text(name)}; those samples are marked invalid_sample (use truncnormal or lognormal to avoid them)"
+            f"{UNCERTAIN[name].range_text()}; those samples are marked invalid_sample (use truncnormal or lognormal to avoid them)"
         )
     return dist
 
@@ -348,9 +319,9 @@ def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> Uncer
     if not table:
         raise ValueError(f"[uncertain] in {source} is empty: give at least one uncertain parameter, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
     for name in table:
-        if name not in PARAMETERS:
+        if name not in UNCERTAIN:
             raise ValueError(
-                f"unknown uncertain parameter {name!r} in [uncertain] of {source}{did_you_mean(name, PARAMETERS)}; "
+                f"unknown uncertain parameter {name!r} in [uncertain] of {source}{did_you_mean(name, UNCERTAIN)}; "
                 f"valid: {', '.join(PARAMETER_NAMES)}"
             )
     names = tuple(n for n in PARAMETER_NAMES if n in table)
@@ -362,7 +333,7 @@ def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> Uncer
 
 def _draw_one(spec: UncertainSpec, key, index) -> dict[str, Array]:
     k = jax.random.fold_in(key, index)
-    return {n: d.sample(jax.random.fold_in(k, PARAMETER_NAMES.index(n))) for n, d in zip(spec.names, spec.dists)}
+    return {n: d.sample(jax.random.fold_in(k, UNCERTAIN[n].uncertain)) for n, d in zip(spec.names, spec.dists)}
 
 
 def sample_parameters(spec: UncertainSpec, key, indices: Int[Array, " n"]) -> dict[str, Float[Array, " n"]]:
@@ -384,44 +355,29 @@ def nominal_parameters(scenario, names) -> dict[str, Float[Array, ""]]:
 
 
 def parameters_valid(params: dict[str, Array]) -> Bool[Array, "..."]:
-    """True where every sampled value is finite and inside its parameter's valid range."""
-    ok = jnp.asarray(True)
-    for n, v in params.items():
-        _, lo, hi, closed = PARAMETERS[n]
-        good = jnp.isfinite(v)
-        if lo is not None:
-            good &= (v >= lo) if closed else (v > lo)
-        if hi is not None:
-            good &= v < hi
-        ok = ok & good
-    return ok
+    """True where every sampled value is finite and inside its parameter's declared range
+    (`_params.valid`; traceable)."""
+    return valid(params)
 
 
 def apply_parameters(scenario, params: dict[str, Array]):
-    """Return `scenario` with the parameter values in `params` substituted (unbatched:
-    scalar values; `vmap` it for a batch). Works under `jit`/`vmap` (uses `eqx.tree_at`, so
-    no validation runs: check samples with `parameters_valid`).
+    """Return `scenario` with the parameter values in `params` substituted at their declared
+    field paths (unbatched: scalar values; `vmap` it for a batch). Works under `jit`/`vmap`
+    (uses `eqx.tree_at`, so no validation runs: check samples with `parameters_valid`).
 
     A sampled `zeta` replaces every mode's ζ. A sampled `alpha_deg` recomputes `p_a` and
     `m_a0` from `scenario.aero_poly` unless they are in `params` too.
     """
     for n in params:
-        if n not in PARAMETERS:
-            raise ValueError(f"unknown parameter {n!r}{did_you_mean(n, PARAMETERS)}; valid: {', '.join(PARAMETER_NAMES)}")
+        if n not in UNCERTAIN:
+            raise ValueError(f"unknown parameter {n!r}{did_you_mean(n, UNCERTAIN)}; valid: {', '.join(PARAMETER_NAMES)}")
     f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
-    sc = scenario
-    beam_names = [n for n in _BEAM if n in params]
-    if beam_names:
-        sc = eqx.tree_at(
-            lambda s: [getattr(s.beam, n) for n in beam_names], sc, [f64(params[n]) for n in beam_names]
-        )
-    if "alpha_deg" in params:
-        alpha = f64(params["alpha_deg"])
-        point = sc.aero_poly(alpha)
-        sc = eqx.tree_at(lambda s: (s.alpha_deg, s.aero.p_a, s.aero.m_a0), sc, (alpha, f64(point.p_a), f64(point.m_a0)))
-    for n in ("p_a", "m_a0"):
-        if n in params:
-            sc = eqx.tree_at(lambda s: getattr(s.aero, n), sc, f64(params[n]))
-    if "mu" in params:
-        sc = eqx.tree_at(lambda s: s.controller.mu, sc, f64(params["mu"]))
-    return sc
+    values = {UNCERTAIN[n].path: f64(v) for n, v in params.items()}
+    if "alpha_deg" in params:  # the aerodynamic point follows α, unless p_a / m_a0 are drawn too
+        point = scenario.aero_poly(values["alpha_deg"])
+        values.setdefault("aero.p_a", f64(point.p_a))
+        values.setdefault("aero.m_a0", f64(point.m_a0))
+    paths = list(values)
+    where = lambda s: [get(s, path) for path in paths]
+    return eqx.tree_at(where, scenario, [values[path] for path in paths])
+

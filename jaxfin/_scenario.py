@@ -18,8 +18,8 @@ from ._beam import Beam
 from ._closed_loop import ClosedLoop, Maneuver, Solution, make_solution
 from ._control import CGTController
 from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
-from ._solver import AbstractSolver, DiffraxSolver, RosenbrockSolver
-from ._validate import as_float, check_finite, check_int, check_range
+from ._params import check_fields, default, field
+from ._solver import AbstractSolver, RosenbrockSolver
 
 
 class SimulationOptions(eqx.Module):
@@ -34,21 +34,15 @@ class SimulationOptions(eqx.Module):
     - `solver`: the time integrator (the seam of `jaxfin/_solver`).
     """
 
-    T: float = eqx.field(default=10.0, static=True)
-    n_save: int = eqx.field(default=1001, static=True)
-    rtol: float | None = eqx.field(default=None, static=True)
-    atol: float | None = eqx.field(default=None, static=True)
-    max_steps: int = eqx.field(default=100_000, static=True)
+    T: float = field("options.T", static=True)
+    n_save: int = field("options.n_save", static=True)
+    rtol: float | None = field("options.rtol", static=True)
+    atol: float | None = field("options.atol", static=True)
+    max_steps: int = field("options.max_steps", static=True)
     solver: AbstractSolver = eqx.field(default_factory=RosenbrockSolver)
 
     def __check_init__(self):
-        check_range("simulation.T", self.T, low=0.0)
-        check_int("simulation.n_save", self.n_save, low=2)
-        if self.rtol is not None:
-            check_range("simulation.rtol", self.rtol, low=0.0, high=1.0)
-        if self.atol is not None:
-            check_range("simulation.atol", self.atol, low=0.0)
-        check_int("simulation.max_steps", self.max_steps, low=1)
+        check_fields(self, "options")  # the declared ranges (_params)
 
     @property
     def tolerances(self) -> tuple[float, float]:
@@ -76,29 +70,26 @@ class Scenario(eqx.Module):
     """
 
     beam: Beam = eqx.field(default_factory=Beam)
-    alpha_deg: Float[Array, ""] = eqx.field(default=-10.0, converter=as_float)
+    alpha_deg: Float[Array, ""] = field("alpha_deg")
     # Factories, not instances: a default instance would create jax arrays when the module
     # is imported, which initializes the backend before `jax.distributed.initialize` can run.
     aero_poly: AeroPolynomial = eqx.field(default_factory=AeroPolynomial)
-    aero: AeroPoint = eqx.field(default_factory=lambda: AeroPolynomial()(-10.0))
+    aero: AeroPoint = eqx.field(default_factory=lambda: AeroPolynomial()(default("alpha_deg")))
     controller: CGTController = eqx.field(default_factory=CGTController)
     options: SimulationOptions = eqx.field(default_factory=SimulationOptions)
     maneuver: Maneuver | None = None
 
     def __check_init__(self):
-        check_finite("aero.alpha_deg", self.alpha_deg)
+        check_fields(self, "")
 
     @classmethod
-    def paper(cls, alpha_deg: float = -10.0, theta_cmd_deg: float = 10.0, **options) -> "Scenario":
-        """The paper's case (Section IV-A) at one angle of attack."""
+    def paper(cls, alpha_deg: float | None = None, theta_cmd_deg: float | None = None, **options) -> "Scenario":
+        """The paper's case (Section IV-A) at one angle of attack (default −10°) and command
+        (default 10°)."""
         poly = AeroPolynomial()
-        return cls(
-            alpha_deg=alpha_deg,
-            aero_poly=poly,
-            aero=poly(alpha_deg),
-            controller=CGTController(theta_cmd=math.radians(theta_cmd_deg)),
-            options=SimulationOptions(**options),
-        )
+        alpha = default("alpha_deg") if alpha_deg is None else alpha_deg
+        ctrl = CGTController() if theta_cmd_deg is None else CGTController(theta_cmd=math.radians(theta_cmd_deg))
+        return cls(alpha_deg=alpha, aero_poly=poly, aero=poly(alpha), controller=ctrl, options=SimulationOptions(**options))
 
     def modal(self) -> ModalModel:
         """beam → FE → modal model (eqs 12-19)."""

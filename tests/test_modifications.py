@@ -9,6 +9,7 @@ plants are low order (n_elements = 1 or 2) and the horizons short; the physics i
 
 import dataclasses
 import math
+import re
 
 import equinox as eqx
 import jax
@@ -394,7 +395,7 @@ def test_noise_is_reproducible_from_the_seed_and_interpolated():
         (dict(anti_windup="yes"), "controller.anti_windup"),
         (dict(aw_gain=-1.0), "controller.aw_gain"),
         (dict(amp_lag=True, amp_tau=0.0), "controller.amp_tau"),
-        (dict(cmd_times=[0.0, 1.0], cmd_values=[0.1]), "command.schedule"),
+        (dict(cmd_times=[0.0, 1.0], cmd_values=[0.1]), "controller.cmd_values"),
         (dict(cmd_times=[1.0, 0.0], cmd_values=[0.1, 0.2]), "non-decreasing"),
     ],
 )
@@ -406,11 +407,12 @@ def test_invalid_parameters_are_named(kw, match):
 @pytest.mark.parametrize(
     "kw, match",
     [
-        (dict(noise_theta=-1.0), "measurement.noise_theta"),
-        (dict(noise_theta_dot=math.nan), "measurement.noise_theta_dot"),
-        (dict(delay=-1e-3), "measurement.delay"),
-        (dict(seed=-1), "measurement.noise_seed"),
-        (dict(dt=0.0), "measurement.noise_dt"),
+        # The core names the field path; a scenario file's message names its key (below).
+        (dict(noise_theta=-1.0), "controller.measurement.noise_theta"),
+        (dict(noise_theta_dot=math.nan), "controller.measurement.noise_theta_dot"),
+        (dict(delay=-1e-3), "controller.measurement.delay"),
+        (dict(seed=-1), "controller.measurement.seed"),
+        (dict(dt=0.0), "controller.measurement.dt"),
     ],
 )
 def test_invalid_measurement_is_named(kw, match):
@@ -419,8 +421,27 @@ def test_invalid_measurement_is_named(kw, match):
 
 
 def test_invalid_maneuver_is_named():
-    with pytest.raises(ValueError, match="aero.alpha_schedule"):
+    with pytest.raises(ValueError, match="maneuver: times must be non-decreasing"):
         Maneuver(times=[0.0, 2.0, 1.0], alpha_deg=[0.0, 1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "table, path, toml",
+    [
+        ({"measurement": {"noise_seed": -1}}, "controller.measurement.seed", r"measurement\.noise_seed = -1"),
+        ({"measurement": {"noise_dt": 0.0}}, "controller.measurement.dt", r"measurement\.noise_dt = 0"),
+        ({"command": {"A_m": 2.0}}, "controller.ref.A_m", r"command\.A_m = 2"),
+        ({"aero": {"alpha_schedule_deg": [[1.0, 0.0], [0.0, 1.0]]}}, "maneuver", r"aero\.alpha_schedule_deg: times"),
+        ({"simulation": {"max_steps": 0}}, "options.max_steps", r"simulation\.max_steps = 0"),
+    ],
+)
+def test_file_messages_name_the_file_key(table, path, toml):
+    """The core names the field path; reading a file, `_io` rewrites it as the file's key
+    (from the registry) and names the file."""
+    with pytest.raises(ValueError) as e:
+        scenario_from_dict(table, source="case.toml")
+    msg = str(e.value)
+    assert re.search(toml, msg) and msg.endswith("(in case.toml)") and path not in msg, msg
 
 
 FULL = {

@@ -68,28 +68,29 @@ def test_debug_shows_the_traceback(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------
-# The Python API raises the same messages.
+# The Python API raises the same messages, naming the field path (`options.T`) where the
+# files name the key (`simulation.T`).
 
 
 def _api_cases():
-    from jaxfin._control import CGTController, Measurement, ReferenceModel
+    from jaxfin import CGTController, Measurement, ReferenceModel
     from jaxfin._io import ensure_writable_dir, read_toml, scenario_from_dict
 
     return [
-        (lambda: jaxfin.SimulationOptions(n_save=1), ValueError, r"simulation\.n_save = 1\b"),
-        (lambda: jaxfin.SimulationOptions(n_save=3.0), TypeError, r"simulation\.n_save = 3\.0 is invalid: must be an integer"),
-        (lambda: jaxfin.SimulationOptions(rtol=0.0), ValueError, r"simulation\.rtol = 0\b"),
-        (lambda: jaxfin.SimulationOptions(atol=-1.0), ValueError, r"simulation\.atol = -1\b"),
-        (lambda: jaxfin.SimulationOptions(T=-1.0), ValueError, r"simulation\.T = -1\b"),
-        (lambda: ReferenceModel(A_m=0.0), ValueError, r"command\.A_m = 0\b.*\(-inf, 0\)"),
-        (lambda: ReferenceModel(A_m=2.0), ValueError, r"command\.A_m = 2\b"),
+        (lambda: jaxfin.SimulationOptions(n_save=1), ValueError, r"options\.n_save = 1\b"),
+        (lambda: jaxfin.SimulationOptions(n_save=3.0), TypeError, r"options\.n_save = 3\.0 is invalid: must be an integer"),
+        (lambda: jaxfin.SimulationOptions(rtol=0.0), ValueError, r"options\.rtol = 0\b"),
+        (lambda: jaxfin.SimulationOptions(atol=-1.0), ValueError, r"options\.atol = -1\b"),
+        (lambda: jaxfin.SimulationOptions(T=-1.0), ValueError, r"options\.T = -1\b"),
+        (lambda: ReferenceModel(A_m=0.0), ValueError, r"controller\.ref\.A_m = 0\b.*\(-inf, 0\)"),
+        (lambda: ReferenceModel(A_m=2.0), ValueError, r"controller\.ref\.A_m = 2\b"),
         (lambda: CGTController(nu0=[1.0, 2.0]), ValueError, r"controller\.nu0 has shape \(2,\): must have shape \(3,\)"),
         (lambda: CGTController(Gamma=np.eye(2)), ValueError, r"controller\.Gamma has shape \(2, 2\)"),
         (lambda: CGTController(Gamma=np.diag([1.0, -2.0, 1.0])), ValueError, r"controller\.Gamma = .*positive semi-definite .*-2"),
         (lambda: CGTController(mu=0.0), ValueError, r"controller\.mu = 0\b"),
         (lambda: CGTController(mu="0.5"), TypeError, r"expected a number, got '0\.5'"),
         (lambda: CGTController(reference="angel"), ValueError, r"controller\.reference = 'angel'"),
-        (lambda: Measurement(noise_theta=-1.0), ValueError, r"measurement\.noise_theta = -1\b"),
+        (lambda: Measurement(noise_theta=-1.0), ValueError, r"controller\.measurement\.noise_theta = -1\b"),
         (lambda: jaxfin.Beam(E_b=0.0), ValueError, r"beam\.E_b = 0\b"),
         (lambda: jaxfin.Beam(zeta=1.0), ValueError, r"beam\.zeta = 1\b.*\(0, 1\)"),
         (lambda: jaxfin.Beam(n_elements=0), ValueError, r"beam\.n_elements = 0\b"),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import sys
 import tomllib
 from pathlib import Path
@@ -24,50 +25,22 @@ import numpy as np
 from .._aero import AeroPolynomial
 from .._beam import Beam
 from .._closed_loop import Maneuver
-from .._control import CGTController, Measurement, ReferenceModel
+from .._control import CGTController, ReferenceModel
+from .._measurement import Measurement
 from .._scenario import Scenario, SimulationOptions
 from .._solver import DiffraxSolver, RosenbrockSolver
+from .._params import BY_TOML, PARAMS, default, get
 from .._validate import check_choice, check_finite, did_you_mean, warn
 from .files import atomic_write_bytes, to_jsonable
 
-# table -> key -> expected python type(s) (validation of values happens in the modules).
-_NUM = (int, float)
-SCHEMA: dict[str, dict[str, Any]] = {
-    "beam": {
-        **{k: _NUM for k in ("rho_b", "rho_p", "E_b", "E_p", "L", "b", "h_b", "h_p", "d31", "J_f")},
-        "n_elements": int,
-        "zeta": (int, float, list),
-    },
-    # alpha_schedule_deg: [[t_s, alpha_deg], ...], a maneuver α(t) (piecewise linear).
-    "aero": {"alpha_deg": _NUM, "m_a0": _NUM, "p_a": _NUM, "p_coeffs": list, "m_coeffs": list, "alpha_schedule_deg": list},
-    "controller": {
-        "mu": _NUM,
-        "Gamma": (int, float, list),
-        "Gamma_p": (int, float, list),
-        "nu0": list,
-        "deadzone": _NUM,
-        "deadzone_width": _NUM,
-        "reference": str,
-        # Beyond the paper (CGTController docstring): adaptive-law modification, projection,
-        # voltage limit + anti-windup, amplifier lag (amp_tau > 0 switches it on).
-        "modification": str,
-        "sigma": _NUM,
-        "projection": str,
-        "proj_center": (int, float, list),
-        "proj_radius": (int, float, list),
-        "proj_eps": _NUM,
-        "u_max": _NUM,
-        "anti_windup": str,
-        "aw_gain": _NUM,
-        "amp_tau": _NUM,
-    },
-    # schedule_deg: [[t_s, theta_cmd_deg], ...], θ_cmd(t) piecewise linear (replaces theta_cmd_deg).
-    "command": {"theta_cmd_deg": _NUM, "A_m": _NUM, "B_m": _NUM, "C_m": _NUM, "schedule_deg": list},
-    # Measurement noise (standard deviations, SI) and delay on the measured θ, θ̇ (`Measurement`).
-    "measurement": {"noise_theta": _NUM, "noise_theta_dot": _NUM, "noise_seed": int, "noise_dt": _NUM, "delay": _NUM},
-    # solver: "rosenbrock" (jaxfin's structured RODAS4, the default) or "kvaerno5" (diffrax).
-    "simulation": {"T": _NUM, "n_save": int, "rtol": _NUM, "atol": _NUM, "max_steps": int, "solver": str},
-}
+# table -> key -> the Python type(s) a TOML value may have, derived from the registry
+# (`jaxfin._params`); the values themselves are checked by the modules.
+_TYPES = {"number": (int, float), "int": int, "str": str, "list": list, "number|list": (int, float, list), "pairs": list}
+SCHEMA: dict[str, dict[str, Any]] = {}
+for _p in PARAMS:
+    if _p.toml is not None:
+        _table, _key = _p.toml.split(".")
+        SCHEMA.setdefault(_table, {})[_key] = _TYPES[_p.kind]
 
 # [simulation] solver names -> the time integrator (the seam of `jaxfin/_solver`).
 SOLVERS = {"rosenbrock": RosenbrockSolver, "kvaerno5": DiffraxSolver}
@@ -106,12 +79,9 @@ def _check_type(name: str, value: Any, types) -> None:
         names = "/".join("number" if t in (int, float) else t.__name__ for t in types)
         names = names.replace("number/number", "number")
         raise TypeError(f"{name} = {value!r} has type {type(value).__name__}: must be a {names}")
-    if isinstance(value, list) and name.split(".")[-1] not in _PAIR_LISTS:
+    decl = BY_TOML.get(name)
+    if isinstance(value, list) and (decl is None or decl.kind != "pairs"):  # pairs: checked by `_schedule`
         _check_numeric_list(name, value)
-
-
-# Lists of [t, value] pairs, checked (with their own messages) by `_schedule`.
-_PAIR_LISTS = ("alpha_schedule_deg", "schedule_deg")
 
 
 def _check_numeric_list(name: str, value: list) -> None:
@@ -137,9 +107,29 @@ def _schedule(name: str, value) -> tuple[list[float], list[float]]:
     return [float(r[0]) for r in value], [float(r[1]) for r in value]
 
 
+def _to_field(p, value):
+    """A file value in the field's unit (`Param.scale`: the `_deg` keys)."""
+    return math.radians(value) if p.scale != 1.0 else value
+
+
+def _to_file(p, value):
+    """A field value in the file's unit (the inverse of `_to_field`)."""
+    return math.degrees(value) if p.scale != 1.0 else value
+
+
+def in_file_terms(message: str, source: str) -> str:
+    """A core error message with its field paths (e.g. `controller.ref.A_m`) rewritten as
+    the file's `table.key` (`command.A_m`), and the file named."""
+    for p in sorted(PARAMS, key=lambda p: -len(p.path)):
+        if p.toml is not None and p.toml != p.path:
+            message = re.sub(rf"(?<![\w.]){re.escape(p.path)}(?![\w])", p.toml, message)
+    return f"{message} (in {source})"
+
+
 def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source: str = "scenario") -> tuple[Scenario, dict]:
     """Build a validated `Scenario` from a nested dict (as parsed from TOML).
 
+    Each key is the registry's (`jaxfin._params`): it names the field it sets and its unit.
     **Returns:** `(scenario, extras)` where `extras` holds the `extra_tables` given.
 
     **Raises:** `ValueError` / `TypeError` naming the key, its value and what is valid.
@@ -160,55 +150,61 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
         _check_keys(f"[{table}] of {source}", sec[table], keys)
         for key, value in sec[table].items():
             _check_type(f"{table}.{key}", value, keys[key])
+    try:
+        scenario = _build(sec)
+    except (ValueError, TypeError) as e:
+        raise type(e)(in_file_terms(str(e), source)) from None
+    extras = {t: data[t] for t in extra_tables if t in data}
+    check_plausible(scenario)
+    return scenario, extras
 
-    beam = Beam(**sec["beam"])
+
+def _build(sec: dict[str, dict]) -> Scenario:
+    """The scenario of type-checked tables: each key goes to its field (`Param.path`), in the
+    field's unit; the aerodynamic point, the schedules and the amplifier switch are the
+    file-level conveniences spelled out below."""
+    kw: dict[str, dict] = {"beam": {}, "controller": {}, "controller.ref": {}, "controller.measurement": {}, "options": {}}
+    for table, content in sec.items():
+        for key, value in content.items():
+            p = BY_TOML[f"{table}.{key}"]
+            if p.owner in kw and p.kind != "pairs":
+                kw[p.owner][p.name] = _to_field(p, float(value) if p.owner == "options" and p.kind == "number" else value)
+    # [aero]: the polynomial, then the point at α; m_a0 / p_a given directly override it (docs/model.md §3).
     aero_t = sec["aero"]
-    poly_kw = {k: aero_t[k] for k in ("p_coeffs", "m_coeffs") if k in aero_t}
-    poly = AeroPolynomial(**poly_kw)
-    alpha = float(aero_t.get("alpha_deg", -10.0))
-    check_finite("aero.alpha_deg", alpha)  # before the polynomial, whose m_a0/p_a would be blamed
+    poly = AeroPolynomial(**{k: aero_t[k] for k in ("p_coeffs", "m_coeffs") if k in aero_t})
+    alpha = float(aero_t.get("alpha_deg", default("alpha_deg")))
+    check_finite("alpha_deg", alpha)  # before the polynomial, whose m_a0/p_a would be blamed
     point = poly(alpha)
-    # m_a0 / p_a given directly override the polynomial's value at alpha (docs/model.md §3).
     point = type(point)(m_a0=aero_t.get("m_a0", point.m_a0), p_a=aero_t.get("p_a", point.p_a))
-
     maneuver = None
     if "alpha_schedule_deg" in aero_t:
         times, alphas = _schedule("aero.alpha_schedule_deg", aero_t["alpha_schedule_deg"])
         maneuver = Maneuver(times=times, alpha_deg=alphas, alpha_nominal_deg=alpha, poly=poly)
-
-    ctrl_t = dict(sec["controller"])
-    cmd_t = sec["command"]
-    ref = ReferenceModel(**{k: cmd_t[k] for k in ("A_m", "B_m", "C_m") if k in cmd_t})
-    theta_cmd = math.radians(cmd_t.get("theta_cmd_deg", 10.0))
-    if "schedule_deg" in cmd_t:
-        times, values = _schedule("command.schedule_deg", cmd_t["schedule_deg"])
-        ctrl_t.update(cmd_times=times, cmd_values=[math.radians(v) for v in values])
-    if "amp_tau" in ctrl_t:
-        tau = ctrl_t["amp_tau"]
+    ctrl = kw["controller"]
+    if "schedule_deg" in sec["command"]:
+        times, values = _schedule("command.schedule_deg", sec["command"]["schedule_deg"])
+        ctrl.update(cmd_times=times, cmd_values=[math.radians(v) for v in values])
+    if "amp_tau" in ctrl:  # the file's amp_tau = 0 means "no amplifier lag"
+        tau = ctrl["amp_tau"]
         if not tau >= 0:
             raise ValueError(f"controller.amp_tau = {tau!r} is invalid: must be >= 0 (0: no amplifier lag)")
-        ctrl_t["amp_lag"] = tau > 0
+        ctrl["amp_lag"] = tau > 0
         if tau == 0:
-            del ctrl_t["amp_tau"]
-    sim_t = dict(sec["simulation"])
-    if "solver" in sim_t:
-        sim_t["solver"] = solver_from_name(sim_t["solver"])
-    options = SimulationOptions(**{k: (float(v) if k in ("T", "rtol", "atol") else v) for k, v in sim_t.items()})
-    meas_t = sec["measurement"]
-    if meas_t:
-        kw = {k: meas_t[k] for k in ("noise_theta", "noise_theta_dot", "delay") if k in meas_t}
-        if "noise_seed" in meas_t:
-            kw["seed"] = meas_t["noise_seed"]
-        if "noise_dt" in meas_t:
-            kw["dt"] = float(meas_t["noise_dt"])
-        ctrl_t["measurement"] = Measurement(**kw, horizon=float(options.T))
-    controller = CGTController(**ctrl_t, theta_cmd=theta_cmd, ref=ref)
-    scenario = Scenario(
-        beam=beam, alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options, maneuver=maneuver
+            del ctrl["amp_tau"]
+    opts = kw["options"]
+    if "solver" in opts:
+        opts["solver"] = solver_from_name(opts["solver"])
+    options = SimulationOptions(**opts)
+    if kw["controller.measurement"]:
+        meas = kw["controller.measurement"]
+        if "dt" in meas:
+            meas["dt"] = float(meas["dt"])
+        ctrl["measurement"] = Measurement(**meas, horizon=float(options.T))
+    controller = CGTController(**ctrl, ref=ReferenceModel(**kw["controller.ref"]))
+    return Scenario(
+        beam=Beam(**kw["beam"]), alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options,
+        maneuver=maneuver,
     )
-    extras = {t: data[t] for t in extra_tables if t in data}
-    check_plausible(scenario)
-    return scenario, extras
 
 
 # Aerodynamic data: the two CFD points of the default polynomial (docs/model.md §3).
@@ -298,67 +294,33 @@ def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
 
 
 def scenario_to_dict(sc: Scenario) -> dict:
-    """The scenario as a TOML-shaped dict (round-trips through `scenario_from_dict`)."""
-    b, c, o = sc.beam, sc.controller, sc.options
-    f = lambda a: to_jsonable(a)
-    out = {
-        "beam": {**{k: f(getattr(b, k)) for k in SCHEMA["beam"] if k != "n_elements"}, "n_elements": b.n_elements},
-        "aero": {
-            "alpha_deg": f(sc.alpha_deg),
-            "m_a0": f(sc.aero.m_a0),
-            "p_a": f(sc.aero.p_a),
-            "p_coeffs": f(sc.aero_poly.p_coeffs),
-            "m_coeffs": f(sc.aero_poly.m_coeffs),
-        },
-        "controller": {
-            "mu": f(c.mu),
-            "Gamma": f(c.Gamma),
-            "Gamma_p": f(c.Gamma_p),
-            "nu0": f(c.nu0),
-            "deadzone": f(c.deadzone),
-            "deadzone_width": f(c.deadzone_width),
-            "reference": c.reference,
-            "modification": c.modification,
-            "sigma": f(c.sigma),
-            "projection": c.projection,
-            "proj_center": f(c.proj_center),
-            "proj_radius": f(c.proj_radius),
-            "proj_eps": f(c.proj_eps),
-            "u_max": f(c.u_max),
-            "anti_windup": c.anti_windup,
-            "aw_gain": f(c.aw_gain),
-            "amp_tau": f(c.amp_tau) if c.amp_lag else 0.0,
-        },
-        "command": {
-            "theta_cmd_deg": math.degrees(float(c.theta_cmd)),
-            "A_m": f(c.ref.A_m),
-            "B_m": f(c.ref.B_m),
-            "C_m": f(c.ref.C_m),
-        },
-        "simulation": {
-            "T": o.T,
-            "n_save": o.n_save,
-            **({"rtol": o.rtol} if o.rtol is not None else {}),
-            **({"atol": o.atol} if o.atol is not None else {}),
-            "max_steps": o.max_steps,
-            "solver": solver_name(o.solver),
-        },
-    }
+    """The scenario as a TOML-shaped dict (round-trips through `scenario_from_dict`): every
+    registry key in its file unit, but the [measurement] table only with a measurement model,
+    rtol/atol only when set, and the schedules only when present."""
+    c = sc.controller
+    out: dict[str, dict] = {}
+    for p in PARAMS:
+        table, key = p.toml.split(".")
+        if table == "measurement" and c.measurement is None:
+            continue
+        if p.kind == "pairs":
+            continue  # below
+        v = get(sc, p.path)
+        if p.path in ("options.rtol", "options.atol") and v is None:
+            continue
+        if p.path == "options.solver":
+            v = solver_name(v)
+        elif p.path == "controller.amp_tau" and not c.amp_lag:
+            v = 0.0
+        elif p.scale != 1.0:
+            v = _to_file(p, float(v))
+        out.setdefault(table, {})[key] = to_jsonable(v)
     if c.cmd_values.size:
         deg = np.degrees(np.asarray(c.cmd_values))
         out["command"]["schedule_deg"] = [[float(t), float(v)] for t, v in zip(np.asarray(c.cmd_times), deg)]
     if sc.maneuver is not None:
         mv = sc.maneuver
         out["aero"]["alpha_schedule_deg"] = [[float(t), float(a)] for t, a in zip(np.asarray(mv.times), np.asarray(mv.alpha_deg))]
-    if c.measurement is not None:
-        m = c.measurement
-        out["measurement"] = {
-            "noise_theta": f(m.noise_theta),
-            "noise_theta_dot": f(m.noise_theta_dot),
-            "noise_seed": m.seed,
-            "noise_dt": m.dt,
-            "delay": f(m.delay),
-        }
     return out
 
 
