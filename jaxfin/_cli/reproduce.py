@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import time
 
 from ._common import add_horizon, add_out, fmt_s, out_dir, print_table
@@ -55,11 +57,12 @@ def run(args) -> int:
             status = 1
             print(f"jaxfin reproduce: α = {alpha:+g}°: the solver failed: {sol.result} after {int(sol.num_steps)} steps")
         fig = out / f"fig_alpha_{alpha:+g}.png"
-        plot_case(sol, fig, title=f"Adaptive control: fin angle command 10°, angle of attack {alpha:+g}°",
+        cmd_deg = math.degrees(float(sc.controller.theta_cmd))
+        plot_case(sol, fig, title=f"Adaptive control: fin angle command {cmd_deg:g}°, angle of attack {alpha:+g}°",
                   reference=sc.controller.reference, mu=float(sc.controller.mu))
         case = {
             "alpha_deg": alpha,
-            "theta_cmd_deg": 10.0,
+            "theta_cmd_deg": cmd_deg,
             "theta_at_6s_deg": m["theta_6s_deg"],
             "theta_final_deg": m["theta_final_deg"],
             "settling_time_s": m["settling_time"],  # null: never within the 2 % band at T
@@ -102,7 +105,7 @@ def run(args) -> int:
             "cases": cases,
         },
     )
-    print(f"jaxfin reproduce: θ_cmd = 10°, T = {horizon.get('T', 10.0):g} s, 'paper' reference reading (docs/model.md §6)")
+    print(f"jaxfin reproduce: θ_cmd = {cmd_deg:g}°, T = {sc.options.T:g} s, 'paper' reference reading (docs/model.md §6)")
     print_table(
         rows,
         ["alpha[deg]", "θ(6s)[deg]", "θ(T)[deg]", "t_settle", "peak|u|[V]", "u(T)[V]", "paper u", "mu*", "SPR margin"],
