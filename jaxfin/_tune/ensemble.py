@@ -1,0 +1,47 @@
+"""Batched ensembles of scenarios: stacking, indexing and the sweep's sample stream."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._distributions import apply_parameters, parameters_valid, sample_parameters
+from .._scenario import Scenario
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack scenarios with identical static structure into one batched `Scenario` (every
+    array leaf gets a leading sample axis). **Raises:** `ValueError` if the static parts
+    (n_elements, reference, solver, options) differ."""
+    scenarios = list(scenarios)
+    dyn, static = zip(*(eqx.partition(s, eqx.is_array) for s in scenarios))
+    for s in static[1:]:
+        if jax.tree.structure(s) != jax.tree.structure(static[0]) or s != static[0]:
+            raise ValueError("cannot stack scenarios whose static fields (n_elements, reference, options) differ")
+    return eqx.combine(jax.tree.map(lambda *xs: jnp.stack(xs), *dyn), static[0])
+
+
+def batch_size(batch: Scenario) -> int:
+    return int(jnp.shape(batch.alpha_deg)[0])
+
+
+def index_batch(batch: Scenario, idx) -> Scenario:
+    dyn, static = eqx.partition(batch, eqx.is_array)
+    return eqx.combine(jax.tree.map(lambda x: x[idx], dyn), static)
+
+
+def sample_ensemble(base: Scenario, spec, seed: int, indices) -> tuple[Scenario, np.ndarray]:
+    """The samples `indices` of the sweep's ensemble (`jaxfin._distributions`: sample i
+    depends only on the seed and i), as one batched `Scenario`, keeping only valid draws.
+
+    **Returns:** `(batch, kept_indices)`.
+    """
+    idx = jnp.asarray(np.asarray(indices, dtype=np.int64))
+    draws = sample_parameters(spec, jax.random.key(seed), idx)
+    valid = np.asarray(parameters_valid(draws))
+    keep = np.flatnonzero(valid)
+    draws = {k: jnp.asarray(np.asarray(v)[keep]) for k, v in draws.items()}
+    batch = eqx.filter_vmap(lambda p: apply_parameters(base, p))(draws)
+    return batch, np.asarray(indices)[keep]
