@@ -49,7 +49,7 @@ def _setup():
 
 def _step_compiles_once(setup):
     tuner, result = setup
-    assert result["timing"]["step_traces"] == 1
+    assert result.timing.step_traces == 1
     # More steps, with a fresh batch of the same shape and new constants: still one trace.
     train = tuner.train_batch(0)
     params, consts, opt = tuner.init(train)
@@ -84,19 +84,19 @@ def _gradient_matches_central_differences(setup):
 
 def _tuning_reduces_validation_loss_and_stays_spr(setup):
     _, r = setup
-    assert len(r["loss_per_step"]) == 3
-    assert r["loss_per_step"][-1] < r["loss_per_step"][0]
-    assert r["validation"]["after"]["loss"] < r["validation"]["before"]["loss"]
-    assert r["tuned"]["mu"] < r["mu_max"]
-    spr = r["validation"]["after"]["spr"]
-    assert spr["n_spr_ok"] == r["validation"]["after"]["n"]
+    assert len(r.loss_per_step) == 3
+    assert r.loss_per_step[-1] < r.loss_per_step[0]
+    assert r.validation["after"]["loss"] < r.validation["before"]["loss"]
+    assert r.tuned["mu"] < r.mu_max
+    spr = r.validation["after"]["spr"]
+    assert spr["n_spr_ok"] == r.validation["after"]["n"]
     assert spr["min_margin"] > 0
 
     # The SPR summaries against μ*_i = min 2ζω over the modes of an independent modal model
     # (tests/reference.py) of each validation sample.
     mu_star = _reference_mu_star(setup[0].val_batch(), n_elements=2)
-    v = r["validation"]
-    for name, mu in [("scenario_gains", 0.5), ("after", r["tuned"]["mu"]), ("spr_relaxed_probe", 2 * r["mu_max"])]:
+    v = r.validation
+    for name, mu in [("scenario_gains", 0.5), ("after", r.tuned["mu"]), ("spr_relaxed_probe", 2 * r.mu_max)]:
         spr = v[name]["spr"]
         assert spr["mu"] == pytest.approx(mu, rel=1e-12)
         assert spr["min_mu_star"] == pytest.approx(mu_star.min(), rel=1e-9)
@@ -107,9 +107,9 @@ def _tuning_reduces_validation_loss_and_stays_spr(setup):
     assert v["scenario_gains"]["spr"]["n_spr_ok"] == 2
     assert v["spr_relaxed_probe"]["spr"]["n_spr_ok"] == 0 and v["spr_relaxed_probe"]["spr"]["min_margin"] < 0
     # A value-and-gradient step through the solve costs more than one forward evaluation.
-    t = r["timing"]
-    assert t["gradient_forward_ratio"] == pytest.approx(t["step_s"] / t["forward_ensemble_s"], rel=1e-12)
-    assert t["gradient_forward_ratio"] > 1.0, t
+    t = r.timing
+    assert t.gradient_forward_ratio == pytest.approx(t.step_s / t.forward_ensemble_s, rel=1e-12)
+    assert t.gradient_forward_ratio > 1.0, t
 
 
 def _reference_mu_star(batch, n_elements):
@@ -125,13 +125,18 @@ def _reference_mu_star(batch, n_elements):
 
 
 def _outputs(setup, tmp_path):
-    from jaxfin._cli.tune import report, write_outputs
+    from jaxfin._cli.tune import report
+    from jaxfin._io import to_jsonable
+    from jaxfin._tune.outputs import write_outputs
 
     _, r = setup
-    write_outputs(r, tmp_path)
+    assert write_outputs(r, tmp_path) == [tmp_path / "tune.json", tmp_path / "tuning.png"]
     data = json.loads((tmp_path / "tune.json").read_text())
     for key in ("initial", "tuned", "loss_per_step", "validation", "timing", "mu_max"):
         assert key in data
+    # The file holds exactly the typed result's dict (strict JSON: non-finite → null).
+    assert data == json.loads(json.dumps(to_jsonable(r.to_dict()), allow_nan=False))
+    assert r.trajectories.t.shape == r.trajectories.theta_after.shape == r.trajectories.u_before.shape
     for name in ("before", "after"):
         v = data["validation"][name]
         for m in ("ise_theta", "settling_time", "peak_voltage"):

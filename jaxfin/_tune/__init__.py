@@ -80,5 +80,6 @@ from .params import (
     params_for_gains as params_for_gains,
     params_to_gains as params_to_gains,
 )
+from .result import TuneTiming as TuneTiming, TuneTrajectories as TuneTrajectories, TuningRun as TuningRun
 from .run import run_tuning as run_tuning
 from .tuner import EnsembleEval as EnsembleEval, Tuner as Tuner

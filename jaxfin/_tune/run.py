@@ -13,6 +13,7 @@ from .._progress import Progress
 from .config import CALIB_OFFSET, TuneConfig, _objective
 from .ensemble import stack_scenarios
 from .params import gains_to_user, params_for_gains
+from .result import TuneTiming, TuneTrajectories, TuningRun
 from .tuner import EnsembleEval, Tuner
 
 
@@ -70,9 +71,11 @@ class _LossBar:
         self.bar.close()
 
 
-def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
-    """Tune, then evaluate on the held-out validation ensemble. **Returns** a JSON-able dict
-    (also the contents of `tune.json`) plus `_trajectories` for the figure."""
+def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> TuningRun:
+    """Tune, then evaluate on the held-out validation ensemble. **Returns** a `TuningRun`
+    (`to_dict()`: the contents of `tune.json`; `trajectories`: the figure's nominal runs).
+    `progress`: the loss bar (None: on a TTY; False: off); `log`: a callable for progress
+    messages (None: silent)."""
     cfg = tuner.cfg
     log = log or (lambda *a: None)
     train = tuner.train_batch(0)
@@ -144,47 +147,46 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> dict:
 
     t_step = float(np.median(times)) if times else float("nan")
     mu0, mu1 = float(gains0["mu"]), float(gains1["mu"])
-    out = {
-        "config": {k: getattr(cfg, k) for k in TuneConfig.__dataclass_fields__},
-        "objective": _objective(cfg, tuner.base),
-        "reference": tuner.base.controller.reference,
-        "ensemble": tuner.sample_source,
-        "uncertain": tuner.spec.describe(),
-        "mu_max": float(consts.mu_max),
-        "normalizers": {"E0": float(consts.E0), "U0": float(consts.U0)},
-        "scenario_gains": gains_to_user(scenario_gains),
-        "initial": gains_to_user(gains0),
-        "tuned": gains_to_user(gains1),
-        "loss_per_step": losses,
-        "penalty_per_step": penalties,
-        "failed_per_step": failed,
-        "gains_per_step": gains_hist,
-        "final_train_loss": final_loss,
-        "validation": {
-            "scenario_gains": _summary(val_scn, float(scenario_gains["mu"])),
-            "before": _summary(val0, mu0),
-            "after": _summary(val1, mu1),
-            "spr_relaxed_probe": _summary(probe, 2.0 * float(consts.mu_max)) if probe is not None else None,
-        },
-        "timing": {
-            "forward_ensemble_s": t_forward,  # median of 3 jitted evaluations of the training batch
-            "step_s": t_step,  # median over steps 2..K (step 1 includes compilation)
-            "first_step_incl_compile_s": t_compile,
-            "gradient_forward_ratio": t_step / t_forward if t_forward > 0 else float("nan"),
-            "n_samples": cfg.n_samples,
-            "step_traces": tuner.trace_count,
-        },
-        "_trajectories": {
-            "t": np.asarray(nom0.t[0]),
-            "theta_before": np.asarray(nom0.theta[0]),
-            "u_before": np.asarray(nom0.u[0]),
-            "theta_after": np.asarray(nom1.theta[0]),
-            "u_after": np.asarray(nom1.u[0]),
-            "theta_cmd": float(tuner.base.controller.theta_cmd),
-        },
+    validation = {
+        "scenario_gains": _summary(val_scn, float(scenario_gains["mu"])),
+        "before": _summary(val0, mu0),
+        "after": _summary(val1, mu1),
+        "spr_relaxed_probe": _summary(probe, 2.0 * float(consts.mu_max)) if probe is not None else None,
     }
     for name in ("before", "after"):
-        v = out["validation"][name]
-        v["loss"] = v["J_mean"]
-    return out
+        validation[name]["loss"] = validation[name]["J_mean"]
+    return TuningRun(
+        config={k: getattr(cfg, k) for k in TuneConfig.__dataclass_fields__},
+        objective=_objective(cfg, tuner.base),
+        reference=tuner.base.controller.reference,
+        ensemble=tuner.sample_source,
+        uncertain=tuner.spec.describe(),
+        mu_max=float(consts.mu_max),
+        normalizers={"E0": float(consts.E0), "U0": float(consts.U0)},
+        scenario_gains=gains_to_user(scenario_gains),
+        initial=gains_to_user(gains0),
+        tuned=gains_to_user(gains1),
+        loss_per_step=losses,
+        penalty_per_step=penalties,
+        failed_per_step=failed,
+        gains_per_step=gains_hist,
+        final_train_loss=final_loss,
+        validation=validation,
+        timing=TuneTiming(
+            forward_ensemble_s=t_forward,  # median of 3 jitted evaluations of the training batch
+            step_s=t_step,  # median over steps 2..K (step 1 includes compilation)
+            first_step_incl_compile_s=t_compile,
+            gradient_forward_ratio=t_step / t_forward if t_forward > 0 else float("nan"),
+            n_samples=cfg.n_samples,
+            step_traces=tuner.trace_count,
+        ),
+        trajectories=TuneTrajectories(
+            t=np.asarray(nom0.t[0]),
+            theta_before=np.asarray(nom0.theta[0]),
+            u_before=np.asarray(nom0.u[0]),
+            theta_after=np.asarray(nom1.theta[0]),
+            u_after=np.asarray(nom1.u[0]),
+            theta_cmd=float(tuner.base.controller.theta_cmd),
+        ),
+    )
 
