@@ -27,7 +27,7 @@ from ._modal import (
 from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOptions, simulate as simulate
 from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
 from ._solver import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4
-from ._tune import TuneConfig as TuneConfig, Tuner as Tuner, run_tuning as run_tuning
+from ._tune import TuneConfig as TuneConfig, Tuner as Tuner, TuningRun as TuningRun, run_tuning as run_tuning
 from ._validate import JaxfinWarning as JaxfinWarning
 from ._distributions import (
     UncertainSpec as UncertainSpec,

@@ -39,6 +39,12 @@ the one-device step up to rounding. (The solves stay outside `shard_map`: see
 Gradients use the solver's adjoint: `DiffraxSolver` defaults to diffrax's
 `RecursiveCheckpointAdjoint` (discretise-then-optimise, exact gradients of the discrete
 solve), which is what the finite-difference test checks.
+
+Modules: `config` (`TuneConfig`, the `[tune]` parser, the default ensemble), `ensemble`
+(batched scenarios, the sweep's sample stream), `params` (the parameterization), `loss`
+(terms, penalty, masking, gradient, mesh reduction), `tuner` (`Tuner`), `run`
+(`run_tuning`), `result` (`TuningRun`, what it returns) and `outputs` (the files of
+`jaxfin tune`; imported only by the CLI, as it loads matplotlib).
 """
 
 from .config import (
