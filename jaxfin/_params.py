@@ -159,7 +159,8 @@ BY_TOML: dict[str, Param] = {p.toml: p for p in PARAMS if p.toml is not None}
 UNCERTAIN: dict[str, Param] = {
     p.toml.split(".")[1]: p for p in sorted((p for p in PARAMS if p.uncertain is not None), key=lambda p: p.uncertain)
 }
-TUNABLE: tuple[str, ...] = tuple(p.name for p in PARAMS if p.tunable)
+# The tuner's gains by name (`mu`, `Gamma`, `Gamma_p`, `nu0`).
+TUNABLE: dict[str, Param] = {p.name: p for p in PARAMS if p.tunable}
 
 
 def default(path: str) -> Any:

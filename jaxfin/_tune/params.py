@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._params import TUNABLE, get
 from .._scenario import Scenario
 from .config import TuneConfig
 
@@ -44,13 +45,12 @@ def params_to_gains(params: dict, consts: Constants, cfg: TuneConfig, mu_fixed) 
 
 
 def apply_gains(sc: Scenario, gains: dict) -> Scenario:
+    """`sc` with the gains `{name: value}` at their declared field paths (`_params.TUNABLE`)."""
     # tree_at skips __check_init__, which is what we want under tracing: the map keeps the
     # values valid (μ > 0, Γ_p ≥ 0) by construction.
-    c = sc.controller
+    names = [n for n in TUNABLE if n in gains]
     return eqx.tree_at(
-        lambda s: (s.controller.mu, s.controller.Gamma, s.controller.nu0, s.controller.Gamma_p),
-        sc,
-        (jnp.asarray(gains["mu"], c.mu.dtype), gains["Gamma"], gains["nu0"], gains["Gamma_p"]),
+        lambda s: [get(s, TUNABLE[n].path) for n in names], sc, [jnp.asarray(gains[n], jnp.float64) for n in names]
     )
 
 
