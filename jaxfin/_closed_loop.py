@@ -16,45 +16,41 @@ from ._aero import AeroPolynomial
 from ._control import CGTController, ControlSignals
 from ._schedule import check_schedule, piecewise_linear
 from ._modal import ModalModel
-from ._params import field
 from ._small import msum
-from ._validate import as_float, check_finite
+from ._validate import as_float
 
 
 class Maneuver(eqx.Module):
     """A time-varying angle of attack α(t), piecewise linear through (`times`, `alpha_deg`).
 
-    The plant is simulated in the modal basis of the nominal α₀ (`alpha_nominal_deg`, the
-    scenario's `alpha_deg`). The aerodynamic change along the run is a modal force, eq (14)-(15)
-    with K_m held at α₀:
+    The plant is simulated in the modal basis of the scenario's own α₀ (`Scenario.alpha_deg`).
+    The aerodynamic change along the run is a modal force, eq (14)-(15) with K_m held at α₀:
 
         Δm_a(t, θ) = [m_a0(α(t)) − m_a0(α₀)] + [p_a(α(t)) − p_a(α₀)]·θ,   η̈ += b_a·Δm_a,
 
-    with θ = c₀·η the true fin angle and m_a0, p_a from `poly`. It is exact (not a
-    linearization): the modes of α₀ are a basis, and the stiffness change is the rank-1
-    coupling b_a (p_a(α(t)) − p_a(α₀)) c₀ᵀ. The differences are taken of the polynomial, so a
-    scenario's m_a0 / p_a given directly at α₀ keep their offsets from it.
+    with θ = c₀·η the true fin angle and m_a0, p_a from the scenario's `aero_poly`. It is
+    exact (not a linearization): the modes of α₀ are a basis, and the stiffness change is the
+    rank-1 coupling b_a (p_a(α(t)) − p_a(α₀)) c₀ᵀ. The differences are taken of the
+    polynomial, so a scenario's m_a0 / p_a given directly at α₀ keep their offsets from it.
+    α₀ and the polynomial are the scenario's (stored once there); the closed loop passes them.
 
     **Fields:** `times` [s], `alpha_deg` [deg] (equal lengths, times non-decreasing; equal
-    consecutive times make a step), `alpha_nominal_deg` [deg], `poly` (an `AeroPolynomial`).
+    consecutive times make a step).
     """
 
     times: Float[Array, " k"] = eqx.field(converter=as_float)
     alpha_deg: Float[Array, " k"] = eqx.field(converter=as_float)
-    alpha_nominal_deg: Float[Array, ""] = field("alpha_deg")
-    poly: AeroPolynomial = eqx.field(default_factory=AeroPolynomial)
 
     def __check_init__(self):
         check_schedule("maneuver", self.times, self.alpha_deg)
-        check_finite("maneuver.alpha_nominal_deg", self.alpha_nominal_deg)
 
     def alpha(self, t):
         """α(t) [deg]."""
         return piecewise_linear(t, self.times, self.alpha_deg)
 
-    def delta(self, t):
-        """(Δm_a0(t) [N·m], Δp_a(t) [N·m/rad]) relative to the nominal α₀."""
-        now, nom = self.poly(self.alpha(t)), self.poly(self.alpha_nominal_deg)
+    def delta(self, t, alpha_nominal_deg, poly: AeroPolynomial):
+        """(Δm_a0(t) [N·m], Δp_a(t) [N·m/rad]) relative to the nominal α₀ [deg]."""
+        now, nom = poly(self.alpha(t)), poly(alpha_nominal_deg)
         return now.m_a0 - nom.m_a0, now.p_a - nom.p_a
 
 
@@ -69,12 +65,19 @@ class ClosedLoop(eqx.Module):
     along the fixed vector b_a (see `Maneuver`); it depends on the plant only through θ.
 
     **Fields:** `plant` (a `ModalModel`), `controller` (a `CGTController`), `maneuver`
-    (a `Maneuver`, or None for the paper's constant α).
+    (a `Maneuver`, or None for the paper's constant α); with a maneuver, the nominal
+    `alpha_deg` [deg] of the plant's modal basis and the `aero_poly` it is differenced in.
     """
 
     plant: ModalModel
     controller: CGTController
     maneuver: Maneuver | None = None
+    alpha_deg: Float[Array, ""] | None = None
+    aero_poly: AeroPolynomial | None = None
+
+    def __check_init__(self):
+        if self.maneuver is not None and (self.alpha_deg is None or self.aero_poly is None):
+            raise ValueError("ClosedLoop: a maneuver needs the nominal alpha_deg and the aero_poly")
 
     @property
     def n_modes(self) -> int:
@@ -124,7 +127,7 @@ class ClosedLoop(eqx.Module):
         """
         if self.maneuver is None:
             return jnp.zeros(())
-        dm, dp = self.maneuver.delta(t)
+        dm, dp = self.maneuver.delta(t, self.alpha_deg, self.aero_poly)
         return dm + dp * theta
 
     def modal_acceleration(self, eta, eta_dot, u, t=None):

@@ -100,12 +100,13 @@ class Scenario(eqx.Module):
 
     def closed_loop(self, plant: ModalModel | None = None) -> ClosedLoop:
         """The closed loop; `plant` is this scenario's `modal()` when already computed."""
-        maneuver = self.maneuver
-        if maneuver is not None:
-            # The modal basis is that of `alpha_deg` (also when a sweep changed it), so the
-            # maneuver's Δm_a0, Δp_a are taken from there (see `Maneuver`).
-            maneuver = eqx.tree_at(lambda m: (m.alpha_nominal_deg, m.poly), maneuver, (self.alpha_deg, self.aero_poly))
-        return ClosedLoop(plant=self.modal() if plant is None else plant, controller=self.controller, maneuver=maneuver)
+        plant = self.modal() if plant is None else plant
+        if self.maneuver is None:
+            return ClosedLoop(plant=plant, controller=self.controller)
+        # The maneuver's Δm_a0, Δp_a are taken from the modal basis of `alpha_deg` (also when a
+        # sweep changed it) in this scenario's polynomial (see `Maneuver`).
+        return ClosedLoop(plant=plant, controller=self.controller, maneuver=self.maneuver, alpha_deg=self.alpha_deg,
+                          aero_poly=self.aero_poly)
 
 
 @eqx.filter_jit

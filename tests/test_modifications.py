@@ -227,7 +227,7 @@ def maneuver_run():
     against scipy in PHYSICAL coordinates with K_m(α(t)) (not the modal-basis form)."""
     o = EB
     ctrl = jaxfin.CGTController(Gamma=o.Gamma, modification="e", sigma=o.sigma, projection="box", proj_radius=o.radius, u_max=o.u_max)
-    man = Maneuver(times=MAN[0], alpha_deg=MAN[1], alpha_nominal_deg=MAN[2])
+    man = Maneuver(times=MAN[0], alpha_deg=MAN[1])  # about the scenario's α₀ = MAN[2] (the default)
     sc = _scenario(2, ctrl, T1, 201, maneuver=man)
     sol = jaxfin.simulate(sc)
     p = R.params(n_elements=2)

@@ -179,7 +179,7 @@ def _build(sec: dict[str, dict]) -> Scenario:
     maneuver = None
     if "alpha_schedule_deg" in aero_t:
         times, alphas = _schedule("aero.alpha_schedule_deg", aero_t["alpha_schedule_deg"])
-        maneuver = Maneuver(times=times, alpha_deg=alphas, alpha_nominal_deg=alpha, poly=poly)
+        maneuver = Maneuver(times=times, alpha_deg=alphas)
     ctrl = kw["controller"]
     if "schedule_deg" in sec["command"]:
         times, values = _schedule("command.schedule_deg", sec["command"]["schedule_deg"])
