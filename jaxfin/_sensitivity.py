@@ -39,10 +39,10 @@ import numpy as np
 
 from ._distributions import Distribution, UncertainSpec, parse_uncertain
 from ._ensemble import run_points
-from ._io import ensure_writable_dir
+from ._io import atomic_write_bytes as _atomic_write, ensure_writable_dir, figure_bytes as _png_bytes
 from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
-from ._sweep import SPR_VIOLATED, STATUS, _atomic_write, _config_hash, _png_bytes, evaluate_params, load_sweep_config
+from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
 from ._validate import check_int, did_you_mean
 
 LEVEL = 0.95

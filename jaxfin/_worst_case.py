@@ -32,11 +32,11 @@ import optax
 
 from ._distributions import UncertainSpec, apply_parameters, parameters_valid
 from ._ensemble import run_points
-from ._io import ensure_writable_dir
+from ._io import atomic_write_bytes as _atomic_write, ensure_writable_dir, figure_bytes as _png_bytes
 from ._modal import spr_certificate
 from ._solver import DiffraxSolver
 from ._sensitivity import FinValues, check_metrics, fin_gradients, load_study, run_key
-from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, _atomic_write, _png_bytes, evaluate_params
+from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, evaluate_params
 from ._validate import check_int, check_range
 
 # Metrics whose small values are the bad ones; every other metric is worst when largest.

@@ -200,7 +200,7 @@ def fault_argv(config: Path, out: Path, *, resume: bool = False) -> list[str]:
 _WRAPPER = r"""
 import os, signal, sys, time
 mode, target, argv = sys.argv[1], sys.argv[2], sys.argv[3:]
-import jaxfin._sweep as S
+import jaxfin._sweep.store as S  # the sweep writes its chunks through `store._write_chunk`
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
 if mode == "stall_before":
     write = S._write_chunk

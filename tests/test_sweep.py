@@ -124,10 +124,8 @@ def test_resume_after_interruption_and_corruption(config, reference, tmp_path):
     c1.write_bytes(bytes(data))
     c2.write_bytes(c2.read_bytes()[:50])
     (out / "samples.csv").unlink()
-    from jaxfin._sweep import _LAST_RUN
-
-    sweep(config, out=out, resume=True, save_trajectories=True, **KW)
-    assert _LAST_RUN["chunks_recomputed"] == 2 and _LAST_RUN["chunks_reused"] == 1
+    st = sweep(config, out=out, resume=True, save_trajectories=True, **KW).run_stats
+    assert st.chunks_recomputed == 2 and st.chunks_reused == 1
     _same_files(ref_out, out)
     # A fixed setting given on resume must be the manifest's; the error names it.
     with pytest.raises(ValueError, match="seed = 4 differs from the 3 this sweep was started with"):

@@ -70,7 +70,7 @@ def run(args) -> int:
     start_distributed(args)  # before anything initializes a JAX backend
     import jax
 
-    from .._sweep import _LAST_RUN, DEFAULT_UNCERTAIN, load_sweep_config, sweep
+    from .._sweep import DEFAULT_UNCERTAIN, load_sweep_config, sweep
 
     if args.config:
         scenario, spec = load_sweep_config(args.config)  # validate before any tracing
@@ -109,8 +109,8 @@ def run(args) -> int:
         return 0
     s = r.summary()
     counts = ", ".join(f"{k} {v}" for k, v in s["status_counts"].items() if v)
-    computed = _LAST_RUN.get("samples_computed", 0)
-    el = _LAST_RUN.get("elapsed_s", float("nan"))
+    st = r.run_stats
+    computed, el = st.samples_computed, st.elapsed_s
     rate = computed / el if el > 0 else float("nan")
     mu = float(scenario.controller.mu)
     print(f"{r.n_samples} samples: {counts}")
@@ -120,11 +120,11 @@ def run(args) -> int:
     unsettled = s["metrics_incl_spr_violated"]["settling_time"].get("n_not_reached", 0)
     if unsettled:
         print(f"{unsettled} finished sample(s) never settle within T (settling_time NaN; statistics over the others)")
-    reused = _LAST_RUN.get("chunks_reused", 0)
+    reused = st.chunks_reused
     print(
-        f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {_LAST_RUN.get('n_devices', 1)} device(s), "
+        f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {st.n_devices} device(s), "
         f"compilation included)" + (f"; {reused} finished chunk(s) reused" if reused else "")
-        + (f"; {_LAST_RUN['chunks_recomputed']} corrupt/partial chunk(s) recomputed" if _LAST_RUN.get("chunks_recomputed") else "")
+        + (f"; {st.chunks_recomputed} corrupt/partial chunk(s) recomputed" if st.chunks_recomputed else "")
     )
     if s["status_counts"]["solver_failed"] or s["status_counts"]["nonfinite"]:
         print("some solves FAILED: see the status column of samples.csv")

@@ -1,0 +1,83 @@
+"""Monte Carlo robustness sweeps: batched, chunked, sharded across devices, resumable.
+
+**The batched path.** Per sample: draw the uncertain parameters (`_distributions`), map
+them into the scenario with `eqx.tree_at`, then FE assembly → modal model → SPR
+certificate → closed-loop solve (`throw=False`) → metrics. That function is `vmap`ped over
+a *microbatch* of `batch_size` samples per device, and every device runs that same
+compiled program on its own microbatch (`engine.DeviceBatches`). Each device runs its own solver loop;
+there are no collectives in the time loop. Only the metrics and coarse θ(t), u(t) (on `n_traj` points)
+leave the device.
+
+**Status per sample** (`Status`, its words `STATUS`, column `status`; precedence top to bottom):
+- `invalid_sample`: a drawn value is outside its parameter's valid range (e.g. E_b ≤ 0).
+- `unstable_plant`: some modal ω² ≤ 0 (p_a overwhelms the stiffness).
+- `solver_failed`: the solver returned a failure code (e.g. max_steps exhausted).
+- `nonfinite`: the solve "succeeded" but a metric or the trajectory is not finite.
+- `spr_violated`: the run is fine but the SPR certificate fails (μ ≥ μ*, or some
+  c₀ᵢb₁ᵢ ≤ 0): the adaptive law's stability proof does not cover it.
+- `ok`.
+Invalid and unstable samples are not integrated as drawn: the nominal scenario is
+integrated in their place (so one diverging lane cannot stall its microbatch) and their
+metrics are NaN. The metrics of `solver_failed` / `nonfinite` samples are NaN too. The
+summary statistics skip all of them, so no NaN reaches a percentile.
+
+**Chunks, files and resume.** Samples are processed in chunks of `chunk_size` (the unit
+of checkpointing and of host memory). With `out=DIR`, each finished chunk is written to
+`DIR/chunks/chunk_<k>.bin` atomically (temporary file, fsync, rename) with a SHA-256 of
+its payload in the header. `DIR/manifest.json` records the config hash (scenario,
+`[uncertain]`, seed, N, batch size, coarse grid, jaxfin version), the seed, N and the
+chunk size. `resume=True` verifies every chunk (checksum, config hash, index range),
+keeps the good ones and recomputes missing, partial or corrupt ones; it refuses a
+directory made by a different config. A non-empty `DIR` needs `resume=True` or
+`force=True` (which deletes the previous sweep's files there, nothing else).
+
+**Determinism.** Sample i's parameters depend only on (seed, i). Its computation runs in
+a microbatch of exactly `batch_size` lanes whatever the chunk size and device count, and a
+lane's result does not depend on its neighbours, so the final files — `samples.csv`,
+`summary.json`, `envelope.png`, `histograms.png`, `trajectories.npz` — are byte-identical
+for any chunk size, any number of devices and any interruption/resume (same machine type,
+same `batch_size`; a different `batch_size` changes results only by rounding). They hold
+no timestamps. `manifest.json` and `chunks/` describe how the run was made.
+
+**Devices and hosts.** All of `jax.devices()` are used (or `devices=`). On one host with
+CPUs only, `XLA_FLAGS=--xla_force_host_platform_device_count=K` splits the CPU into K
+devices (one solver loop per core). Across processes or hosts, join them first with
+`jaxfin._distributed.initialize` (the CLI's `--distributed` or `--coordinator-address`,
+`--num-processes`, `--process-id`) and run the same sweep in every process: every process
+computes the microbatch slices of its own devices, results are all-gathered, and only process
+0 writes to `out` (it broadcasts the chunk size and the finished chunks of a resume to the
+others). A lost process makes the others raise `jaxfin._distributed.ProcessLostError` at
+their next collective.
+
+**Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
+(≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
+
+**Layout.** `status`: the `Status` codes. `engine`: the per-sample computation
+(`evaluate_params`) and the per-device dispatch (`DeviceBatches`, `_Engine`). `result`:
+`SweepResult`, `RunStats` and the summary statistics. `store`: the chunk format, the
+manifest, resume and the config hash. `api`: `sweep()`, `load_sweep_config`, the default
+ensemble and the final files (the figures are `jaxfin._plot.sweep`; every file is written
+by `jaxfin._io`).
+"""
+
+from .api import DEFAULT_UNCERTAIN, load_sweep_config, sweep, write_outputs
+from .engine import DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
+from .result import PERCENTILES, RunStats, SweepResult, _metric_stats, _stats, _summary
+from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
+from .store import (
+    _MAGIC,
+    FINAL_FILES,
+    FORMAT,
+    _chunk_indices,
+    _chunk_path,
+    _config_difference,
+    _config_hash,
+    _read_chunk,
+    _write_chunk,
+)
+
+__all__ = [
+    "DEFAULT_BATCH_SIZE", "DEFAULT_UNCERTAIN", "FINAL_FILES", "FORMAT", "INVALID", "NONFINITE", "OK", "PERCENTILES",
+    "RunStats", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult", "UNSTABLE", "DeviceBatches",
+    "evaluate_params", "load_sweep_config", "sweep", "write_outputs",
+]

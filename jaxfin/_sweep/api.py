@@ -1,0 +1,240 @@
+"""`sweep()`, the sweep file (`load_sweep_config`), the default ensemble and the final files."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from .. import _distributed as _dist
+from .._distributions import UncertainSpec, parse_uncertain
+from .._io import atomic_write_bytes, csv_bytes, json_bytes, load_scenario, npz_bytes
+from .._plot.sweep import plot_envelope, plot_histograms
+from .._progress import Progress
+from .._scenario import Scenario
+from .._validate import check_int, warn
+from . import store
+from .engine import DEFAULT_BATCH_SIZE, _Engine
+from .result import RunStats, SweepResult, _from_chunks
+from .store import _chunk_indices, _chunk_path, _config_hash, _open_out, _prepare_out, _read_manifest, _share_plan
+
+# The ensemble of `jaxfin sweep` without --config (the paper's scenario; the same table as
+# examples/sweep_paper.toml): modal damping 0.3 … 0.8 %, the CFD moment slope and offset
+# ±10 % (1σ), the substrate modulus ±5 % (1σ, truncated at ±15 %).
+DEFAULT_UNCERTAIN = {
+    "zeta": {"dist": "uniform", "low": 0.003, "high": 0.008},
+    "p_a": {"dist": "normal", "rel_std": 0.10},
+    "m_a0": {"dist": "normal", "rel_std": 0.10},
+    "E_b": {"dist": "truncnormal", "rel_std": 0.05, "rel_low": -0.15, "rel_high": 0.15},
+}
+
+
+def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]:
+    """Read a sweep file (a scenario TOML plus an `[uncertain]` table) and validate both."""
+    scenario, extras = load_scenario(path, extra_tables=("uncertain",))
+    if "uncertain" not in extras:
+        raise ValueError(f"sweep file {str(path)!r} has no [uncertain] table: add one, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
+    return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))
+
+
+def _trajectories_bytes(r: SweepResult) -> bytes:
+    return npz_bytes(
+        {
+            "index": r.index,
+            "t": r.t,
+            "theta": r.theta,
+            "u": r.u,
+            "status": r.status,
+            "nominal_theta": np.asarray(r.nominal["theta"]),
+            "nominal_u": np.asarray(r.nominal["u"]),
+        }
+    )
+
+
+def write_outputs(r: SweepResult, out: str | os.PathLike, *, save_trajectories: bool = False, title: str = "") -> None:
+    """Write samples.csv, summary.json, envelope.png, histograms.png (and trajectories.npz)."""
+    out = Path(out)
+    atomic_write_bytes(out / "samples.csv", csv_bytes(r.table()))
+    atomic_write_bytes(out / "summary.json", json_bytes(r.summary(), sort_keys=True))
+    atomic_write_bytes(out / "envelope.png", plot_envelope(r, title))
+    atomic_write_bytes(out / "histograms.png", plot_histograms(r, title))
+    if save_trajectories:
+        atomic_write_bytes(out / "trajectories.npz", _trajectories_bytes(r))
+
+
+def sweep(
+    config: str | os.PathLike | Scenario,
+    uncertain: dict | UncertainSpec | None = None,
+    *,
+    n_samples: int | None = None,
+    seed: int | None = None,
+    chunk_size: int | None = None,
+    batch_size: int | None = None,
+    n_traj: int | None = None,
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+    force: bool = False,
+    save_trajectories: bool = False,
+    devices=None,
+    progress: bool | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
+    title: str = "",
+    job_config: str | os.PathLike | None = None,
+) -> SweepResult:
+    """Run a Monte Carlo sweep and return the table as numpy arrays.
+
+    **Arguments:**
+    - `config`: a sweep TOML file (scenario tables + `[uncertain]`), or a `Scenario`.
+    - `uncertain`: the `[uncertain]` table as a dict (or a parsed `UncertainSpec`); required
+      with a `Scenario`, and overrides the file's table when given with a path.
+    - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²); required unless resuming.
+    - `seed`: the one seed all samples derive from (integer ≥ 0; default 0).
+    - `chunk_size`: samples per checkpointed chunk (default 256).
+    - `batch_size`: samples vmapped together per device (default `DEFAULT_BATCH_SIZE`; part of
+      the config).
+    - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2; default 101).
+    On resume every one of these five left out (None) is taken from the manifest, and one
+    given must equal the manifest's (else a `ValueError` naming it).
+    - `out`: a directory to write chunks and the final files to; `None` keeps all in memory.
+    - `resume`, `force`: see the module docs. `save_trajectories`: also write trajectories.npz.
+    - `devices`: the devices to shard over (default `jax.devices()`).
+    - `progress`: draw a progress bar on stderr (default: when stderr is a terminal).
+    - `on_chunk(k, n_done)`: called after chunk k is finished (and written).
+    - `job_config`: the config path recorded in the job marker (default: `config` if a path).
+
+    **Returns:** a `SweepResult` (its `run_stats`: the timing and resume statistics).
+
+    **Raises:** `ValueError` / `TypeError` for bad inputs (before any compilation);
+    `FileExistsError` for a non-empty `out` without `resume`/`force`; `ValueError` when
+    `resume` meets a different config.
+    """
+    if isinstance(config, Scenario):
+        if uncertain is None:
+            raise TypeError("sweep(scenario, uncertain): with a Scenario, give the uncertain table as `uncertain=`")
+        scenario = config
+        spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
+    elif isinstance(config, (str, os.PathLike)):
+        if uncertain is None:
+            scenario, spec = load_sweep_config(config)
+        else:
+            scenario, _ = load_scenario(config, extra_tables=("uncertain",))
+            spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
+    else:
+        raise TypeError(f"config = {config!r} is invalid: must be a sweep TOML path or a jaxfin.Scenario")
+    if job_config is None and isinstance(config, (str, os.PathLike)):
+        job_config = config
+    job_config = str(Path(job_config).resolve()) if job_config is not None else None
+    for name, v in (("resume", resume), ("force", force), ("save_trajectories", save_trajectories)):
+        if not isinstance(v, bool):
+            raise TypeError(f"{name} = {v!r} is invalid: must be True or False")
+    # Bad values are errors before anything in `out` is touched.
+    for name, v, low, high in (("n_samples", n_samples, 1, 2**32 - 1), ("seed", seed, 0, 2**63 - 1),
+                               ("batch_size", batch_size, 1, 1 << 20), ("n_traj", n_traj, 2, 100_000),
+                               ("chunk_size", chunk_size, 1, None)):
+        if v is not None:
+            check_int(name, v, low=low, high=high)
+    out_path = Path(out) if out is not None else None
+    writer = _dist.is_writer()
+    old = None
+    if out_path is not None and (writer or resume):
+        # Only process 0 checks and cleans the directory; the others (resuming) read its
+        # manifest for the settings left out.
+        old = _prepare_out(out_path, resume=resume, force=force) if writer else _read_manifest(out_path)
+    # The fixed settings of a sweep: on resume, each one left out is the manifest's, and
+    # each one given must equal it.
+    given = {"n_samples": n_samples, "seed": seed, "batch_size": batch_size, "n_traj": n_traj, "chunk_size": chunk_size}
+    if old is not None:
+        for name, v in given.items():
+            if name not in old:
+                continue
+            if v is None:
+                given[name] = old[name]
+            elif v != old[name]:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(
+                    f"cannot resume in {str(out_path)!r}: {name} = {v} differs from the {old[name]} this sweep was "
+                    f"started with; leave {flag} out (resume takes it from the manifest) or give {old[name]}"
+                )
+    defaults = {"seed": 0, "batch_size": DEFAULT_BATCH_SIZE, "n_traj": 101}
+    for name, v in defaults.items():
+        if given[name] is None:
+            given[name] = v
+    if given["n_samples"] is None:
+        raise TypeError("n_samples is required (except on resume, which takes it from the manifest)")
+    n_samples, seed, batch_size, n_traj, chunk_size = (given[k] for k in ("n_samples", "seed", "batch_size", "n_traj", "chunk_size"))
+    check_int("n_samples", n_samples, low=1, high=2**32 - 1)
+    check_int("seed", seed, low=0, high=2**63 - 1)
+    check_int("batch_size", batch_size, low=1, high=1 << 20)
+    check_int("n_traj", n_traj, low=2, high=100_000)
+    if chunk_size is not None:
+        check_int("chunk_size", chunk_size, low=1)
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty: give at least one jax device")
+    config_hash, config_dict = _config_hash(
+        scenario, spec, seed=seed, n_samples=n_samples, batch_size=batch_size, n_traj=n_traj
+    )
+    nominal_cert = scenario.spr()
+    if not bool(nominal_cert.stable):
+        warn("the nominal plant is unstable: unstable samples will be integrated at full cost (no stable stand-in)")
+
+    reused: dict[int, dict] = {}
+    n_recomputed = 0
+    error = None
+    if writer:
+        try:
+            chunk_size, reused, n_recomputed = _open_out(
+                out_path, old, chunk_size=chunk_size, n_samples=n_samples, config_hash=config_hash,
+                config_dict=config_dict, seed=seed, batch_size=batch_size, n_traj=n_traj, job_config=job_config,
+            )
+        except (ValueError, TypeError, OSError) as e:
+            if not _dist.is_multiprocess():
+                raise
+            error = e
+    if _dist.is_multiprocess():
+        chunk_size, reused, n_recomputed, message = _share_plan(chunk_size, reused, n_recomputed, error, config_hash)
+        if error is not None:
+            raise error
+        if message is not None:
+            raise ValueError(f"process 0 stopped the sweep: {message}")
+    n_chunks = -(-n_samples // chunk_size)
+
+    engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
+    chunks: list[dict] = []
+    n_reused = n_skipped = 0
+    t_start = time.perf_counter()
+    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress if writer else False)
+    with bar:
+        for k in range(n_chunks):
+            expected = _chunk_indices(k, chunk_size, n_samples)
+            idx = expected[expected >= 0]
+            arrays = reused.get(k)
+            if arrays is not None:
+                n_reused += 1
+                n_skipped += idx.size
+                bar.skip(idx.size)
+            else:
+                try:
+                    arrays = {"index": expected, **engine.run(expected)}
+                except _dist.ProcessLostError as e:
+                    kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
+                    raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
+                if out_path is not None and writer:
+                    # Through the module, so that a test can wrap `store._write_chunk`.
+                    store._write_chunk(_chunk_path(out_path, k), arrays, config_hash)
+                bar.update(idx.size)
+            chunks.append(arrays)
+            if on_chunk is not None:
+                on_chunk(k, int(idx[-1]) + 1)
+    elapsed = time.perf_counter() - t_start
+    stats = RunStats(elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused,
+                     chunks_recomputed=n_recomputed, n_devices=len(devices))
+    t = np.linspace(0.0, float(scenario.options.T), n_traj)
+    result = _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)
+    if out_path is not None and writer:
+        write_outputs(result, out_path, save_trajectories=save_trajectories, title=title)
+    return result

@@ -1,0 +1,188 @@
+"""The sweep table (`SweepResult`), how a run went (`RunStats`) and the summary statistics."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import numpy as np
+
+from .._io import json_float
+from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
+from .._results import _pandas
+from .status import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE
+from .store import FORMAT
+
+PERCENTILES = (1, 5, 50, 95, 99)
+
+
+class RunStats(NamedTuple):
+    """How one `sweep` call went (timing and resume; never written to a file).
+
+    - `elapsed_s`: wall time of the chunk loop [s], compilation included.
+    - `samples_computed`: samples computed by this call (not read from finished chunks).
+    - `chunks_reused`: finished chunks read back on resume.
+    - `chunks_recomputed`: corrupt or partial chunk files found on resume (recomputed).
+    - `n_devices`: devices the samples were spread over.
+    """
+
+    elapsed_s: float
+    samples_computed: int
+    chunks_reused: int
+    chunks_recomputed: int
+    n_devices: int
+
+
+class SweepResult(eqx.Module):
+    """The sweep table as numpy arrays (one row per sample, sorted by index).
+
+    **Fields:**
+    - `index` (N,) sample indices 0 … N−1.
+    - `params`: `{name: (N,)}` sampled values in the parameters' units (SI; `alpha_deg` deg).
+    - `metrics`: `{name: (N,)}` every scalar metric of `jaxfin.Metrics` (NaN unless the
+      status is `ok` or `spr_violated`).
+    - `mu_star`, `spr_margin` (N,) [1/s] (NaN for `invalid_sample` rows: no meaningful
+      certificate); `spr_ok` (N,) bool.
+    - `status` (N,) int8 codes into `STATUS`; `status_names` gives the words.
+    - `num_steps` (N,) accepted solver steps.
+    - `t` (n_traj,) [s]; `theta` (N, n_traj) [rad]; `u` (N, n_traj) [V]: coarse trajectories.
+    - `nominal`: the same quantities for the nominal scenario (scalars / (n_traj,) arrays).
+    - `config_hash`, `seed`.
+    - `run_stats`: a `RunStats` of the `sweep` call that made it (None when read back with
+      `jaxfin.load`); not part of any file.
+    """
+
+    index: np.ndarray
+    params: dict
+    metrics: dict
+    mu_star: np.ndarray
+    spr_margin: np.ndarray
+    spr_ok: np.ndarray
+    status: np.ndarray
+    num_steps: np.ndarray
+    t: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    nominal: dict
+    config_hash: str = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+    run_stats: RunStats | None = eqx.field(static=True, default=None)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.index.shape[0])
+
+    @property
+    def status_names(self) -> np.ndarray:
+        return np.asarray(STATUS)[self.status]
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The columns of `samples.csv`, in order."""
+        cols = {"index": self.index}
+        cols.update(self.params)
+        cols.update(self.metrics)
+        cols.update(num_steps=self.num_steps, mu_star=self.mu_star, spr_margin=self.spr_margin, spr_ok=self.spr_ok)
+        cols["status"] = self.status_names
+        return cols
+
+    def summary(self) -> dict:
+        """Counts per status and statistics over the `ok` samples (see `summary.json`)."""
+        return _summary(self)
+
+    def to_pandas(self):
+        """The `samples.csv` table as a `pandas.DataFrame` (needs pandas, an optional extra)."""
+        return _pandas().DataFrame(self.table())
+
+
+def _from_chunks(chunks: list[dict], *, names, t, config_hash: str, seed: int, run_stats: RunStats | None = None) -> SweepResult:
+    """The `SweepResult` of a sweep's chunks in order (chunk 0's first row: the nominal);
+    `names`: the uncertain parameters, in the order of the table's columns."""
+    nominal_row = {name: v[0] for name, v in chunks[0].items()}
+    chunks = [{name: v[1:] for name, v in chunks[0].items()}, *chunks[1:]]
+    table = {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+    split = lambda row, prefix: {name[2:]: row[name] for name in row if name.startswith(prefix)}
+    status = table["status"].astype(np.int8)
+    return SweepResult(
+        index=table["index"],
+        params={n: table[f"p:{n}"] for n in names},
+        metrics={k: table[f"m:{k}"] for k in SCALAR_METRICS},
+        mu_star=np.where(status == INVALID, np.nan, table["mu_star"]),
+        spr_margin=np.where(status == INVALID, np.nan, table["spr_margin"]),
+        spr_ok=table["spr_ok"].astype(bool),
+        status=status,
+        num_steps=table["num_steps"],
+        t=t,
+        theta=table["theta"],
+        u=table["u"],
+        nominal={
+            "params": {n: nominal_row[f"p:{n}"] for n in names},
+            "metrics": split(nominal_row, "m:"),
+            **{k: nominal_row[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "theta", "u")},
+        },
+        config_hash=config_hash,
+        seed=seed,
+        run_stats=run_stats,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Summary statistics (`summary.json`).
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    out: dict[str, Any] = {"n": int(x.size)}
+    keys = ["mean", "std", "min", "max"] + [f"p{q}" for q in PERCENTILES]
+    if x.size == 0:
+        return {**out, **{k: None for k in keys}}
+    q = np.percentile(x, PERCENTILES)
+    vals = [x.mean(), x.std(), x.min(), x.max(), *q]
+    return {**out, **{k: float(v) for k, v in zip(keys, vals)}}
+
+
+def _metric_stats(name: str, x: np.ndarray) -> dict:
+    """`_stats` of one metric over the selected samples; for the metrics that are NaN when
+    never reached (settling, rise: `NOT_REACHED_NAN`) the statistics are over the samples
+    that reach it, and `n_not_reached` counts the others apart."""
+    out = _stats(x)
+    if name in NOT_REACHED_NAN:
+        out["n_not_reached"] = int(np.sum(np.isnan(np.asarray(x, dtype=np.float64))))
+    return out
+
+
+def _summary(r: SweepResult) -> dict:
+    ok = r.status == OK
+    finished = r.status <= SPR_VIOLATED
+    counts = {name: int(np.sum(r.status == i)) for i, name in enumerate(STATUS)}
+    n = max(r.n_samples, 1)
+    # An invalid sample (a drawn value outside its range) has no meaningful certificate: it
+    # is never counted as SPR-violated. Unstable plants are (the certificate fails).
+    drawn_ok = r.status != INVALID
+    n_drawn_ok = int(np.sum(drawn_ok))
+    return {
+        "format": FORMAT,
+        "config_hash": r.config_hash,
+        "seed": r.seed,
+        "n_samples": r.n_samples,
+        "status_counts": counts,
+        "status_fractions": {k: v / n for k, v in counts.items()},
+        "n_valid_samples": n_drawn_ok,
+        # Over the valid samples (every status but invalid_sample); 0 when there are none.
+        "spr_violated_fraction": float(np.sum(~r.spr_ok & drawn_ok)) / max(n_drawn_ok, 1),
+        "spr_violated_fraction_of_stable": float(np.sum(~r.spr_ok & (r.status < UNSTABLE)))
+        / max(int(np.sum(r.status < UNSTABLE)), 1),
+        "metrics": {k: _metric_stats(k, v[ok]) for k, v in r.metrics.items()},
+        "metrics_incl_spr_violated": {k: _metric_stats(k, v[finished]) for k, v in r.metrics.items()},
+        "mu_star": _stats(r.mu_star[r.status < UNSTABLE]),
+        "spr_margin": _stats(r.spr_margin[r.status < UNSTABLE]),
+        "parameters": {k: _stats(v) for k, v in r.params.items()},
+        "nominal": {
+            "params": {k: json_float(v) for k, v in r.nominal["params"].items()},
+            "metrics": {k: json_float(v) for k, v in r.nominal["metrics"].items()},
+            "mu_star": json_float(r.nominal["mu_star"]),
+            "spr_margin": json_float(r.nominal["spr_margin"]),
+            "spr_ok": bool(r.nominal["spr_ok"]),
+            "status": STATUS[int(r.nominal["status"])],
+        },
+    }
