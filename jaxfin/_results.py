@@ -213,48 +213,24 @@ def _load_study(p: Path, kind: str, name: str) -> StudyOutput:
 def _load_sweep(p: Path):
     """The `SweepResult` of a finished sweep directory, from its verified chunks (so θ(t),
     u(t) come back too, with or without trajectories.npz)."""
-    from ._metrics import SCALAR_METRICS as metric_names
-    from ._sweep import INVALID, SweepResult, _chunk_path, _read_chunk
+    # Deferred: `jaxfin._sweep.result` imports `_pandas` from here (an import cycle otherwise).
+    from ._sweep.result import _from_chunks
+    from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
 
     manifest = _read_json(p / "manifest.json")
     h, n, c = manifest["config_hash"], int(manifest["n_samples"]), int(manifest["chunk_size"])
     chunks = []
     for k in range(int(manifest["n_chunks"])):
-        idx = np.arange(k * c, min((k + 1) * c, n), dtype=np.int64)
-        expected = np.concatenate([[-1], idx]) if k == 0 else idx
-        arrays = _read_chunk(_chunk_path(p, k), h, expected)
+        arrays = _read_chunk(_chunk_path(p, k), h, _chunk_indices(k, c, n))
         if arrays is None:
             raise ValueError(
                 f"{str(_chunk_path(p, k))!r} is missing or corrupt: finish the sweep with `jaxfin sweep --resume --out {p}`"
             )
         chunks.append(arrays)
-    nominal = {k: v[0] for k, v in chunks[0].items()}
-    chunks[0] = {k: v[1:] for k, v in chunks[0].items()}
-    table = {k: np.concatenate([ch[k] for ch in chunks]) for k in chunks[0]}
-    names = [k[2:] for k in table if k.startswith("p:")]
-    status = table["status"].astype(np.int8)
+    names = [k[2:] for k in chunks[0] if k.startswith("p:")]
     T = float(manifest["config"]["scenario"]["simulation"]["T"])
-    split = lambda row, prefix: {k[2:]: row[k] for k in row if k.startswith(prefix)}
-    return SweepResult(
-        index=table["index"],
-        params={k: table[f"p:{k}"] for k in names},
-        metrics={k: table[f"m:{k}"] for k in metric_names},
-        mu_star=np.where(status == INVALID, np.nan, table["mu_star"]),
-        spr_margin=np.where(status == INVALID, np.nan, table["spr_margin"]),
-        spr_ok=table["spr_ok"].astype(bool),
-        status=status,
-        num_steps=table["num_steps"],
-        t=np.linspace(0.0, T, int(manifest["n_traj"])),
-        theta=table["theta"],
-        u=table["u"],
-        nominal={
-            "params": {k: nominal[f"p:{k}"] for k in names},
-            "metrics": split(nominal, "m:"),
-            **{k: nominal[k] for k in ("mu_star", "spr_margin", "spr_ok", "status", "theta", "u")},
-        },
-        config_hash=h,
-        seed=int(manifest["seed"]),
-    )
+    t = np.linspace(0.0, T, int(manifest["n_traj"]))
+    return _from_chunks(chunks, names=names, t=t, config_hash=h, seed=int(manifest["seed"]))
 
 
 _LOADERS = {
