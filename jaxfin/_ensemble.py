@@ -2,8 +2,8 @@
 
 The sensitivity and worst-case studies evaluate points they chose themselves (Saltelli
 matrices, ascent iterates, a Monte Carlo over a box), not the sweep's seeded draws. This
-runs such a list the way the sweep engine runs its samples (`_sweep.py`): padded to a
-multiple of `batch_size × n_devices` (the padding repeats the last point and is cut off
+runs such a list through the sweep engine's helper (`_sweep.engine.DeviceBatches`): padded
+to a multiple of `batch_size × n_devices` (the padding repeats the last point and is cut off
 again), `vmap`ped over a microbatch per device, the same compiled program dispatched to every
 device. Each device runs its own solver loop.
 
@@ -31,7 +31,8 @@ import jax
 import numpy as np
 
 from ._progress import Progress
-from ._sweep import _chunk_path, _read_chunk, _write_chunk
+from ._sweep.engine import DeviceBatches, pad_with_last
+from ._sweep.store import _chunk_path, _read_chunk, _write_chunk
 from ._validate import check_int
 
 PointFn = Callable[..., dict]
@@ -43,31 +44,18 @@ def _run_plain(fn, scenario, points):
 
 
 class _Runner:
-    """Every device runs the same single-device program on its slice (as `_sweep._Engine`:
-    results do not depend on the device count)."""
+    """Every device runs the same single-device program on its slice (`DeviceBatches`, as
+    the sweep: results do not depend on the device count)."""
 
     def __init__(self, fn, scenario, batch_size: int, devices):
-        self.fn, self.scenario, self.batch_size, self.devices = fn, scenario, batch_size, devices
-        self.width = batch_size * len(devices)
+        self.fn = fn
+        self.batches = DeviceBatches(self._call, scenario, batch_size, devices)
 
-    def _dispatch(self, part: dict[str, np.ndarray]) -> list:
-        outs = []
-        dyn, static = eqx.partition(self.scenario, eqx.is_array)
-        for j, d in enumerate(self.devices):
-            sl = slice(j * self.batch_size, (j + 1) * self.batch_size)
-            pts = {k: jax.device_put(v[sl], d) for k, v in part.items()}
-            outs.append(_run_plain(self.fn, eqx.combine(jax.device_put(dyn, d), static), pts))
-        return outs
+    def _call(self, scenario, points):
+        return _run_plain(self.fn, scenario, points)
 
     def run(self, points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        n = next(iter(points.values())).shape[0]
-        n_pad = -(-n // self.width) * self.width
-        padded = {k: np.concatenate([v, np.repeat(v[-1:], n_pad - n, axis=0)]) for k, v in points.items()}
-        outs = []
-        for s in range(0, n_pad, self.width):  # dispatch all, then fetch (async dispatch)
-            outs.extend(self._dispatch({k: v[s : s + self.width] for k, v in padded.items()}))
-        outs = [jax.tree.map(np.asarray, o) for o in outs]
-        return {k: np.concatenate([o[k] for o in outs])[:n] for k in outs[0]}
+        return self.batches.run(points, pad_with_last)
 
 
 def _points_key(key: str, points: dict[str, np.ndarray], batch_size: int) -> str:
