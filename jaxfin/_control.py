@@ -25,7 +25,6 @@ References:
 
 from __future__ import annotations
 
-import math
 from typing import Literal, NamedTuple
 
 import equinox as eqx

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import re
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -157,16 +158,12 @@ def global_array(x, sharding) -> jax.Array:
 
 def global_tree(tree, sharding):
     """`global_array` on every array leaf of a pytree (other leaves unchanged)."""
-    import equinox as eqx
-
     dyn, static = eqx.partition(tree, eqx.is_array)
     return eqx.combine(jax.tree.map(lambda x: global_array(x, sharding), dyn), static)
 
 
 def local_part(tree, device):
     """The shard on `device` (one of this process's) of every global array leaf of `tree`."""
-    import equinox as eqx
-
     def part(x):
         for shard in x.addressable_shards:
             if shard.device == device:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ._closed_loop import Solution
@@ -132,8 +133,6 @@ def compute_metrics(sol: Solution) -> Metrics:
 def metrics_to_dict(m: Metrics) -> dict:
     """Plain floats (a bool for `settled`, a list for `peak_modal`), for JSON; NaN stays NaN
     here and is written as null (`jaxfin._io`)."""
-    import numpy as np
-
     out = {k: float(np.asarray(getattr(m, k))) for k in SCALAR_METRICS}
     out["settled"] = bool(np.asarray(m.settled))
     out["peak_modal"] = np.asarray(m.peak_modal).tolist()

@@ -17,16 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from ._io import read_job_marker
+from ._io import import_pandas as _pandas, read_job_marker
 from ._metrics import SCALAR_METRICS
-
-
-def _pandas():
-    try:
-        import pandas
-    except ImportError:
-        raise ImportError("to_pandas() needs pandas, an optional dependency: pip install pandas") from None
-    return pandas
+from ._sweep.result import _from_chunks
+from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
 
 
 def _num(v: Any) -> float:
@@ -213,10 +207,6 @@ def _load_study(p: Path, kind: str, name: str) -> StudyOutput:
 def _load_sweep(p: Path):
     """The `SweepResult` of a finished sweep directory, from its verified chunks (so θ(t),
     u(t) come back too, with or without trajectories.npz)."""
-    # Deferred: `jaxfin._sweep.result` imports `_pandas` from here (an import cycle otherwise).
-    from ._sweep.result import _from_chunks
-    from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
-
     manifest = _read_json(p / "manifest.json")
     h, n, c = manifest["config_hash"], int(manifest["n_samples"]), int(manifest["chunk_size"])
     chunks = []

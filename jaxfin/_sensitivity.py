@@ -26,7 +26,6 @@ are too heavy for a Poincaré inequality): `st_bound` is null there.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -39,7 +38,8 @@ import numpy as np
 
 from ._distributions import Distribution, UncertainSpec, parse_uncertain
 from ._ensemble import run_points
-from ._io import atomic_write_bytes as _atomic_write, ensure_writable_dir, figure_bytes as _png_bytes
+from ._io import ensure_writable_dir, write_figure, write_json
+from ._plot.studies import sensitivity_figure
 from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
 from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
@@ -338,8 +338,8 @@ def sensitivity(
                                status_counts=counts, variance=variance)
     if out is not None:
         out = ensure_writable_dir(out)
-        _atomic_write(out / "sensitivity.json", (json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n").encode())
-        _atomic_write(out / "sensitivity.png", plot_sensitivity(result))
+        write_json(out / "sensitivity.json", result.to_json())
+        write_figure(out / "sensitivity.png", sensitivity_figure(result))
     return result
 
 
@@ -351,34 +351,3 @@ def table_rows(r: SensitivityResult) -> list[list[str]]:
 
 
 TABLE_HEADER = ["metric", "param", "S1", "S1 95% CI", "ST", "ST 95% CI", "DGSM", "ST bound"]
-
-
-def plot_sensitivity(r: SensitivityResult) -> bytes:
-    """Bar charts of S1 and ST with their 95 % CIs (and the DGSM bound), one panel per metric (PNG)."""
-    import matplotlib
-    from matplotlib.figure import Figure
-
-    from ._plot import STYLE  # deferred: importing _plot selects matplotlib's Agg backend
-
-    with matplotlib.rc_context(STYLE):
-        fig = Figure(figsize=(3.2 * len(r.metrics) + 0.5, 3.4), constrained_layout=True)
-        axes = fig.subplots(1, len(r.metrics), squeeze=False)[0]
-        pos = np.arange(len(r.names))
-        for ax, m in zip(axes, r.metrics):
-            for off, key, color in ((-0.2, "S1", "C0"), (0.2, "ST", "C1")):
-                e = [r.indices[m][n] for n in r.names]
-                v = np.array([np.nan if x[key] is None else x[key] for x in e])
-                lo = np.array([np.nan if x[key + "_ci"][0] is None else x[key + "_ci"][0] for x in e])
-                hi = np.array([np.nan if x[key + "_ci"][1] is None else x[key + "_ci"][1] for x in e])
-                err = np.abs(np.stack([v - lo, hi - v]))
-                ax.bar(pos + off, v, 0.4, yerr=err, color=color, capsize=3, label=key)
-            b = np.array([np.nan if r.indices[m][n]["st_bound"] is None else r.indices[m][n]["st_bound"] for n in r.names])
-            if np.isfinite(b).any():
-                ax.plot(pos + 0.2, np.minimum(b, 1.05), "k_", ms=14, mew=2, label="DGSM bound on ST")
-            ax.set_xticks(pos, r.names)
-            ax.set_ylim(-0.05, 1.1)
-            ax.set_title(f"{m} ({r.dropped[m]} rows dropped)" if r.dropped[m] else m)
-        axes[0].set_ylabel("Sobol index")
-        axes[0].legend(loc="upper right")
-        fig.suptitle(f"Sobol indices, N = {r.n_base} ({r.n_runs} runs), bars: 95 % bootstrap CI")
-        return _png_bytes(fig)

@@ -19,7 +19,6 @@ the same box with `n_evals` runs gives `mc_best`, which the search should beat.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from typing import Callable
@@ -32,7 +31,8 @@ import optax
 
 from ._distributions import UncertainSpec, apply_parameters, parameters_valid
 from ._ensemble import run_points
-from ._io import atomic_write_bytes as _atomic_write, ensure_writable_dir, figure_bytes as _png_bytes
+from ._io import ensure_writable_dir, write_figure, write_json
+from ._plot.studies import worst_case_figure
 from ._modal import spr_certificate
 from ._solver import DiffraxSolver
 from ._sensitivity import FinValues, check_metrics, fin_gradients, load_study, run_key
@@ -260,33 +260,11 @@ def worst_case(
     )
     if out is not None:
         out = ensure_writable_dir(out)
-        _atomic_write(out / "worst_case.json", (json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n").encode())
-        _atomic_write(out / "worst_case.png", plot_worst_case(result))
+        write_json(out / "worst_case.json", result.to_json())
+        write_figure(out / "worst_case.png", worst_case_figure(result))
     return result
 
 
 @eqx.filter_jit
 def _tight_eval(scenario, params):
     return jax.vmap(lambda p: evaluate_params(scenario, p, 201))(params)
-
-
-def plot_worst_case(r: WorstCaseResult) -> bytes:
-    """θ(t) and u(t) of the worst point against the nominal (PNG)."""
-    import matplotlib
-    from matplotlib.figure import Figure
-
-    from ._plot import STYLE  # deferred: importing _plot selects matplotlib's Agg backend
-
-    with matplotlib.rc_context(STYLE):
-        fig = Figure(figsize=(10.0, 3.8), constrained_layout=True)
-        axes = fig.subplots(1, 2)
-        for ax, worst, nom, scale, label in ((axes[0], r.theta, r.nominal_theta, 180 / math.pi, "fin angle θ [deg]"),
-                                             (axes[1], r.u, r.nominal_u, 1.0, "control voltage u [V]")):
-            ax.plot(r.t, nom * scale, "k--", lw=1.3, label="nominal")
-            ax.plot(r.t, worst * scale, "C3", lw=1.3, label=f"worst {r.metric} ({r.status})")
-            ax.set_xlabel("time [s]")
-            ax.set_ylabel(label)
-            ax.legend(loc="best")
-        pars = ", ".join(f"{k} = {v:.4g}" for k, v in r.params.items())
-        fig.suptitle(f"{r.direction} {r.metric} = {r.value:.4g} (Monte Carlo best {r.mc_best:.4g}); {pars}", fontsize=9)
-        return _png_bytes(fig)

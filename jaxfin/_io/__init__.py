@@ -6,6 +6,7 @@ from .files import (
     csv_bytes as csv_bytes,
     ensure_writable_dir as ensure_writable_dir,
     figure_bytes as figure_bytes,
+    import_pandas as import_pandas,
     json_bytes as json_bytes,
     json_float as json_float,
     npz_bytes as npz_bytes,

@@ -36,6 +36,15 @@ JOB_MARKER = ".jaxfin-job.json"
 # ------------------------------------------------------------------ values
 
 
+def import_pandas():
+    """pandas, the optional dependency of every `.to_pandas()`, with a one-line hint if missing."""
+    try:
+        import pandas
+    except ImportError:
+        raise ImportError("to_pandas() needs pandas, an optional dependency: pip install pandas") from None
+    return pandas
+
+
 def to_jsonable(x: Any) -> Any:
     """Plain Python values for `json`: arrays → (nested) lists, numpy scalars → Python
     scalars, and every non-finite float → None (strict JSON; see the module doc)."""

@@ -9,7 +9,7 @@ import numpy as np
 
 from .._io import json_float
 from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
-from .._results import _pandas
+from .._io import import_pandas as _pandas
 from .status import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE
 from .store import FORMAT
 
