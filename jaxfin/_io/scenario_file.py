@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .._aero import AeroPolynomial
+from .._aero import AeroPoint, AeroPolynomial
 from .._beam import Beam
 from .._closed_loop import Maneuver
 from .._control import CGTController, ReferenceModel
@@ -163,22 +163,22 @@ def _build(sec: dict[str, dict]) -> Scenario:
     """The scenario of type-checked tables: each key goes to its field (`Param.path`), in the
     field's unit; the aerodynamic point, the schedules and the amplifier switch are the
     file-level conveniences spelled out below."""
-    kw: dict[str, dict] = {"beam": {}, "controller": {}, "controller.ref": {}, "controller.measurement": {}, "options": {}}
+    owners = ("", "beam", "aero", "aero_poly", "controller", "controller.ref", "controller.measurement", "options")
+    kw: dict[str, dict] = {owner: {} for owner in owners}
     for table, content in sec.items():
         for key, value in content.items():
             p = BY_TOML[f"{table}.{key}"]
             if p.owner in kw and p.kind != "pairs":
                 kw[p.owner][p.name] = _to_field(p, float(value) if p.owner == "options" and p.kind == "number" else value)
     # [aero]: the polynomial, then the point at α; m_a0 / p_a given directly override it (docs/model.md §3).
-    aero_t = sec["aero"]
-    poly = AeroPolynomial(**{k: aero_t[k] for k in ("p_coeffs", "m_coeffs") if k in aero_t})
-    alpha = float(aero_t.get("alpha_deg", default("alpha_deg")))
+    poly = AeroPolynomial(**kw["aero_poly"])
+    alpha = float(kw[""].get("alpha_deg", default("alpha_deg")))
     check_finite("alpha_deg", alpha)  # before the polynomial, whose m_a0/p_a would be blamed
-    point = poly(alpha)
-    point = type(point)(m_a0=aero_t.get("m_a0", point.m_a0), p_a=aero_t.get("p_a", point.p_a))
+    at_alpha = poly(alpha)
+    point = AeroPoint(**{"m_a0": at_alpha.m_a0, "p_a": at_alpha.p_a, **kw["aero"]})
     maneuver = None
-    if "alpha_schedule_deg" in aero_t:
-        times, alphas = _schedule("aero.alpha_schedule_deg", aero_t["alpha_schedule_deg"])
+    if "alpha_schedule_deg" in sec["aero"]:
+        times, alphas = _schedule("aero.alpha_schedule_deg", sec["aero"]["alpha_schedule_deg"])
         maneuver = Maneuver(times=times, alpha_deg=alphas)
     ctrl = kw["controller"]
     if "schedule_deg" in sec["command"]:
