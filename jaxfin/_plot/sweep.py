@@ -16,7 +16,6 @@ from matplotlib.ticker import MaxNLocator
 
 from .._io import figure_bytes
 from .._metrics import NOT_REACHED_NAN
-from .._sweep.status import SPR_VIOLATED
 from .style import STYLE
 
 HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
@@ -25,9 +24,10 @@ _HIST_LABELS = {"settling_time": "settling time [s]", "peak_voltage": "peak |u| 
 
 
 def envelope_figure(r, title: str = "") -> Figure:
+    # `r`: a `jaxfin.SweepResult` (duck-typed: the figures sit below the sweep).
     """θ(t) and u(t) percentile bands over the finished samples, the nominal on top (call
     under `matplotlib.rc_context(STYLE)`, as `plot_envelope` does)."""
-    sel = r.status <= SPR_VIOLATED
+    sel = r.finished
     t = r.t
     fig = Figure(figsize=(10.0, 4.0), constrained_layout=True)
     axes = fig.subplots(1, 2)
@@ -56,7 +56,7 @@ def envelope_figure(r, title: str = "") -> Figure:
 def histograms_figure(r, title: str = "") -> Figure:
     """Histograms of settling time, peak voltage and ISE; SPR-violating samples stacked in
     red (call under `matplotlib.rc_context(STYLE)`, as `plot_histograms` does)."""
-    sel = r.status <= SPR_VIOLATED
+    sel = r.finished
     fig = Figure(figsize=(12.0, 3.8), constrained_layout=True)
     axes = fig.subplots(1, len(HIST_METRICS))
     for ax, k in zip(axes, HIST_METRICS):

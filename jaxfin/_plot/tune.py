@@ -11,12 +11,11 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from .._io import write_figure
-from .._tune.result import TuningRun
 from .style import STYLE
 
 
-def plot_tuning(run: TuningRun, path) -> None:
-    """(a) training loss per step with the validation loss before/after, (b) the nominal
+def plot_tuning(run, path) -> None:
+    """`run`: a `jaxfin.TuningRun`. (a) training loss per step with the validation loss before/after, (b) the nominal
     fin angle and (c) the nominal voltage at the initial and the tuned gains."""
     tr = run.trajectories
     t = np.asarray(tr.t)

@@ -73,6 +73,11 @@ class SweepResult(eqx.Module):
         return int(self.index.shape[0])
 
     @property
+    def finished(self) -> np.ndarray:
+        """(N,) bool: the rows that ran to the end (`ok` or `spr_violated`): the ones with metrics."""
+        return self.status <= SPR_VIOLATED
+
+    @property
     def status_names(self) -> np.ndarray:
         return np.asarray(STATUS)[self.status]
 
@@ -153,7 +158,7 @@ def _metric_stats(name: str, x: np.ndarray) -> dict:
 
 def _summary(r: SweepResult) -> dict:
     ok = r.status == OK
-    finished = r.status <= SPR_VIOLATED
+    finished = r.finished
     counts = {name: int(np.sum(r.status == i)) for i, name in enumerate(STATUS)}
     n = max(r.n_samples, 1)
     # An invalid sample (a drawn value outside its range) has no meaningful certificate: it
