@@ -4,9 +4,6 @@ from __future__ import annotations
 
 from ._common import add_config, add_horizon, add_out, fmt_s, out_dir
 
-TRAJECTORY_KEYS = ("t", "theta", "theta_dot", "u", "nu", "eta", "eta_dot", "x_m", "y_m", "y_tilde", "theta_ref")
-
-
 def add_parser(sub):
     p = sub.add_parser(
         "simulate",
@@ -24,48 +21,22 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from .._io import read_scenario, scenario_to_dict, write_json, write_npz, write_scenario_toml
-    from .._metrics import compute_metrics, metrics_to_dict
-    from .._modal import warn_if_unsafe
-    from .._plot.case import plot_case
-    from .._online import forward_mode
-    from .._scenario import Scenario, simulate
+    from .._io import read_scenario
+    from .._runs import run_case, write_simulate
+    from .._scenario import Scenario
     from ._common import with_horizon
 
     sc = read_scenario(args.config) if args.config else Scenario.paper()
     sc = with_horizon(sc, args.T)
     out = out_dir(args, "simulate")
-    cert = sc.spr()
-    warn_if_unsafe(cert)
-    sol = simulate(forward_mode(sc))  # no derivatives: the cheaper plain loop
-    ok = bool(sol.ok)
-    if not ok:  # the failure first: nothing below is a result
-        print(f"jaxfin simulate: the solver failed: {sol.result} after {int(sol.num_steps)} steps; "
-              f"the files in {out} record the failed run")
-    write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
-    m = metrics_to_dict(compute_metrics(sol))
-    write_json(
-        out / "metrics.json",
-        {
-            "metrics": m,
-            "solver_ok": ok,
-            "solver_result": str(sol.result),
-            "num_steps": int(sol.num_steps),
-            "mu_star": float(cert.mu_star),
-            "spr_margin": float(cert.margin),
-            "spr_ok": bool(cert.ok),
-            "scenario": scenario_to_dict(sc),
-        },
-    )
-    write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"
-                        f"The scenario simulated by `jaxfin simulate` from {args.config or 'the paper defaults'}.")
-    plot_case(sol, out / "trajectory.png", title=f"jaxfin simulate: {args.config or 'paper case'}"
-              + ("" if ok else " (SOLVER FAILED)"), reference=sc.controller.reference, mu=float(sc.controller.mu))
-    if not ok:
+    r = run_case(sc)
+    if not r.ok:  # the failure first: nothing below is a result
+        print(f"jaxfin simulate: the solver failed: {r.failure()}; the files in {out} record the failed run")
+    write_simulate(out, r, source=args.config)
+    if not r.ok:
         print(f"wrote {out}")
         return 1
+    m, cert = r.metrics, r.cert
     print(
         f"θ(T) = {m['theta_final_deg']:.4f}°, settling {fmt_s(m['settling_time'])}, peak |u| = {m['peak_voltage']:.1f} V, "
         f"SPR {'ok' if bool(cert.ok) else 'VIOLATED'} (margin {float(cert.margin):+.4g} 1/s); wrote {out}"

@@ -1,0 +1,193 @@
+"""Single runs and their files: what `jaxfin simulate`, `reproduce` and `compare` compute and
+write (the CLI only parses, calls these and prints).
+
+A `CaseRun` is one scenario solved on its save grid with its metrics and SPR certificate;
+the writers lay the runs out as the commands' files (every file through `jaxfin._io`, every
+figure from `jaxfin._plot`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._closed_loop import Solution
+from ._io import scenario_to_dict, write_json, write_npz, write_scenario_toml
+from ._io.scenario_file import _check_keys, _check_type
+from ._metrics import compute_metrics, metrics_to_dict
+from ._modal import SPRCertificate, warn_if_unsafe
+from ._online import forward_mode
+from ._plot.case import plot_case
+from ._plot.compare import plot_compare
+from ._scenario import Scenario, simulate
+
+TRAJECTORY_KEYS = ("t", "theta", "theta_dot", "u", "nu", "eta", "eta_dot", "x_m", "y_m", "y_tilde", "theta_ref")
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseRun:
+    """One scenario, solved.
+
+    **Fields:** `scenario`; `solution` (a `jaxfin.Solution` on the save grid); `metrics`
+    (`metrics_to_dict`: plain floats, NaN for a time never reached); `cert` (the SPR
+    certificate of the scenario's plant and μ); `wall_s` [s] the solve's wall time.
+    """
+
+    scenario: Scenario
+    solution: Solution
+    metrics: dict
+    cert: SPRCertificate
+    wall_s: float
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.solution.ok)
+
+    def failure(self) -> str:
+        """The solver's result code and step count, in words."""
+        return f"{self.solution.result} after {int(self.solution.num_steps)} steps"
+
+
+def run_case(sc: Scenario, *, warn: bool = True) -> CaseRun:
+    """Solve `sc` without derivatives (the plain forward loop) and take its metrics; warn
+    (once) when the SPR certificate fails or the plant is unstable."""
+    cert = sc.spr()
+    if warn:
+        warn_if_unsafe(cert)
+    t0 = time.perf_counter()
+    sol = simulate(forward_mode(sc))
+    sol.theta.block_until_ready()
+    wall = time.perf_counter() - t0
+    return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(compute_metrics(sol)), cert=cert, wall_s=wall)
+
+
+def _certificate(cert: SPRCertificate) -> dict:
+    return {"mu_star": float(cert.mu_star), "spr_margin": float(cert.margin), "spr_ok": bool(cert.ok)}
+
+
+# ------------------------------------------------------------------ simulate
+
+
+def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
+    """`jaxfin simulate`'s files: trajectory.npz, metrics.json, scenario.toml, trajectory.png
+    (`source`: the config it came from, None for the paper defaults)."""
+    sol, sc = run.solution, run.scenario
+    write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
+    write_json(out / "metrics.json", {
+        "metrics": run.metrics, "solver_ok": run.ok, "solver_result": str(sol.result), "num_steps": int(sol.num_steps),
+        **_certificate(run.cert), "scenario": scenario_to_dict(sc),
+    })
+    write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"
+                        f"The scenario simulated by `jaxfin simulate` from {source or 'the paper defaults'}.")
+    plot_case(sol, out / "trajectory.png", title=f"jaxfin simulate: {source or 'paper case'}"
+              + ("" if run.ok else " (SOLVER FAILED)"), reference=sc.controller.reference, mu=float(sc.controller.mu))
+
+
+# ------------------------------------------------------------------ reproduce
+
+# What the paper reports (Section IV-A); docs/model.md §7 says what this model gives instead.
+PAPER_REPORTED = {
+    "convergence": "fin angle converges in less than 6 s",
+    "voltage": {"-10": "around 1800 V", "+10": "just above 2000 V"},
+    "modal_overshoot": "none",
+}
+
+
+def reproduce_case(out: Path, alpha_deg: float, *, T: float | None = None) -> tuple[CaseRun, dict]:
+    """The paper's case at one angle of attack: solve it, draw `fig_alpha_<α>.png` in `out`,
+    and return the run with its `summary.json` record."""
+    sc = Scenario.paper(alpha_deg=alpha_deg, **({} if T is None else {"T": float(T)}))
+    run = run_case(sc)
+    fig = out / f"fig_alpha_{alpha_deg:+g}.png"
+    cmd_deg = math.degrees(float(sc.controller.theta_cmd))
+    plot_case(run.solution, fig, title=f"Adaptive control: fin angle command {cmd_deg:g}°, angle of attack {alpha_deg:+g}°",
+              reference=sc.controller.reference, mu=float(sc.controller.mu))
+    m = run.metrics
+    record = {
+        "alpha_deg": alpha_deg,
+        "theta_cmd_deg": cmd_deg,
+        "theta_at_6s_deg": m["theta_6s_deg"],
+        "theta_final_deg": m["theta_final_deg"],
+        "settling_time_s": m["settling_time"],  # null: never within the 2 % band at T
+        "settled": m["settled"],
+        "peak_voltage_V": m["peak_voltage"],
+        "final_voltage_V": m["final_voltage"],
+        **_certificate(run.cert),
+        "omega_rad_s": np.asarray(sc.modal().omega).tolist(),
+        "solver_ok": run.ok,
+        "num_steps": int(run.solution.num_steps),
+        "wall_time_s": run.wall_s,
+        "figure": fig.name,
+        "metrics": m,
+        "scenario": scenario_to_dict(sc),
+    }
+    return run, record
+
+
+def write_reproduce(out: Path, records: list[dict]) -> None:
+    """`jaxfin reproduce`'s summary.json: the cases and what the paper reports."""
+    write_json(out / "summary.json", {"paper_reported": PAPER_REPORTED, "cases": records})
+
+
+# ------------------------------------------------------------------ compare
+
+# The [compare] table: key -> (type, default, help). Values for the modified laws' parameters.
+COMPARE_KEYS = {
+    "sigma": (float, 3e-8, "σ of the σ-modification"),
+    "e_sigma": (float, 1e-5, "σ of the e-modification"),
+    "proj_radius": (list, [500.0, 2.0e4, 2.0e4], "semi-axes of the projection ellipsoid (centre 0)"),
+    "aw_gain": (float, 4.4e-4, "k_Δ of the augmented-error anti-windup"),
+}
+
+
+def compare_table(extra: dict) -> dict:
+    """The validated `[compare]` table of a comparison file, defaults filled in."""
+    t = dict(extra.get("compare", {}))
+    _check_keys("[compare]", t, COMPARE_KEYS)
+    out = {}
+    for k, (typ, default, _) in COMPARE_KEYS.items():
+        v = t.get(k, default)
+        _check_type(f"compare.{k}", v, (int, float) if typ is float else typ)
+        out[k] = v
+    return out
+
+
+def variants(sc: Scenario, params: dict) -> dict[str, Scenario]:
+    """name -> scenario. The paper's law keeps the scenario's limits, lag, schedules, noise."""
+    c0 = dataclasses.replace(sc.controller, modification="none", projection="none", anti_windup="none")
+    laws = {
+        "paper law (eq 38)": c0,
+        f"σ-mod (σ={params['sigma']:g})": dataclasses.replace(c0, modification="sigma", sigma=params["sigma"]),
+        f"e-mod (σ={params['e_sigma']:g})": dataclasses.replace(c0, modification="e", sigma=params["e_sigma"]),
+        "projection (ellipsoid)": dataclasses.replace(c0, projection="ellipsoid", proj_radius=params["proj_radius"]),
+        "σ-mod + anti-windup": dataclasses.replace(
+            c0, modification="sigma", sigma=params["sigma"], anti_windup="augmented", aw_gain=params["aw_gain"]
+        ),
+    }
+    return {name: dataclasses.replace(sc, controller=c) for name, c in laws.items()}
+
+
+def law_record(run: CaseRun) -> dict[str, Any]:
+    """One law's entry of compare.json."""
+    nu = np.asarray(run.solution.nu)
+    return {
+        "metrics": run.metrics,
+        "solver_ok": run.ok,
+        "num_steps": int(run.solution.num_steps),
+        "max_abs_nu": np.max(np.abs(nu), axis=0).tolist(),
+        "nu_final": nu[-1].tolist(),
+        "controller": scenario_to_dict(run.scenario)["controller"],
+    }
+
+
+def write_compare(out: Path, runs: dict[str, CaseRun], sc: Scenario, params: dict, *, title: str) -> None:
+    """`jaxfin compare`'s files: compare.png (θ, u, ν̂ of every law) and compare.json."""
+    plot_compare({name: r.solution for name, r in runs.items()}, out / "compare.png", title=title)
+    write_json(out / "compare.json", {
+        "laws": {name: law_record(r) for name, r in runs.items()}, "compare": params, "scenario": scenario_to_dict(sc),
+    })
