@@ -311,6 +311,7 @@ def forward_mode(scenario: Scenario) -> Scenario:
     return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
 
 
+@eqx.filter_jit
 def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> OnlineResult:
     """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
 

@@ -1,10 +1,13 @@
 """The gallery and the README run: every example file's first-line command, every Python
 snippet of the README and every `jaxfin …` command the README quotes, each in a short form.
 
-Everything runs in this one process through `jaxfin._cli.main`, with one short horizon
-(`--T`) for all scenario commands, so that examples whose scenarios differ only in array
-values share one compiled solve. The short forms are explicit (`SHORT`, `README_SHORT`): a
-README edit that they no longer match fails the test instead of running the long form.
+Everything runs in-process through `jaxfin._cli.main`, with one short horizon (`--T`) for
+all scenario commands, so that examples whose scenarios differ only in array values share one
+compiled solve. The tests that can share compiled programs are pinned to one worker each
+(`xdist_group`, with `--dist loadgroup` in pyproject.toml): "single" (simulate, reproduce,
+compare) and "ensemble" (sweep, sensitivity, worst case, tune on the gallery's files). The
+short forms are explicit (`SHORT`, `README_SHORT`): a README edit that they no longer match
+fails the test instead of running the long form.
 """
 
 import csv
@@ -146,7 +149,19 @@ def check_load_round_trip(out: Path, argv: list[str]):
         assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case")
+
+
+def group_of(argv) -> str:
+    """The worker group of a command: the one whose compiled programs it shares."""
+    return "ensemble" if argv and argv[0] in ENSEMBLE_COMMANDS else "single"
+
+
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=pytest.mark.xdist_group(group_of(first_line_command(p)))) for p in EXAMPLES],
+    ids=lambda p: p.stem,
+)
 def test_example_runs(path, tmp_path, capsys):
     argv = short_form(first_line_command(path), tmp_path / "out")
     run_cli(argv, capsys)
@@ -177,18 +192,30 @@ README_SHORT = [
 ]
 
 
-def test_readme_python_snippets_run(capsys):
-    # The README's first command (`jaxfin reproduce`, short form) made jaxfin-out/reproduce,
-    # which a snippet loads.
-    run_cli(["reproduce", "--T", T_SHORT], capsys)
-    snippets = python_snippets()
-    assert len(snippets) >= 2
+SNIPPETS = python_snippets()
+# The snippets that run ensembles (sweep; sensitivity and worst case) share the gallery's
+# compiled ensemble programs; the others share the single-run ones.
+SNIPPET_GROUPS = ["ensemble" if ("jaxfin.sweep(" in s or "jaxfin.sensitivity(" in s) else "single" for s in SNIPPETS]
+
+
+def test_readme_short_forms_still_match():
+    assert len(SNIPPETS) >= 2
     for old, new in README_SHORT:
-        assert any(old in s for s in snippets), f"README no longer contains {old!r}: update README_SHORT"
-    for s in snippets:
-        for old, new in README_SHORT:
-            s = s.replace(old, new)
-        exec(compile(s, "README.md", "exec"), {"__name__": "readme_snippet"})  # each in a fresh namespace
+        assert any(old in s for s in SNIPPETS), f"README no longer contains {old!r}: update README_SHORT"
+
+
+@pytest.mark.parametrize(
+    "i", [pytest.param(i, marks=pytest.mark.xdist_group(g)) for i, g in enumerate(SNIPPET_GROUPS)]
+)
+def test_readme_python_snippet_runs(i, capsys):
+    # The README's first command (`jaxfin reproduce`, short form) makes jaxfin-out/reproduce,
+    # which a snippet loads.
+    if "jaxfin-out/reproduce" in SNIPPETS[i]:
+        run_cli(["reproduce", "--T", T_SHORT], capsys)
+    s = SNIPPETS[i]
+    for old, new in README_SHORT:
+        s = s.replace(old, new)
+    exec(compile(s, "README.md", "exec"), {"__name__": "readme_snippet"})  # a fresh namespace
 
 
 def readme_commands() -> list[str]:
@@ -220,27 +247,38 @@ def without_out(argv: list[str]) -> tuple[str, ...]:
     return tuple(argv)
 
 
-def test_readme_commands_run(tmp_path, capsys):
-    cmds = readme_commands()
-    assert any(c.startswith("jaxfin reproduce") for c in cmds) and any(c.startswith("jaxfin sweep") for c in cmds)
+def _readme_commands_to_run() -> list[str]:
     # A README command that is an example's own command (up to --out) is run by
     # test_example_runs already; it is not compiled and run a second time here.
     examples = {without_out(first_line_command(p)) for p in EXAMPLES}
-    for k, c in enumerate(cmds):
-        argv = shlex.split(c)[1:]
-        if without_out(argv) in examples:
-            continue
-        if argv[0] == "--help" or "--help" in argv:
-            with pytest.raises(SystemExit) as e:
-                main(argv)
-            assert e.value.code == 0
-            capsys.readouterr()
-            continue
-        out = tmp_path / f"c{k}"
-        if "--resume" in argv:  # resume the run the previous command made
-            out = tmp_path / f"c{k - 1}"
-        argv = short_form(argv, out)
-        run_cli(argv, capsys)
-        if argv[0] != "modal":
-            check_files(out, argv[0])
-            check_load_round_trip(out, argv)
+    return [c for c in readme_commands() if without_out(shlex.split(c)[1:]) not in examples]
+
+
+def test_readme_quotes_the_main_commands():
+    cmds = readme_commands()
+    assert any(c.startswith("jaxfin reproduce") for c in cmds) and any(c.startswith("jaxfin sweep") for c in cmds)
+
+
+@pytest.mark.parametrize(
+    "c", [pytest.param(c, marks=pytest.mark.xdist_group(group_of(shlex.split(c)[1:]))) for c in _readme_commands_to_run()]
+)
+def test_readme_command_runs(c, tmp_path, capsys):
+    argv = shlex.split(c)[1:]
+    if argv[0] == "--help" or "--help" in argv:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 0
+        capsys.readouterr()
+        return
+    out = tmp_path / "c"
+    if "--resume" in argv:  # a sweep to resume: the same command without --resume, first
+        first = [a for a in argv if a != "--resume"]
+        run_cli(short_form(first, out), capsys)
+        before = (out / "samples.csv").read_bytes()
+    argv = short_form(argv, out)
+    captured = run_cli(argv, capsys)
+    if "--resume" in argv:
+        assert (out / "samples.csv").read_bytes() == before and "reused" in captured.out + captured.err
+    if argv[0] != "modal":
+        check_files(out, argv[0])
+        check_load_round_trip(out, argv)
