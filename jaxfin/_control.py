@@ -28,7 +28,6 @@ from __future__ import annotations
 from typing import Literal, NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -37,16 +36,13 @@ from ._measurement import Measurement
 from ._params import BY_PATH, check_fields, field
 from ._schedule import check_schedule, piecewise_linear
 from ._small import dot, matvec
-from ._validate import as_float, check_shape
+from ._validate import as_float, check_shape, is_tracer as _is_tracer
 
 REFERENCES = BY_PATH["controller.reference"].choices
 MODIFICATIONS = BY_PATH["controller.modification"].choices
 PROJECTIONS = BY_PATH["controller.projection"].choices
 ANTI_WINDUPS = BY_PATH["controller.anti_windup"].choices
 
-
-def _is_tracer(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
 
 
 

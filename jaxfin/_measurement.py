@@ -5,13 +5,12 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from ._params import check_fields, default
-from ._validate import as_float, check_int, check_range
+from ._validate import as_float, check_int, check_range, is_tracer
 
 
 class Measurement(eqx.Module):
@@ -68,7 +67,7 @@ class Measurement(eqx.Module):
         self.seed, self.dt, self.horizon = int(seed), float(dt), float(horizon)
         if delay_states is None:
             # The static switch follows the concrete value; a traced delay needs it given.
-            delay_states = (not isinstance(delay, jax.core.Tracer)) and bool(np.any(np.asarray(delay, dtype=float) > 0))
+            delay_states = (not is_tracer(delay)) and bool(np.any(np.asarray(delay, dtype=float) > 0))
         self.delay_states = bool(delay_states)
         self.unit_noise = jnp.asarray(np.random.default_rng(self.seed).standard_normal((n_k, 2)))
 

@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._aero import AeroPoint
 from ._beam import FEModel
-from ._validate import warn
+from ._validate import is_tracer, warn
 
 _Modes = Float[Array, " 2n"]
 
@@ -130,7 +130,7 @@ def spr_certificate(modal: ModalModel, mu) -> SPRCertificate:
 
 def warn_if_unsafe(cert: SPRCertificate) -> None:
     """Warn (never raise) with numbers when the certificate fails. Concrete values only."""
-    if isinstance(cert.ok, jax.core.Tracer):
+    if is_tracer(cert.ok):
         return
     if not bool(cert.stable):
         w2 = np.asarray(cert.omega_sq)

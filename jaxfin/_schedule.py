@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validate import check_finite
-
-
-def _is_tracer(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
+from ._validate import check_finite, is_tracer as _is_tracer
 
 
 def piecewise_linear(t, times, values):

@@ -31,8 +31,13 @@ def did_you_mean(word: str, options) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+def is_tracer(x: Any) -> bool:
+    """True for a value being traced by jit/vmap/grad (its value is not known yet)."""
+    return isinstance(x, jax.core.Tracer)
+
+
 def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+    return not is_tracer(x)
 
 
 def as_float(x: Any) -> jax.Array:
