@@ -147,8 +147,10 @@ def errors(theta, u, theta_ref, u_ref):
 
 
 def write_json(name: str, payload: dict, smoke: bool) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / (f"{name}_smoke.json" if smoke else f"{name}.json")
+    """benchmarks/results/<name>[_smoke].json (the folder: $JAXFIN_BENCHMARK_RESULTS if set)."""
+    folder = Path(os.environ.get("JAXFIN_BENCHMARK_RESULTS", RESULTS))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / (f"{name}_smoke.json" if smoke else f"{name}.json")
     payload = dict(benchmark=name, smoke=smoke, machine=machine_info(), **payload)
     path.write_text(json.dumps(payload, indent=2, default=float))
     return path

@@ -13,7 +13,8 @@
   3 processes for the sweep only.)
 
 Every process is a `python -m jaxfin` subprocess with a timeout, so a hang fails the test.
-Jobs run concurrently (the cost is one compilation per process) to keep the wall time low.
+Jobs run concurrently (the cost is one compilation per process) to keep the wall time low;
+the sweep's processes share one compilation through a persistent cache of the test's own.
 """
 
 import json
@@ -228,8 +229,12 @@ def test_sweep_across_processes_is_byte_identical_and_survives_a_kill(tmp_path):
     cfg.write_text(SWEEP_TOML)
     # Relative paths, run from tmp_path: the figures' titles name the config as given.
     args = ["sweep", "--config", "sweep.toml", *SWEEP_ARGS]
-    single = _Job([*args, "--out", "single"], cwd=tmp_path)
-    killed = _Job([*args, "--out", "multi"], 3, die=(2, 1), cwd=tmp_path)  # process 2 dies after chunk 1
+    # Every process runs the same single-device program: the single run compiles it into a
+    # compilation cache of this test's own, and the five processes after it load it from there.
+    env = _env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla-cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    _ok(_Job([*args, "--out", "single"], cwd=tmp_path, env=env).wait())
+    killed = _Job([*args, "--out", "multi"], 3, die=(2, 1), cwd=tmp_path, env=env)  # process 2 dies after chunk 1
     results = killed.wait()
     assert results[2][0] == -9  # SIGKILL
     for rc, so, se in results[:2]:  # the others stop with a clear one-line error, exit 3
@@ -239,11 +244,10 @@ def test_sweep_across_processes_is_byte_identical_and_survives_a_kill(tmp_path):
     multi = tmp_path / "multi"
     assert (multi / "chunks" / "chunk_000000.bin").exists()  # finished chunks stay
     assert not (multi / "samples.csv").exists()
-    resumed = _Job([*args, "--out", "multi", "--resume"], 2, cwd=tmp_path).wait()
+    resumed = _Job([*args, "--out", "multi", "--resume"], 2, cwd=tmp_path, env=env).wait()
     _ok(resumed)
     assert "finished chunk(s) reused" in resumed[0][1]
     assert [l for l in resumed[1][1].splitlines() if not l.startswith("[Gloo]")] == []  # only process 0 reports
-    _ok(single.wait())
     for f in SWEEP_FILES:
         assert (multi / f).read_bytes() == (tmp_path / "single" / f).read_bytes(), f
 

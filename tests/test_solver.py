@@ -6,6 +6,7 @@ Short horizons (T ≤ 0.5 s, which holds the stiff initial transient where most 
 keep the file fast; the full 10-s ensemble is benchmarks/vs_scipy.py's job.
 """
 
+import json
 import math
 import os
 import subprocess
@@ -158,10 +159,15 @@ def test_diffrax_path_of_the_same_method():
 # The two benchmarks of the user's paths (the sweep engine, the tuner's gradient); vs_diffrax.py
 # and scaling.py are run by hand (benchmarks/README.md): the suite's 10-minute budget.
 @pytest.mark.parametrize("script", ["vs_scipy.py", "gradient.py"])
-def test_benchmark_smoke(script):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def test_benchmark_smoke(script, tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAXFIN_BENCHMARK_RESULTS=str(tmp_path))
     res = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / script), "--smoke"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
     )
     assert res.returncode == 0, res.stderr[-3000:]
-    assert (ROOT / "benchmarks" / "results" / (script.replace(".py", "") + "_smoke.json")).exists()
+    data = json.loads((tmp_path / (script.replace(".py", "") + "_smoke.json")).read_text())
+    assert data["smoke"] is True and data["machine"]
+    if script == "vs_scipy.py":  # the sweep ran every sample to the end, and a ratio was measured
+        assert data["all_ok"] is True and math.isfinite(data["speedup_vs_best_scipy"])
+    else:  # forward mode matches the finite differences even in the smoke form
+        assert data["max_rel_err_vs_fd"] < 1e-3
