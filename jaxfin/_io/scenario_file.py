@@ -122,7 +122,8 @@ def in_file_terms(message: str, source: str) -> str:
     the file's `table.key` (`command.A_m`), and the file named."""
     for p in sorted(PARAMS, key=lambda p: -len(p.path)):
         if p.toml is not None and p.toml != p.path:
-            message = re.sub(rf"(?<![\w.]){re.escape(p.path)}(?![\w])", p.toml, message)
+            # A path where the core names a field: before " = value", ":", " has shape", "[i]".
+            message = re.sub(rf"(?<![\w.]){re.escape(p.path)}(?= =|:| has |\[)", p.toml, message)
     return f"{message} (in {source})"
 
 
