@@ -161,6 +161,10 @@ UNCERTAIN: dict[str, Param] = {
 }
 # The tuner's gains by name (`mu`, `Gamma`, `Gamma_p`, `nu0`).
 TUNABLE: dict[str, Param] = {p.name: p for p in PARAMS if p.tunable}
+# The declarations of each module's fields, by the module's path (what `check_fields` walks).
+_BY_OWNER: dict[str, tuple[Param, ...]] = {}
+for _p in PARAMS:
+    _BY_OWNER[_p.owner] = _BY_OWNER.get(_p.owner, ()) + (_p,)
 
 
 def default(path: str) -> Any:
@@ -182,8 +186,8 @@ def check_fields(obj, owner: str) -> None:
     """Check every declared range and choice of the fields of `obj` mounted at `owner`
     (e.g. `"beam"`, `"controller.ref"`); the messages name the field path. Concrete values
     only (tracers pass: they were checked where they entered)."""
-    for p in PARAMS:
-        if p.owner != owner or not hasattr(obj, p.name):
+    for p in _BY_OWNER.get(owner, ()):
+        if not hasattr(obj, p.name):
             continue
         v = getattr(obj, p.name)
         if v is None:

@@ -19,6 +19,7 @@ import numpy as np
 
 from ._io import import_pandas as _pandas, read_job_marker
 from ._metrics import SCALAR_METRICS
+from ._params import UNCERTAIN
 from ._sweep.result import _from_chunks
 from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
 
@@ -217,7 +218,8 @@ def _load_sweep(p: Path):
                 f"{str(_chunk_path(p, k))!r} is missing or corrupt: finish the sweep with `jaxfin sweep --resume --out {p}`"
             )
         chunks.append(arrays)
-    names = [k[2:] for k in chunks[0] if k.startswith("p:")]
+    # The chunk archives sort their names; the sweep orders its parameters by stream index.
+    names = sorted((k[2:] for k in chunks[0] if k.startswith("p:")), key=lambda n: UNCERTAIN[n].uncertain)
     T = float(manifest["config"]["scenario"]["simulation"]["T"])
     t = np.linspace(0.0, T, int(manifest["n_traj"]))
     return _from_chunks(chunks, names=names, t=t, config_hash=h, seed=int(manifest["seed"]))

@@ -9,7 +9,12 @@ matplotlib and FreeType versions installed.
 
 from __future__ import annotations
 
+import csv
+
+import numpy as np
 import pytest
+
+import jaxfin
 
 from scripts import golden_sweep
 
@@ -20,6 +25,21 @@ def test_golden_sweep_is_byte_identical(name, golden_run):
         f"{name} differs from tests/golden/sweep/{name}: behaviour changed; if on purpose, rerun "
         "`python -m scripts.golden_sweep --write` and say why in the commit"
     )
+
+
+def test_golden_sweep_loads_as_its_table(golden_run):
+    """`jaxfin.load(dir).to_pandas()` is samples.csv, read independently by the csv module."""
+    df = jaxfin.load(golden_run).to_pandas()
+    with (golden_run / "samples.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert list(df.columns) == list(rows[0]) and len(df) == len(rows)
+    for col in df.columns:
+        want = [x[col] for x in rows]
+        got = df[col].tolist()
+        if col == "status":
+            assert got == want
+        else:  # numbers (and True/False): the CSV's repr round-trips exactly; nan == nan here
+            np.testing.assert_array_equal(np.asarray(got, dtype=float), np.asarray([{"True": 1, "False": 0}.get(v, v) for v in want], dtype=float))
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ One short scenario (T = 0.3 s) is simulated in-process; everything else is pure 
 import json
 import math
 import stat
+import sys
 import warnings
 
 import equinox as eqx
@@ -281,18 +282,18 @@ def test_load_refuses_what_is_not_an_output(tmp_path):
         jaxfin.load(tmp_path)
 
 
-def test_to_pandas_is_optional(short_config, tmp_path, capsys):
+def test_to_pandas_is_optional(short_config, tmp_path, capsys, monkeypatch):
+    """pandas is imported only by `.to_pandas()`: its columns are the trajectory's; without
+    pandas the rest works and `.to_pandas()` says how to get it."""
     out = tmp_path / "o"
     assert run(["simulate", "--config", short_config, "--out", out], capsys)[0] == 0
     r = jaxfin.load(out)
-    try:
-        import pandas  # noqa: F401
-    except ImportError:
-        with pytest.raises(ImportError, match="pip install pandas"):
-            r.to_pandas()
-    else:
-        df = r.to_pandas()
-        assert list(df["theta"]) == list(r.trajectory["theta"]) and "nu_3" in df
+    df = r.to_pandas()  # pandas is a test extra
+    assert list(df["theta"]) == list(r.trajectory["theta"]) and "nu_3" in df
+    monkeypatch.setitem(sys.modules, "pandas", None)  # as if not installed: `import pandas` raises
+    r = jaxfin.load(out)
+    with pytest.raises(ImportError, match=r"pip install pandas .*jaxfin\[pandas\]"):
+        r.to_pandas()
 
 
 def test_simulate_accepts_a_sweep_file(tmp_path, capsys):

@@ -18,7 +18,7 @@ import pytest
 import jaxfin
 from jaxfin._distributions import apply_parameters, parameters_valid
 from jaxfin._io import scenario_from_dict
-from jaxfin._params import PARAMS, UNCERTAIN, get
+from jaxfin._params import BY_PATH, PARAMS, UNCERTAIN, get
 from scripts import parameters_table
 
 RANGED = [p for p in PARAMS if (p.low is not None or p.high is not None) and p.kind != "pairs"]
@@ -63,32 +63,48 @@ def test_choice_outside_the_declared_ones_is_refused(p):
         scenario_from_dict(_file(p, "nope"), source="case.toml")
 
 
-def _built_default():
-    """A default scenario with a default measurement model (so every path exists)."""
-    sc = jaxfin.Scenario()
-    return sc, jaxfin.Measurement()
+# The paper's case (Section IV; docs/model.md §1, §3, §6), written here from the paper, not
+# from the registry: a default scenario must be it. J_f is not in the paper (the inferred value).
+PAPER = {
+    "beam.rho_b": 8300.0, "beam.rho_p": 7500.0, "beam.E_b": 70e9, "beam.E_p": 63e9, "beam.L": 0.140,
+    "beam.b": 0.025, "beam.h_b": 0.5e-3, "beam.h_p": 0.127e-3, "beam.d31": 1.8e-10, "beam.J_f": 2.0e-4,
+    "beam.zeta": 0.005, "beam.n_elements": 5, "alpha_deg": -10.0, "aero.m_a0": -0.005, "aero.p_a": 0.0263,
+    "controller.mu": 0.5, "controller.Gamma": 5e6 * np.eye(3), "controller.Gamma_p": np.zeros((3, 3)),
+    "controller.nu0": [-10.0, 0.0, 0.0], "controller.theta_cmd": math.radians(10.0), "controller.ref.A_m": -6.0,
+    "controller.ref.B_m": 6.0, "controller.ref.C_m": 1.0, "options.T": 10.0,
+}
+# Everything beyond the paper is off by default (so that the defaults are the paper's law exactly).
+OFF = {
+    "controller.deadzone": 0.0, "controller.modification": "none", "controller.projection": "none",
+    "controller.u_max": math.inf, "controller.anti_windup": "none", "controller.amp_lag": False,
+    "controller.measurement": None, "controller.cmd_values": [], "maneuver": None,
+}
 
 
-@pytest.mark.parametrize("p", [p for p in PARAMS if p.default is not None], ids=lambda p: p.path)
-def test_declared_default_is_the_built_default(p):
-    sc, meas = _built_default()
-    if p.path.startswith("controller.measurement."):
-        value = getattr(meas, p.name)
-    elif p.path == "options.solver":
-        value = jaxfin._io.solver_name(sc.options.solver)
-    else:
-        value = get(sc, p.path)
-    if isinstance(p.default, str):
-        assert value == p.default
-    else:
-        want = np.asarray(p.default, dtype=float)
-        got = np.asarray(value, dtype=float)
-        # Scalar gains are stored as Γ·I₃ / broadcast vectors.
-        if got.shape == (3, 3) and want.ndim == 0:
-            want = want * np.eye(3)
-        elif got.shape == (3,) and want.ndim == 0:
-            want = np.full(3, want)
-        np.testing.assert_array_equal(got, want)
+@pytest.mark.parametrize("path", list(PAPER) + list(OFF))
+def test_default_scenario_is_the_papers_case(path):
+    want = {**PAPER, **OFF}[path]
+    got = get(jaxfin.Scenario(), path)
+    if want is None or isinstance(want, (str, bool)):
+        assert got == want
+    else:  # the aerodynamic point: the polynomial through the CFD points, evaluated at −10°
+        np.testing.assert_allclose(np.asarray(got, dtype=float), np.asarray(want, dtype=float), rtol=1e-12, atol=1e-15)
+
+
+def test_every_declared_default_is_in_force():
+    """The registry's defaults (in its units) are what a default scenario and measurement hold."""
+    sc, meas = jaxfin.Scenario(), jaxfin.Measurement()
+    for p in PARAMS:
+        if p.default is None or p.path == "options.solver":
+            continue
+        got = getattr(meas, p.name) if p.path.startswith("controller.measurement.") else get(sc, p.path)
+        want = np.asarray(p.default, dtype=float) if not isinstance(p.default, str) else p.default
+        if isinstance(want, str):
+            assert got == want, p.path
+        else:  # a scalar gain is stored as Γ·I₃, a scalar vector entry broadcast
+            want = want * np.eye(3) if np.shape(got) == (3, 3) and want.ndim == 0 else np.broadcast_to(want, np.shape(got))
+            np.testing.assert_array_equal(want, np.asarray(got, dtype=float), err_msg=p.path)
+    assert jaxfin._io.solver_name(sc.options.solver) == BY_PATH["options.solver"].default
 
 
 @pytest.mark.parametrize("name", list(UNCERTAIN))

@@ -41,7 +41,7 @@ def import_pandas():
     try:
         import pandas
     except ImportError:
-        raise ImportError("to_pandas() needs pandas, an optional dependency: pip install pandas") from None
+        raise ImportError('to_pandas() needs pandas, an optional dependency: pip install pandas (or pip install "jaxfin[pandas]")') from None
     return pandas
 
 

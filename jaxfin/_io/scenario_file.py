@@ -170,7 +170,8 @@ def _build(sec: dict[str, dict]) -> Scenario:
         for key, value in content.items():
             p = BY_TOML[f"{table}.{key}"]
             if p.owner in kw and p.kind != "pairs":
-                kw[p.owner][p.name] = _to_field(p, float(value) if p.owner == "options" and p.kind == "number" else value)
+                # Numbers as floats: the static fields (options.T, measurement.dt) keep them as given.
+                kw[p.owner][p.name] = _to_field(p, float(value) if p.kind == "number" else value)
     # [aero]: the polynomial, then the point at α; m_a0 / p_a given directly override it (docs/model.md §3).
     poly = AeroPolynomial(**kw["aero_poly"])
     alpha = float(kw[""].get("alpha_deg", default("alpha_deg")))
@@ -197,10 +198,7 @@ def _build(sec: dict[str, dict]) -> Scenario:
         opts["solver"] = solver_from_name(opts["solver"])
     options = SimulationOptions(**opts)
     if kw["controller.measurement"]:
-        meas = kw["controller.measurement"]
-        if "dt" in meas:
-            meas["dt"] = float(meas["dt"])
-        ctrl["measurement"] = Measurement(**meas, horizon=float(options.T))
+        ctrl["measurement"] = Measurement(**kw["controller.measurement"], horizon=float(options.T))
     controller = CGTController(**ctrl, ref=ReferenceModel(**kw["controller.ref"]))
     return Scenario(
         beam=Beam(**kw["beam"]), alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options,
