@@ -25,7 +25,7 @@ from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOpti
 from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
 from ._solver import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4
 from ._tune import TuneConfig as TuneConfig, Tuner as Tuner, TuningRun as TuningRun, run_tuning as run_tuning
-from ._validate import JaxfinWarning as JaxfinWarning
+from ._validate import IgnoredTablesWarning as IgnoredTablesWarning, JaxfinWarning as JaxfinWarning
 from ._distributions import (
     UncertainSpec as UncertainSpec,
     apply_parameters as apply_parameters,

@@ -63,6 +63,13 @@ class Metrics(eqx.Module):
 SCALAR_METRICS = tuple(f for f in Metrics.__dataclass_fields__ if f != "peak_modal")
 # Metrics that are NaN by definition when their event is not reached within T (not a failure).
 NOT_REACHED_NAN = ("settling_time", "rise_time")
+# The unit of each scalar metric, as the `Metrics` docstring gives it ("" for a boolean): what
+# the commands print after a metric's value.
+UNITS = {
+    "settling_time": "s", "settled": "", "rise_time": "s", "overshoot": "%", "theta_6s_deg": "deg",
+    "theta_final_deg": "deg", "peak_voltage": "V", "final_voltage": "V", "ise_theta": "rad²·s", "iae_theta": "rad·s",
+    "ise_ref": "rad²·s", "ise_y": "rad²/s", "iae_y": "rad", "ise_u": "V²·s", "time_saturated": "s",
+}
 
 
 def _trapz(f, t):

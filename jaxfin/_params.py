@@ -44,6 +44,8 @@ class Param(NamedTuple):
     - `uncertain`: its random-stream index when it can be uncertain in a sweep, else None.
     - `tunable`: the tuner can adapt it.
     - `scale`: field value = `scale` × file value (π/180 for the `_deg` keys).
+    - `mm_hint`: for a length [m], the value at or above which it is most likely millimetres
+      typed as metres (a plausibility warning that says so; None: no such check).
     """
 
     path: str
@@ -61,6 +63,7 @@ class Param(NamedTuple):
     uncertain: int | None = None
     tunable: bool = False
     scale: float = 1.0
+    mm_hint: float | None = None
 
     @property
     def name(self) -> str:
@@ -87,10 +90,10 @@ PARAMS: tuple[Param, ...] = (
     _P("beam.rho_p", "beam.rho_p", "kg/m³", 7500.0, "piezo density", low=0.0, uncertain=7),
     _P("beam.E_b", "beam.E_b", "Pa", 70e9, "substrate Young's modulus", low=0.0, uncertain=4),
     _P("beam.E_p", "beam.E_p", "Pa", 63e9, "piezo Young's modulus", low=0.0, uncertain=5),
-    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11),
-    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10),
-    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8),
-    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9),
+    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11, mm_hint=1.0),
+    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10, mm_hint=0.25),
+    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8, mm_hint=5e-3),
+    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9, mm_hint=1e-3),
     _P("beam.d31", "beam.d31", "m/V", 1.8e-10, "piezoelectric strain constant", low=0.0, uncertain=12),
     _P("beam.J_f", "beam.J_f", "kg·m²", 2.0e-4, "fin inertia about the hinge (inferred, docs/model.md §1)",
        low=0.0, low_open=False, uncertain=13),

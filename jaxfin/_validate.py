@@ -21,6 +21,11 @@ class JaxfinWarning(UserWarning):
     """A legal but dangerous condition (e.g. SPR violated, unstable plant)."""
 
 
+class IgnoredTablesWarning(JaxfinWarning):
+    """A command read only the scenario part of a file and skipped its other tables (e.g.
+    `jaxfin simulate --config` of a sweep file skips `[uncertain]`)."""
+
+
 def warn(msg: str) -> None:
     warnings.warn(msg, JaxfinWarning, stacklevel=3)
 

@@ -14,6 +14,7 @@ import os
 import sys
 
 from .._distributed import ProcessLostError
+from .._version import __version__
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
 COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare", "sensitivity", "worst_case")
@@ -25,6 +26,15 @@ class _OneLineParser(argparse.ArgumentParser):
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        # Unrecognized flags are found by the top-level parser after the subcommand's parser
+        # has run: name the subcommand's help (`jaxfin simulate --help`), not `jaxfin --help`.
+        args, extras = self.parse_known_args(args, namespace)
+        if extras:
+            sub = self._subcommands.get(getattr(args, "command", None), self)
+            sub.error(f"unrecognized arguments: {' '.join(extras)}")
+        return args
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineParser(
@@ -32,10 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Differentiable simulator of a piezoelectric smart fin under CGT adaptive control.",
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    parser.add_argument("--version", action="version", version=f"jaxfin {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser._subcommands = {}
     for name in COMMANDS:
         module = importlib.import_module(f"{__name__}.{name}")  # worst_case registers "worst-case"
         p = module.add_parser(sub)
+        parser._subcommands[p.prog.split()[-1]] = p
         p.set_defaults(_run=module.run)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks on errors")
     return parser

@@ -87,3 +87,72 @@ def start_distributed(args) -> None:
 
     initialize(auto=args.distributed, coordinator_address=args.coordinator_address,
                num_processes=args.num_processes, process_id=args.process_id)
+
+
+# Without --config, the sweep-like commands (sweep, sensitivity, worst-case) study this.
+DEFAULT_STUDY = ("the paper's scenario and the default ensemble jaxfin._sweep.DEFAULT_UNCERTAIN (zeta uniform "
+                 "0.003..0.008, p_a and m_a0 normal ±10 %, E_b truncated normal ±5 %), as in examples/sweep_paper.toml")
+
+
+def load_study(config: str | None):
+    """(scenario, spec) of a sweep file, or of the default study (`DEFAULT_STUDY`) without one;
+    validated before any tracing."""
+    from .._sweep import DEFAULT_UNCERTAIN, load_sweep_config
+
+    if config:
+        return load_sweep_config(config)
+    from .._distributions import parse_uncertain
+    from .._scenario import Scenario
+
+    scenario = Scenario.paper()
+    return scenario, parse_uncertain(DEFAULT_UNCERTAIN, scenario, source="the default ensemble")
+
+
+# Spellings of --solver before the names became the [simulation] solver names.
+_OLD_SOLVER_NAMES = {"diffrax": "kvaerno5", "default": None}
+
+
+def _solver_name(text: str) -> str:
+    from .._io.scenario_file import SOLVERS
+
+    if text in SOLVERS:
+        return text
+    if text in _OLD_SOLVER_NAMES:
+        new = _OLD_SOLVER_NAMES[text]
+        hint = f"it is now spelled {new!r}" if new else "leave --solver out for the scenario's own solver"
+        raise argparse.ArgumentTypeError(f"{text!r} is no longer accepted: {hint} (the [simulation] solver names)")
+    raise argparse.ArgumentTypeError(f"{text!r} is invalid: must be one of {', '.join(SOLVERS)}")
+
+
+def add_solver(p: argparse.ArgumentParser, *, extra: str = "") -> None:
+    """`--solver NAME`: the [simulation] solver names (`jaxfin._io.scenario_file.SOLVERS`)."""
+    from .._io.scenario_file import SOLVERS
+
+    p.add_argument("--solver", type=_solver_name, default=None, metavar="{" + ",".join(SOLVERS) + "}",
+                   help="override the scenario's [simulation] solver: rosenbrock (the structured RODAS4, "
+                   "RosenbrockSolver, much faster under vmap) or kvaerno5 (diffrax Kvaerno5)" + extra)
+
+
+def with_solver(sc, name: str | None):
+    """The scenario with its time integrator replaced (`--solver`)."""
+    if name is None:
+        return sc
+    import equinox as eqx
+
+    from .._io.scenario_file import solver_from_name
+
+    return eqx.tree_at(lambda s: s.options.solver, sc, solver_from_name(name))
+
+
+def read_scenario_part(config: str | None):
+    """The scenario part of any jaxfin file (the paper's case without one); the skipped tables
+    are named by a `jaxfin.IgnoredTablesWarning` (one `warning:` line on stderr)."""
+    import warnings
+
+    from .._io import read_scenario
+    from .._scenario import Scenario
+    from .._validate import IgnoredTablesWarning
+
+    if not config:
+        return Scenario.paper()
+    return read_scenario(config, note=lambda msg: warnings.warn(msg, IgnoredTablesWarning, stacklevel=2))

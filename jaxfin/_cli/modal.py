@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, print_table
+from ._common import add_config, print_table, read_scenario_part
 
 
 def add_parser(sub):
@@ -22,11 +22,9 @@ def run(args) -> int:
 
     import numpy as np
 
-    from .._io import read_scenario
     from .._modal import warn_if_unsafe
-    from .._scenario import Scenario
 
-    sc = read_scenario(args.config) if args.config else Scenario.paper()  # any file kind: its scenario part
+    sc = read_scenario_part(args.config)  # any file kind: its scenario part
     sec = sc.beam.section()
     modal = sc.modal()
     cert = sc.spr()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir, print_table
+from ._common import DEFAULT_STUDY, add_config, add_out, load_study, out_dir, print_table
 from .sweep import _int_at_least
 
 _DEFAULT = "mu_star,spr_margin,settling_time,peak_voltage,ise_theta"
+# argparse wraps help text at spaces only: the list is shown with ", " so no name is split.
+_DEFAULT_SHOWN = _DEFAULT.replace(",", ", ")
 
 
 def add_parser(sub):
@@ -14,15 +16,16 @@ def add_parser(sub):
         help="global sensitivity: Sobol S1/ST with bootstrap CIs and derivative-based measures",
         description="Which uncertain parameter causes the spread? Runs the Saltelli design (N·(d+2) runs) over the "
         "[uncertain] table of a sweep file (parameters independent), estimates first-order S1 (Saltelli 2010) and "
-        "total-effect ST (Jansen) Sobol indices with bootstrap 95%% CIs, and the DGSM ν_i = E[(∂f/∂x_i)²] (gradients "
+        "total-effect ST (Jansen) Sobol indices with bootstrap 95 % CIs, and the DGSM ν_i = E[(∂f/∂x_i)²] (gradients "
         "through the solve on the base samples) scaled by the parameter's variance, with the Sobol–Kucherenko upper "
         "bound on ST. Writes sensitivity.json and sensitivity.png to --out; finished runs are checkpointed under "
-        "--out/runs, so a rerun of an interrupted study resumes.",
+        "--out/runs, so a rerun of an interrupted study resumes. "
+        f"Without --config: {DEFAULT_STUDY}.",
     )
-    add_config(p, what="sweep")
+    add_config(p, required=False, what="sweep")
     p.add_argument("--n-base", type=_int_at_least(2), default=256, metavar="N", help="base samples N (default 256)")
     p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
-    p.add_argument("--metrics", default=_DEFAULT, metavar="M1,M2", help=f"metrics (default {_DEFAULT})")
+    p.add_argument("--metrics", default=_DEFAULT, metavar="M1,M2", help=f"comma-separated metrics (default: {_DEFAULT_SHOWN})")
     p.add_argument("--n-boot", type=_int_at_least(10), default=1000, metavar="B", help="bootstrap resamples (default 1000)")
     p.add_argument("--no-dgsm", action="store_true", help="skip the gradient runs (no DGSM)")
     p.add_argument("--batch-size", type=_int_at_least(1), default=8, metavar="B", help="points vmapped per device (default 8)")
@@ -33,9 +36,8 @@ def add_parser(sub):
 
 def run(args) -> int:
     from .._sensitivity import TABLE_HEADER, check_metrics, sensitivity, table_rows
-    from .._sweep import load_sweep_config
 
-    scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    scenario, spec = load_study(args.config)  # validate before any tracing
     metrics = check_metrics([m.strip() for m in args.metrics.split(",") if m.strip()])
     args.out = str(out_dir(args, "sensitivity"))
     r = sensitivity(scenario, spec, n_base=args.n_base, seed=args.seed, metrics=metrics, n_boot=args.n_boot,

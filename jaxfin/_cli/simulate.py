@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_horizon, add_out, fmt_s, out_dir
+from ._common import add_config, add_horizon, add_out, fmt_s, out_dir, read_scenario_part
 
 def add_parser(sub):
     p = sub.add_parser(
         "simulate",
         help="simulate one scenario file",
         description="Simulate a scenario TOML file (a sweep, tuning or comparison file is accepted too: its scenario "
-        "part is simulated, the other tables are ignored with a note). Writes trajectory.npz (t, theta, theta_dot, u, "
+        "part is simulated, the other tables are skipped with a warning line naming them). Writes trajectory.npz (t, theta, theta_dot, u, "
         "nu (n_t, 3), eta, eta_dot (n_t, 2n), x_m, y_m, y_tilde, theta_ref; SI units), metrics.json (strict JSON: "
         "null for a time never reached or a non-finite value), trajectory.png and scenario.toml (the scenario as run). "
         "Without --config, the paper's case at α = −10°.",
@@ -21,12 +21,10 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from .._io import read_scenario
     from .._runs import run_case, write_simulate
-    from .._scenario import Scenario
     from ._common import with_horizon
 
-    sc = read_scenario(args.config) if args.config else Scenario.paper()
+    sc = read_scenario_part(args.config)
     sc = with_horizon(sc, args.T)
     out = out_dir(args, "simulate")
     r = run_case(sc)

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import add_config, add_distributed, start_distributed
+from ._common import (
+    DEFAULT_STUDY,
+    add_config,
+    add_distributed,
+    add_horizon,
+    add_solver,
+    load_study,
+    start_distributed,
+    with_horizon,
+    with_solver,
+)
 
 
 def _int_at_least(low: int):
@@ -34,8 +44,7 @@ def add_parser(sub):
         "sample (batched, sharded over all devices) and write samples.csv, summary.json, envelope.png, "
         "histograms.png (and trajectories.npz with --save-trajectories) to --out. Finished chunks are kept on disk: "
         "after an interruption, rerun with --resume to continue; the final files are identical to an uninterrupted run. "
-        "Without --config: the paper's scenario and the default ensemble jaxfin._sweep.DEFAULT_UNCERTAIN (zeta "
-        "uniform 0.003..0.008, p_a and m_a0 normal ±10 %, E_b truncated normal ±5 %), as in examples/sweep_paper.toml.",
+        f"Without --config: {DEFAULT_STUDY}.",
     )
     add_config(p, required=False, what="sweep")
     p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
@@ -53,9 +62,8 @@ def add_parser(sub):
     g.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     g.add_argument("--force", action="store_true", help="overwrite a previous sweep in --out")
     p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
-    p.add_argument("--solver", choices=("default", "diffrax", "rosenbrock"), default="default",
-                   help="time integrator: the scenario's default, diffrax Kvaerno5, or the structured RODAS4 "
-                   "(RosenbrockSolver, much faster under vmap); part of the sweep's identity")
+    add_solver(p, extra="; part of the sweep's identity")
+    add_horizon(p)
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                    help="progress bar on stderr (default auto: only on a terminal)")
     add_distributed(p)
@@ -70,24 +78,10 @@ def run(args) -> int:
     start_distributed(args)  # before anything initializes a JAX backend
     import jax
 
-    from .._sweep import DEFAULT_UNCERTAIN, load_sweep_config, sweep
+    from .._sweep import sweep
 
-    if args.config:
-        scenario, spec = load_sweep_config(args.config)  # validate before any tracing
-    else:
-        from .._distributions import parse_uncertain
-        from .._scenario import Scenario
-
-        scenario = Scenario.paper()
-        spec = parse_uncertain(DEFAULT_UNCERTAIN, scenario, source="the default ensemble")
-    if args.solver != "default":
-        import equinox as eqx
-
-        from .._solver import DiffraxSolver
-        from .._solver.rosenbrock import RosenbrockSolver
-
-        solver = RosenbrockSolver() if args.solver == "rosenbrock" else DiffraxSolver()
-        scenario = eqx.tree_at(lambda s: s.options.solver, scenario, solver)
+    scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario = with_solver(with_horizon(scenario, args.T), args.solver)
     progress = {"auto": None, "always": True, "never": False}[args.progress]
     r = sweep(
         scenario,

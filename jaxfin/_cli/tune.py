@@ -33,7 +33,7 @@ def add_parser(sub):
 def report(result) -> str:
     """The summary `jaxfin tune` prints, from a `jaxfin._tune.TuningRun`."""
     v0, v1 = result.validation["before"], result.validation["after"]
-    i, f, tm = result.initial, result.tuned, result.timing
+    i, f = result.initial, result.tuned
     e = "ise_theta" if result.objective == "command" else "ise_ref"
     g = lambda d: "[" + ", ".join(f"{x:.3g}" for x in d["Gamma_diag"]) + "]"
     return "\n".join(
@@ -43,10 +43,24 @@ def report(result) -> str:
             f"validation loss {v0['loss']:.5g} -> {v1['loss']:.5g}; {e} mean {v0[e]['mean']:.4g} -> {v1[e]['mean']:.4g} rad^2 s; "
             f"peak |u| mean {v0['peak_voltage']['mean']:.4g} -> {v1['peak_voltage']['mean']:.4g} V",
             f"SPR over validation: {v1['spr']['n_spr_ok']}/{v1['n']} ok, min margin {v1['spr']['min_margin']:+.4g} 1/s",
-            f"time per step {tm.step_s:.3g} s vs forward ensemble {tm.forward_ensemble_s:.3g} s "
-            f"(gradient/forward {tm.gradient_forward_ratio:.3g}); step traced {tm.step_traces}x",
+            timing_line(result.timing),
         ]
     )
+
+
+def timing_line(tm) -> str:
+    """The timing line of the report, from a `jaxfin._tune.TuneTiming`. The step time is the
+    median of steps 2..K (step 1 compiles): with one step there is none to report."""
+    import math
+
+    if math.isfinite(tm.step_s):
+        ratio = tm.gradient_forward_ratio
+        step = (f"time per step {tm.step_s:.3g} s vs forward ensemble {tm.forward_ensemble_s:.3g} s (gradient/forward "
+                + (f"{ratio:.3g})" if math.isfinite(ratio) else "n/a: the forward time is 0)"))
+    else:
+        step = (f"time per step n/a (one step: it includes compilation, {tm.first_step_incl_compile_s:.3g} s; "
+                f"give --steps 2 or more for a step time); forward ensemble {tm.forward_ensemble_s:.3g} s")
+    return f"{step}; step traced {tm.step_traces}x"
 
 
 def run(args) -> int:

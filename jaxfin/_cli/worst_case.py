@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir, print_table
+from ._common import DEFAULT_STUDY, add_config, add_out, load_study, out_dir, print_table
+from .._params import UNCERTAIN
 from .sweep import _int_at_least
 
 
@@ -15,9 +16,10 @@ def add_parser(sub):
         "vmapped starts of projected Adam ascent in box-normalized coordinates. The best point is re-simulated with "
         "a tight-tolerance solver (its status and SPR margin are reported) and compared with the best start and with "
         "a plain Monte Carlo over the box using as many runs. Writes worst_case.json and worst_case.png to --out. "
-        "Default direction: smallest for mu_star, spr_margin, theta_*; largest otherwise.",
+        "Default direction: smallest for mu_star, spr_margin, theta_*; largest otherwise. "
+        f"Without --config: {DEFAULT_STUDY}.",
     )
-    add_config(p, what="sweep")
+    add_config(p, required=False, what="sweep")
     p.add_argument("--metric", default="spr_margin", metavar="M", help="metric (default spr_margin)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--minimize", action="store_true", help="find the smallest value")
@@ -30,26 +32,49 @@ def add_parser(sub):
     return p
 
 
+def search_report(r, starts: int, unit: str) -> list[str]:
+    """The lines `jaxfin worst-case` prints about a `WorstCaseResult`: each value with its
+    unit, and which of two compared values is the worse (the one sought)."""
+    j = r.to_json()
+    u = f" {unit}" if unit else ""
+    f = lambda v: "—" if v is None else f"{v:.6g}{u}"
+    worse = "smaller" if r.direction == "min" else "larger"
+    s = 1.0 if r.direction == "min" else -1.0
+    gain = None if None in (j["value_search"], j["start_value"]) else s * (j["start_value"] - j["value_search"])
+    if gain is None:
+        vs = f"the best of the {starts} starting points: {f(j['start_value'])}"
+    elif gain > 0:
+        vs = (f"{worse} (worse) than the best of its {starts} starting points, {f(j['start_value'])}: the ascent "
+              f"moved {gain:.3g}{u} further")
+    else:
+        vs = f"the best of its {starts} starting points (the ascent found nothing {worse})"
+    mc = j["mc_best"]
+    return [
+        f"{r.direction} {r.metric} = {f(j['value'])} (the search's worst point, re-simulated at tight tolerances)",
+        f"search: {f(j['value_search'])}, {vs}",
+        "at " + ", ".join(f"{k} = {v:.6g}{' ' + UNCERTAIN[k].unit if UNCERTAIN[k].unit not in ('', '-') else ''}"
+                          for k, v in r.params.items()),
+        f"status {r.status}, SPR margin {r.spr_margin:.6g} 1/s",
+        f"plain Monte Carlo over the box, {r.n_evals} runs: {'smallest' if r.direction == 'min' else 'largest'} "
+        f"value {f(mc)}"
+        + (" (the search's is worse: it beats the Monte Carlo)" if r.beats_mc
+           else f"  WARNING: {worse} than the search's; raise --starts/--steps"),
+    ]
+
+
 def run(args) -> int:
-    from .._sensitivity import check_metrics
-    from .._sweep import load_sweep_config
+    from .._sensitivity import METRIC_UNITS, check_metrics
     from .._worst_case import uncertainty_box, worst_case
 
-    scenario, spec = load_sweep_config(args.config)  # validate before any tracing
+    scenario, spec = load_study(args.config)  # validate before any tracing
     (metric,) = check_metrics((args.metric,))
     lo, hi = uncertainty_box(spec)
-    print_table([[n, f"{a:.6g}", f"{b:.6g}"] for n, a, b in zip(spec.names, lo, hi)], ["param", "low", "high"])
+    print_table([[n, f"{a:.6g}", f"{b:.6g}", UNCERTAIN[n].unit] for n, a, b in zip(spec.names, lo, hi)],
+                ["param", "low", "high", "unit"])
     direction = "min" if args.minimize else "max" if args.maximize else None
     args.out = str(out_dir(args, "worst-case"))
     r = worst_case(scenario, spec, metric=metric, direction=direction, starts=args.starts, steps=args.steps,
                    seed=args.seed, learning_rate=args.learning_rate, out=args.out)
-    j = r.to_json()
-    f = lambda v: "—" if v is None else f"{v:.6g}"
-    print(f"{r.direction} {metric} = {f(j['value'])} (tight re-simulation; search {f(j['value_search'])}, "
-          f"best of the {args.starts} starts {f(j['start_value'])})")
-    print("at " + ", ".join(f"{k} = {v:.6g}" for k, v in r.params.items()))
-    print(f"status {r.status}, SPR margin {r.spr_margin:.6g} 1/s")
-    print(f"plain Monte Carlo over the box, {r.n_evals} runs: best {f(j['mc_best'])}"
-          + ("" if r.beats_mc else "  WARNING: better than the search; raise --starts/--steps"))
+    print("\n".join(search_report(r, args.starts, METRIC_UNITS[metric])))
     print(f"wrote {args.out}/worst_case.json, worst_case.png")
     return 0 if r.status in ("ok", "spr_violated") else 1

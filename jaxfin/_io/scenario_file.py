@@ -4,7 +4,7 @@ A scenario file has the tables `[beam]`, `[aero]`, `[controller]`, `[command]`,
 `[measurement]` and `[simulation]`; every key is optional with the paper's value as default; SI units except the
 `_deg` keys. Unknown tables or keys are errors that name them (with a did-you-mean).
 Commands that take more (a sweep's `[uncertain]`, a tuning's `[tune]`) pass `extra_tables`;
-`load_scenario` reads the scenario part of any of these files and ignores the rest with a note.
+`read_scenario` (the public `jaxfin.load_scenario`) reads the scenario part of any of these files.
 
 Files out go through `jaxfin._io.files`; the scenario's TOML form is written here.
 """
@@ -15,7 +15,6 @@ import json
 import math
 import os
 import re
-import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -215,9 +214,10 @@ def check_plausible(sc: Scenario) -> None:
 
     - |α| (or a maneuver's α(t)) beyond the aerodynamic data (CFD points at ±10°): the
       moment line is extrapolated;
+    - a length at or above its `Param.mm_hint` (L ≥ 1 m, b ≥ 0.25 m, h_b ≥ 5 mm, h_p ≥ 1 mm):
+      most likely millimetres typed as metres;
     - a beam layer (h_b or h_p) thicker than a tenth of the beam length L: Euler–Bernoulli
-      theory assumes a slender beam; a thickness ≥ 1 mm given for the piezo layer (paper:
-      0.127 mm) is most likely in millimetres instead of metres;
+      theory assumes a slender beam (not repeated for a length already flagged above);
     - |θ_cmd| (or a schedule value) above 30°: the design's θ = w/L is a small-angle form.
     Only concrete values are checked (never inside jit/vmap).
     """
@@ -232,17 +232,21 @@ def check_plausible(sc: Scenario) -> None:
             f"{where} = {worst:g}° is beyond the aerodynamic data (CFD points at ±{AERO_DATA_ALPHA_DEG:g}°): "
             f"m_a0 and p_a are extrapolated from them (p_a({worst:g}°) = {p_a:.4g} N·m/rad)"
         )
+    # Lengths (`Param.mm_hint`): millimetres typed as metres.
+    mm = set()
+    for p in PARAMS:
+        if p.mm_hint is not None and (v := get(sc, p.path)) is not None and float(v) >= p.mm_hint:
+            mm.add(p.name)
+            warn(f"{p.toml} = {float(v):g} m is implausible for the {p.doc} (≥ {p.mm_hint:g} m; the paper's is "
+                 f"{p.default:g} m = {p.default * 1e3:g} mm): entered in mm? {float(v):g} mm is {float(v) / 1e3:g} m")
     L = float(b.L)
-    for name, default in (("h_b", 0.5e-3), ("h_p", 0.127e-3)):
+    for name in ("h_b", "h_p"):
         h = float(getattr(b, name))
-        if h > L / 10:
+        if h > L / 10 and not {name, "L"} & mm:
             warn(
                 f"beam.{name} = {h:g} m is thicker than a tenth of the beam length L = {L:g} m (h/L = {h / L:.3g}): "
-                f"the Euler–Bernoulli beam assumes a slender beam; entered in mm? (the paper's is {default:g} m = "
-                f"{default * 1e3:g} mm)"
+                f"the Euler–Bernoulli beam assumes a slender beam"
             )
-        elif name == "h_p" and h >= 1e-3:
-            warn(f"beam.h_p = {h:g} m is a {h * 1e3:g} mm thick piezo layer (the paper's is 0.127 mm = 1.27e-4 m): entered in mm?")
     cmds = [math.degrees(float(c.theta_cmd))]
     if c.cmd_values.size:
         cmds += [math.degrees(float(v)) for v in np.asarray(c.cmd_values)]
@@ -278,17 +282,18 @@ def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
     """The scenario of any jaxfin TOML file: a scenario, a sweep (`[uncertain]`), a tuning
     (`[tune]`, `[uncertain]`) or a comparison (`[compare]`) file.
 
-    The other kinds' tables are validated by their own commands, not here: they are skipped
-    with a note (`note(msg)`, default: printed to stderr), e.g. "ignoring [uncertain]".
+    The other kinds' tables are validated by their own commands, not here: reading the
+    scenario part is this function's purpose, so it skips them silently. `note(msg)`, if
+    given, is called with one line naming the skipped tables (the commands pass one that
+    issues a `jaxfin.IgnoredTablesWarning`).
 
     **Raises:** `ValueError` / `TypeError` naming the key, its value and what is valid;
     `FileNotFoundError` / `IsADirectoryError` / `PermissionError` for the path.
     """
     data = read_toml(path)
     sc, extras = scenario_from_dict(data, extra_tables=OTHER_TABLES, source=str(path))
-    if extras:
-        msg = f"{path}: ignoring {', '.join(f'[{t}]' for t in extras)} (the scenario part is read)"
-        (note or (lambda m: print(f"jaxfin: note: {m}", file=sys.stderr)))(msg)
+    if extras and note is not None:
+        note(f"{path}: ignoring {', '.join(f'[{t}]' for t in extras)} (the scenario part is read)")
     return sc
 
 
