@@ -20,6 +20,8 @@ import numpy as np
 from ._io import import_pandas as _pandas, read_job_marker
 from ._metrics import SCALAR_METRICS
 from ._params import UNCERTAIN
+from ._runs import TRAJECTORY_KEYS
+from ._sensitivity import METRIC_UNITS
 from ._sweep.result import _from_chunks
 from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
 
@@ -62,7 +64,8 @@ class SimulateOutput:
     kind: str = "simulate"
 
     def to_pandas(self):
-        """The trajectory, one row per saved instant (`nu_1..3`, `eta_1..`, `eta_dot_1..`)."""
+        """The trajectory, one row per saved instant, columns in the order of
+        `jaxfin._runs.TRAJECTORY_KEYS` (`t` first; `nu_1..3`, `eta_1..`, `eta_dot_1..`)."""
         cols = {}
         for k, v in self.trajectory.items():
             if v.ndim == 1:
@@ -132,7 +135,9 @@ def _gains(d: dict) -> dict:
 def _load_simulate(p: Path) -> SimulateOutput:
     data = _read_json(p / "metrics.json")
     with np.load(p / "trajectory.npz", allow_pickle=False) as z:
-        traj = {k: z[k] for k in z.files}
+        # The archive sorts its names: back to the trajectory's own order (t first).
+        order = [k for k in TRAJECTORY_KEYS if k in z.files] + [k for k in z.files if k not in TRAJECTORY_KEYS]
+        traj = {k: z[k] for k in order}
     return SimulateOutput(
         path=p,
         trajectory=traj,
@@ -192,13 +197,36 @@ class StudyOutput:
     data: dict
 
     def to_pandas(self):
-        """Sensitivity: one row per (metric, parameter); worst case: one row per parameter."""
+        """Sensitivity: one row per (metric, parameter): `S1`, its 95 % CI `S1_lo`, `S1_hi`,
+        `ST`, `ST_lo`, `ST_hi`, `dgsm` and `st_bound` (the DGSM upper bound on ST).
+
+        Worst case: one row per parameter: `unit`, `value` (the worst point), the box `low`,
+        `high`, `at_bound` ("low"/"high" where the point is on the box's face, else "") and
+        `mc_value` (the plain Monte Carlo's worst point); with the study's `metric`, `direction`, `metric_value` (the tight
+        re-simulation), `metric_unit`, `status` and `spr_margin` [1/s] repeated on every row."""
         pd = _pandas()
+        d = self.data
         if self.kind == "sensitivity":
-            rows = [{"metric": m, "param": k, **{f: _num(v.get(f)) for f in ("S1", "ST", "dgsm")}}
-                    for m, per in self.data["indices"].items() for k, v in per.items()]
+            rows = []
+            for m, per in d["indices"].items():
+                for k, v in per.items():
+                    ci = lambda name: [_num(c) for c in (v.get(name) or [None, None])]
+                    (s1_lo, s1_hi), (st_lo, st_hi) = ci("S1_ci"), ci("ST_ci")
+                    rows.append({"metric": m, "param": k, "S1": _num(v.get("S1")), "S1_lo": s1_lo, "S1_hi": s1_hi,
+                                 "ST": _num(v.get("ST")), "ST_lo": st_lo, "ST_hi": st_hi, "dgsm": _num(v.get("dgsm")),
+                                 "st_bound": _num(v.get("st_bound"))})
             return pd.DataFrame(rows)
-        return pd.DataFrame([{"param": k, "value": _num(v)} for k, v in self.data["params"].items()])
+        rows = []
+        for k, v in d["params"].items():
+            lo, hi = (_num(x) for x in d.get("box", {}).get(k, (None, None)))
+            tol = 1e-9 * abs(hi - lo)
+            face = "low" if abs(_num(v) - lo) <= tol else "high" if abs(_num(v) - hi) <= tol else ""
+            rows.append({"param": k, "unit": UNCERTAIN[k].unit if k in UNCERTAIN else "", "value": _num(v), "low": lo,
+                         "high": hi, "at_bound": face, "mc_value": _num(d.get("mc_params", {}).get(k)),
+                         "metric": d["metric"], "direction": d["direction"], "metric_value": _num(d["value"]),
+                         "metric_unit": METRIC_UNITS.get(d["metric"], ""), "status": d.get("status"),
+                         "spr_margin": _num(d.get("spr_margin"))})
+        return pd.DataFrame(rows)
 
 
 def _load_study(p: Path, kind: str, name: str) -> StudyOutput:

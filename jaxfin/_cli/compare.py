@@ -13,9 +13,11 @@ def add_parser(sub):
         description="Simulate one scenario (e.g. a maneuver with saturation) under the paper's adaptive law and under "
         "σ-modification, e-modification, smooth projection and σ-modification with anti-windup (the scenario's u_max, "
         "amplifier lag, command schedule, maneuver and measurement apply to all). Writes compare.png (θ, u, ν̂) and "
-        "compare.json (metrics per law). An optional [compare] table sets sigma, e_sigma, proj_radius, aw_gain.",
+        "compare.json (metrics per law). An optional [compare] table sets sigma, e_sigma, proj_radius, aw_gain. "
+        "Without --config: the paper's case (α = −10°, no voltage limit, T = 10 s) with the default [compare] "
+        "values (jaxfin._runs.COMPARE_KEYS); examples/compare_maneuver.toml is the saturated maneuver.",
     )
-    add_config(p)
+    add_config(p, required=False)
     add_horizon(p)
     add_out(p, "compare")
     return p
@@ -26,8 +28,12 @@ def run(args) -> int:
 
     from .._io import load_scenario
     from .._runs import compare_table, run_case, variants, write_compare
+    from .._scenario import Scenario
 
-    sc, extra = load_scenario(args.config, extra_tables=("compare",))
+    if args.config:
+        sc, extra = load_scenario(args.config, extra_tables=("compare",))
+    else:
+        sc, extra = Scenario.paper(), {}
     sc = with_horizon(sc, args.T)
     params = compare_table(extra)
     out = out_dir(args, "compare")
@@ -36,7 +42,7 @@ def run(args) -> int:
     if failed:  # the failure first
         print(f"jaxfin compare: the solver failed for {len(failed)} of {len(runs)} laws: "
               + "; ".join(f"{n}: {runs[n].solution.result}" for n in failed))
-    write_compare(out, runs, sc, params, title=f"jaxfin compare: {args.config}")
+    write_compare(out, runs, sc, params, title=f"jaxfin compare: {args.config or 'the paper case'}")
     rows = []
     for name, r in runs.items():
         m, nu = r.metrics, np.asarray(r.solution.nu)
