@@ -220,8 +220,14 @@ def test_tune_steps_must_be_at_least_one(capsys):
     [
         ({"aero": {"alpha_deg": 45.0}}, ["aero.alpha_deg = 45", "±10"]),
         ({"aero": {"alpha_schedule_deg": [[0.0, -10.0], [1.0, 20.0]]}}, ["aero.alpha_schedule_deg value = 20", "±10"]),
-        ({"beam": {"h_p": 0.127}}, ["beam.h_p = 0.127 m", "L = 0.14 m", "mm"]),
-        ({"beam": {"h_p": 0.002}}, ["beam.h_p = 0.002 m", "2 mm"]),
+        # Every length gets the same "entered in mm?" hint (`Param.mm_hint`), the paper's value in m and mm.
+        ({"beam": {"h_p": 0.127}}, ["beam.h_p = 0.127 m", "0.127 mm", "entered in mm?"]),
+        ({"beam": {"h_p": 0.002}}, ["beam.h_p = 0.002 m (2 mm)", "0.002 mm is 2e-06 m", "entered in mm?"]),
+        ({"beam": {"L": 140.0}}, ["beam.L = 140 m", "0.14 m = 140 mm", "entered in mm? 140 mm is 0.14 m"]),
+        ({"beam": {"b": 25.0}}, ["beam.b = 25 m", "0.025 m = 25 mm", "entered in mm?"]),
+        ({"beam": {"h_b": 0.5}}, ["beam.h_b = 0.5 m", "0.0005 m = 0.5 mm", "entered in mm?"]),
+        # A thick layer in metres on a short beam: the slender-beam warning, no unit hint.
+        ({"beam": {"h_b": 0.004, "L": 0.03}}, ["beam.h_b = 0.004 m", "L = 0.03 m", "slender"]),
         ({"command": {"theta_cmd_deg": 50.0}}, ["θ_cmd = 50", "small-angle"]),
     ],
 )
@@ -263,13 +269,28 @@ def test_solver_key_and_toml_round_trip(tmp_path):
     assert back.options == sc.options
 
 
-def test_load_scenario_reads_any_file_kind(tmp_path):
+def test_load_scenario_reads_any_file_kind(tmp_path, capsys):
+    """Reading the scenario part is `jaxfin.load_scenario`'s purpose: it says nothing about
+    the other tables (no print, no warning); the commands name them with a filterable
+    `jaxfin.IgnoredTablesWarning`."""
+    from jaxfin._cli._common import read_scenario_part
+
     notes = []
     f = tmp_path / "t.toml"
     f.write_text('[controller]\nmu = 0.4\n[tune]\nsteps = 3\n[uncertain]\nzeta = { dist = "uniform", low = 0.003, high = 0.008 }\n')
-    sc = jaxfin.load_scenario(f, note=notes.append)
-    assert float(sc.controller.mu) == 0.4
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sc = jaxfin.load_scenario(f)
+    assert float(sc.controller.mu) == 0.4 and capsys.readouterr() == ("", "")
+    jaxfin.load_scenario(f, note=notes.append)
     assert len(notes) == 1 and "[tune]" in notes[0] and "[uncertain]" in notes[0]
+    with pytest.warns(jaxfin.IgnoredTablesWarning, match=r"ignoring \[uncertain\], \[tune\]"):
+        assert float(read_scenario_part(f).controller.mu) == 0.4
+    assert issubclass(jaxfin.IgnoredTablesWarning, jaxfin.JaxfinWarning) and capsys.readouterr() == ("", "")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", jaxfin.IgnoredTablesWarning)  # a user silences only this one
+        read_scenario_part(f)
     with pytest.raises(ValueError, match=r"unknown table \[tunes\]"):
         f.write_text("[tunes]\n")
         jaxfin.load_scenario(f)
@@ -290,6 +311,10 @@ def test_to_pandas_is_optional(short_config, tmp_path, capsys, monkeypatch):
     r = jaxfin.load(out)
     df = r.to_pandas()  # pandas is a test extra
     assert list(df["theta"]) == list(r.trajectory["theta"]) and "nu_3" in df
+    # t first, then the trajectory's own order (the archive's names are sorted: eta_1 would lead).
+    n = r.trajectory["eta"].shape[1]
+    assert list(df.columns) == ["t", "theta", "theta_dot", "u", "nu_1", "nu_2", "nu_3", *[f"eta_{i + 1}" for i in range(n)],
+                                *[f"eta_dot_{i + 1}" for i in range(n)], "x_m", "y_m", "y_tilde", "theta_ref"]
     monkeypatch.setitem(sys.modules, "pandas", None)  # as if not installed: `import pandas` raises
     r = jaxfin.load(out)
     with pytest.raises(ImportError, match=r"pip install pandas .*jaxfin\[pandas\]"):

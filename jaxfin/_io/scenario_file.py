@@ -237,7 +237,7 @@ def check_plausible(sc: Scenario) -> None:
     for p in PARAMS:
         if p.mm_hint is not None and (v := get(sc, p.path)) is not None and float(v) >= p.mm_hint:
             mm.add(p.name)
-            warn(f"{p.toml} = {float(v):g} m is implausible for the {p.doc} (≥ {p.mm_hint:g} m; the paper's is "
+            warn(f"{p.toml} = {float(v):g} m ({float(v) * 1e3:g} mm) is implausible for the {p.doc} (≥ {p.mm_hint:g} m; the paper's is "
                  f"{p.default:g} m = {p.default * 1e3:g} mm): entered in mm? {float(v):g} mm is {float(v) / 1e3:g} m")
     L = float(b.L)
     for name in ("h_b", "h_p"):
