@@ -4,6 +4,7 @@ through the CLI in a short form."""
 
 import json
 import math
+import re
 import textwrap
 
 import jax
@@ -152,6 +153,8 @@ def test_ensemble_equals_loop_and_resumes(small, tmp_path):
 
 def test_cli_short_form(small, tmp_path, capsys):
     """The README's commands in a short form (--no-dgsm: the gradient compile takes minutes)."""
+    from jaxfin import load as jaxfin_load
+
     out = tmp_path / "s"
     assert main(["sensitivity", "--config", str(small), "--n-base", "8", "--n-boot", "50", "--no-dgsm",
                  "--metrics", "peak_voltage,mu_star", "--batch-size", "2", "--out", str(out)]) == 0
@@ -162,6 +165,12 @@ def test_cli_short_form(small, tmp_path, capsys):
     # mu* = min 2ζω: ζ enters linearly, p_a only through ω₁'s small aerodynamic stiffness shift
     assert j["indices"]["mu_star"]["zeta"]["ST"] > 10 * j["indices"]["mu_star"]["p_a"]["ST"]
     assert "S1 95% CI" in capsys.readouterr().out
+    # The table of `jaxfin.load(out).to_pandas()`: every index with its interval and the DGSM bound.
+    df = jaxfin_load(out).to_pandas().set_index(["metric", "param"])
+    assert list(df.columns) == ["S1", "S1_lo", "S1_hi", "ST", "ST_lo", "ST_hi", "dgsm", "st_bound"]
+    e = j["indices"]["peak_voltage"]["p_a"]
+    assert list(df.loc[("peak_voltage", "p_a"), ["S1", "S1_lo", "S1_hi", "ST", "ST_lo", "ST_hi"]]) == [
+        e["S1"], *e["S1_ci"], e["ST"], *e["ST_ci"]]
     # The README's API snippet, short form: the same numbers as the command's JSON.
     import jaxfin
 
@@ -176,6 +185,20 @@ def test_cli_short_form(small, tmp_path, capsys):
     assert set(w) >= {"metric", "direction", "value", "params", "mc_best", "n_evals", "status", "spr_margin"}
     assert w["n_evals"] == 62 and w["direction"] == "min" and w["value"] <= w["mc_best"]
     assert w["params"]["zeta"] == pytest.approx(0.003)
+    # What is compared, with units, and which value is the worse (here: the smaller margin).
+    printed = capsys.readouterr().out
+    assert re.search(r"^zeta\s+0\.003\s+0\.008\s+-$", printed, re.M)  # the box table's unit column
+    assert re.search(r"^p_a\s+\S+\s+\S+\s+N·m/rad$", printed, re.M)
+    assert f"min spr_margin = {w['value']:.6g} 1/s" in printed
+    if w["value_search"] < w["start_value"]:
+        assert f"smaller (worse) than the best of its 2 starting points, {w['start_value']:.6g} 1/s" in printed
+    else:
+        assert "the ascent found nothing smaller" in printed
+    assert f"smallest value {w['mc_best']:.6g} 1/s (the search's is worse" in printed
+    wdf = jaxfin_load(out2).to_pandas().set_index("param")
+    assert list(wdf.loc["zeta", ["value", "low", "high", "at_bound", "metric_value"]]) == [
+        w["params"]["zeta"], *w["box"]["zeta"], "low", w["value"]]
+    assert wdf.loc["p_a", "unit"] == "N·m/rad" and set(wdf["metric_unit"]) == {"1/s"}
     assert main(["sensitivity", "--config", str(small), "--metrics", "nope", "--out", str(out)]) == 2
 
 

@@ -1,0 +1,171 @@
+"""The commands' messages and their consistency (issue 20, item 8): help texts, flag errors,
+one set of solver names, the defaults without --config, the worst-case and tuning reports,
+metric units, the units of the example files' comments. Compile-free: no ODE is solved here.
+"""
+
+import math
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxfin
+from jaxfin._cli import build_parser, main
+from jaxfin._cli._common import load_study, with_solver
+from jaxfin._cli.tune import timing_line
+from jaxfin._cli.worst_case import search_report
+from jaxfin._params import BY_TOML, UNCERTAIN
+from jaxfin._sensitivity import METRIC_NAMES, METRIC_UNITS
+from jaxfin._sweep import DEFAULT_UNCERTAIN
+from jaxfin._tune.result import TuneTiming
+from jaxfin._worst_case import WorstCaseResult
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(argv, capsys):
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse's own exits (errors, --help, --version)
+        rc = e.code
+    c = capsys.readouterr()
+    return rc, c.out, c.err
+
+
+def test_version(capsys):
+    rc, out, _ = run(["--version"], capsys)
+    assert rc == 0 and out.strip() == f"jaxfin {jaxfin.__version__}"
+
+
+@pytest.mark.parametrize("argv, command", [
+    (["simulate", "--n-samples", "3"], "simulate"),   # an unknown flag: found by the top-level parser
+    (["worst-case", "--bogus"], "worst-case"),
+    (["sweep", "--n-samples", "0"], "sweep"),         # a bad value: the subcommand's own parser
+])
+def test_flag_errors_name_the_subcommands_help(argv, command, capsys):
+    rc, _, err = run(argv, capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"jaxfin {command}: error: ") and err.rstrip().endswith(f"(see jaxfin {command} --help)")
+
+
+def test_sensitivity_help_shows_percent_and_whole_metric_names(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "70")  # argparse wraps at the terminal width
+    rc, out, _ = run(["sensitivity", "--help"], capsys)
+    assert rc == 0 and "%%" not in out and "95 % CIs" in out
+    words = set(re.findall(r"[\w]+", out))
+    for m in ("mu_star", "spr_margin", "settling_time", "peak_voltage", "ise_theta"):
+        assert m in words, f"{m} is split across lines in:\n{out}"
+
+
+@pytest.mark.parametrize("command", ["sweep", "sensitivity", "worst-case", "compare", "simulate", "tune"])
+def test_every_command_runs_without_config(command):
+    """The README: without --config every command runs the paper's case (the studies: the
+    default ensemble; compare: the default [compare] values)."""
+    args = build_parser().parse_args([command])
+    assert args.config is None
+
+
+def test_the_default_study_is_the_sweeps_default_ensemble():
+    sc, spec = load_study(None)
+    assert set(spec.names) == set(DEFAULT_UNCERTAIN)
+    assert float(sc.controller.mu) == 0.5 and float(sc.options.T) == 10.0
+
+
+def test_solver_names_are_the_scenario_files(capsys):
+    """`--solver` takes the `[simulation] solver` names; the old spellings are refused with
+    the new one named."""
+    parse = build_parser().parse_args
+    assert parse(["sweep", "--solver", "kvaerno5"]).solver == "kvaerno5"
+    assert parse(["sweep", "--solver", "rosenbrock"]).solver == "rosenbrock"
+    assert parse(["sweep"]).solver is None  # the scenario's own
+    for old, hint in (("diffrax", "now spelled 'kvaerno5'"), ("default", "leave --solver out")):
+        rc, _, err = run(["sweep", "--n-samples", "2", "--solver", old], capsys)
+        assert rc == 2 and hint in err and "(see jaxfin sweep --help)" in err
+    sc = with_solver(jaxfin.Scenario.paper(), "kvaerno5")
+    assert isinstance(sc.options.solver, jaxfin.DiffraxSolver) and type(sc.options.solver.solver).__name__ == "Kvaerno5"
+    assert isinstance(with_solver(sc, "rosenbrock").options.solver, jaxfin.RosenbrockSolver)
+    # The same names as the file's key (one declaration: the registry's choices).
+    assert BY_TOML["simulation.solver"].choices == ("rosenbrock", "kvaerno5")
+
+
+def test_sweep_takes_T_like_simulate(capsys):
+    parse = build_parser().parse_args
+    for command in ("sweep", "simulate", "reproduce", "compare"):
+        assert parse([command, "--T", "0.5"]).T == 0.5
+    rc, _, err = run(["sweep", "--n-samples", "2", "--T", "-1", "--out", "/nonexistent/never-made"], capsys)
+    assert rc == 2 and "--T = -1 is invalid" in err
+
+
+def test_metric_units_cover_every_metric():
+    assert set(METRIC_UNITS) == set(METRIC_NAMES)
+    assert METRIC_UNITS["peak_voltage"] == "V" and METRIC_UNITS["spr_margin"] == "1/s"
+    assert METRIC_UNITS["settling_time"] == "s" and METRIC_UNITS["ise_theta"] == "rad²·s"
+
+
+def _worst(direction, metric, value_search, start_value, mc_best):
+    z = np.zeros(3)
+    return WorstCaseResult(
+        metric=metric, direction=direction, value=value_search, value_search=value_search,
+        params={"zeta": 0.003, "p_a": 0.31}, status="spr_violated", spr_margin=-0.2, start_value=start_value,
+        mc_best=mc_best, mc_params={"zeta": 0.004, "p_a": 0.30}, n_evals=248, n_failed=0,
+        box={"zeta": (0.003, 0.008), "p_a": (0.27, 0.36)}, t=z, theta=z, u=z, nominal_theta=z, nominal_u=z,
+    )
+
+
+def test_worst_case_report_says_which_value_is_worse():
+    """The issue's numbers: a min search at −0.215744 from starts whose best was −0.17568 (the
+    search is the worse, i.e. the better result); the old text read the other way round."""
+    lines = search_report(_worst("min", "spr_margin", -0.215744, -0.17568, -0.19), 8, METRIC_UNITS["spr_margin"])
+    text = "\n".join(lines)
+    assert lines[0].startswith("min spr_margin = -0.215744 1/s")
+    assert "search: -0.215744 1/s, smaller (worse) than the best of its 8 starting points, -0.17568 1/s" in text
+    assert "0.0401 1/s further" in text  # −0.17568 − (−0.215744) = 0.040064
+    assert "zeta = 0.003, p_a = 0.31 N·m/rad" in text
+    assert "smallest value -0.19 1/s (the search's is worse: it beats the Monte Carlo)" in text
+    # A max search with units, and a Monte Carlo that beat it.
+    text = "\n".join(search_report(_worst("max", "peak_voltage", 1223.72, 1223.72, 1300.0), 4, "V"))
+    assert "max peak_voltage = 1223.72 V" in text
+    assert "the best of its 4 starting points (the ascent found nothing larger)" in text
+    assert "largest value 1300 V  WARNING: larger than the search's" in text
+
+
+def test_tune_report_with_one_step_has_no_nan():
+    one = TuneTiming(forward_ensemble_s=0.5, step_s=math.nan, first_step_incl_compile_s=42.0,
+                     gradient_forward_ratio=math.nan, n_samples=4, step_traces=1)
+    line = timing_line(one)
+    assert "nan" not in line.lower() and "time per step n/a (one step" in line and "42 s" in line
+    two = TuneTiming(forward_ensemble_s=0.5, step_s=1.5, first_step_incl_compile_s=42.0,
+                     gradient_forward_ratio=3.0, n_samples=4, step_traces=1)
+    assert timing_line(two).startswith("time per step 1.5 s vs forward ensemble 0.5 s (gradient/forward 3)")
+
+
+def _example_comments():
+    """(file, key, the first word of the key's comment) for every `key = value  # ...` line
+    of the example files."""
+    for path in sorted((ROOT / "examples").glob("*.toml")):
+        table = None
+        for line in path.read_text().splitlines():
+            if m := re.match(r"^\[(\w+)\]", line):
+                table = m.group(1)
+            elif table and (m := re.match(r"^(\w+)\s*=.*?#\s*([^\s,(]+)", line)):
+                yield path.name, f"{table}.{m.group(1)}", m.group(2)
+
+
+UNITS = {"rad", "rad/s", "s", "V", "m", "deg", "Pa", "1/s", "kg/m³", "N·m", "N·m/rad"}
+
+
+def test_example_comments_give_the_registrys_unit():
+    """A comment that starts with a unit gives the parameter's unit in the registry
+    (`docs/parameters.md`): the dead-zone acts on |ỹ| [rad/s], not rad."""
+    checked = 0
+    for name, key, word in _example_comments():
+        if word in UNITS and key in BY_TOML:
+            assert word == BY_TOML[key].unit, f"{name}: {key} is commented in {word}, the registry says {BY_TOML[key].unit}"
+            checked += 1
+    assert checked >= 8
+    assert BY_TOML["controller.deadzone"].unit == "rad/s"
+    assert "(deadzone, in rad)" not in (ROOT / "examples" / "noise_delay.toml").read_text()
+    tomllib.loads((ROOT / "examples" / "noise_delay.toml").read_text())  # still a valid file
+
