@@ -188,7 +188,8 @@ README_SHORT = [
     ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
     ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=4)"),
     # the sensitivity snippet: the study's machinery on 4 base points, without the gradients
-    ('n_base=256, out="sens-paper")', 'n_base=4, out="sens-paper", gradients=False, metrics=("peak_voltage", "mu_star"), batch_size=2)'),
+    ('n_base=256, out="jaxfin-out/sensitivity_paper")',
+     'n_base=4, out="jaxfin-out/sensitivity_paper", gradients=False, metrics=("peak_voltage", "mu_star"), batch_size=2)'),
 ]
 
 
