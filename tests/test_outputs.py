@@ -89,9 +89,8 @@ def test_each_command_has_its_own_default_directory():
 
     parser = build_parser()
     defaults = {}
-    for cmd in ("reproduce", "simulate", "compare", "sweep", "tune"):
-        argv = [cmd] + (["--config", "x.toml"] if cmd == "compare" else [])
-        defaults[cmd] = parser.parse_args(argv).out
+    for cmd in ("reproduce", "simulate", "compare", "sweep", "tune", "sensitivity", "worst-case"):
+        defaults[cmd] = parser.parse_args([cmd]).out  # (every command runs without --config)
     assert defaults == {c: f"jaxfin-out/{c}" for c in defaults}
 
 
