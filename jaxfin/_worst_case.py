@@ -179,7 +179,7 @@ class WorstCaseResult(eqx.Module):
                 "value_search": f(self.value_search), "start_value": f(self.start_value), "beats_mc": self.beats_mc,
                 "mc_params": {k: float(v) for k, v in self.mc_params.items()}, "n_failed": self.n_failed,
                 "box": {k: [float(a), float(b)] for k, (a, b) in self.box.items()},
-                "certificate": {"solver": "DiffraxSolver (Kvaerno5)", **TIGHT}}
+                "certificate": {"solver": "kvaerno5", **TIGHT}}  # the [simulation] solver name
 
 
 def worst_case(

@@ -185,6 +185,7 @@ def test_cli_short_form(small, tmp_path, capsys):
     assert set(w) >= {"metric", "direction", "value", "params", "mc_best", "n_evals", "status", "spr_margin"}
     assert w["n_evals"] == 62 and w["direction"] == "min" and w["value"] <= w["mc_best"]
     assert w["params"]["zeta"] == pytest.approx(0.003)
+    assert w["certificate"]["solver"] == "kvaerno5"  # the [simulation] solver names, everywhere
     # What is compared, with units, and which value is the worse (here: the smaller margin).
     printed = capsys.readouterr().out
     assert re.search(r"^zeta\s+0\.003\s+0\.008\s+-$", printed, re.M)  # the box table's unit column
