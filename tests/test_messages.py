@@ -169,3 +169,19 @@ def test_example_comments_give_the_registrys_unit():
     assert "(deadzone, in rad)" not in (ROOT / "examples" / "noise_delay.toml").read_text()
     tomllib.loads((ROOT / "examples" / "noise_delay.toml").read_text())  # still a valid file
 
+
+
+def test_T_redraws_the_noise_for_the_new_horizon():
+    """`--T` longer than the file's T: the noise goes on (not held at its last value past the
+    old horizon); the same seed gives the same noise on the common part."""
+    from jaxfin._cli._common import with_horizon
+    from jaxfin._io import scenario_from_dict
+
+    sc, _ = scenario_from_dict({"measurement": {"noise_theta": 1e-4, "noise_dt": 0.1, "noise_seed": 3},
+                                "simulation": {"T": 1.0}})
+    long = with_horizon(sc, 3.0)
+    m0, m1 = sc.controller.measurement, long.controller.measurement
+    assert (m0.horizon, m1.horizon, float(long.options.T)) == (1.0, 3.0, 3.0)
+    assert m1.unit_noise.shape == (31, 2) and m0.unit_noise.shape == (11, 2)
+    np.testing.assert_array_equal(m1.unit_noise[:11], m0.unit_noise)
+    assert float(m1.noise_theta) == 1e-4 and m1.seed == 3 and m1.delay_states == m0.delay_states

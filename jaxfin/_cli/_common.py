@@ -28,15 +28,24 @@ def add_horizon(p: argparse.ArgumentParser) -> None:
 
 
 def with_horizon(sc, T: float | None):
-    """The scenario with its horizon replaced (`--T`), validated like [simulation] T."""
+    """The scenario with its horizon replaced (`--T`), validated like [simulation] T. A
+    measurement model's noise sequence is redrawn for the new horizon (the same seed: the
+    same noise up to the shorter of the two horizons), as the file reader draws it for T."""
     if T is None:
         return sc
     import dataclasses
 
+    from .._measurement import Measurement
     from .._validate import check_range
 
     check_range("--T", T, low=0.0)
-    return dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
+    sc = dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
+    m = sc.controller.measurement
+    if m is not None and m.horizon != float(T):
+        m = Measurement(noise_theta=m.noise_theta, noise_theta_dot=m.noise_theta_dot, delay=m.delay, seed=m.seed,
+                        dt=m.dt, horizon=float(T), delay_states=m.delay_states)
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
+    return sc
 
 
 def print_table(rows: list[list[str]], header: list[str]) -> None:
