@@ -185,3 +185,14 @@ def test_T_redraws_the_noise_for_the_new_horizon():
     assert m1.unit_noise.shape == (31, 2) and m0.unit_noise.shape == (11, 2)
     np.testing.assert_array_equal(m1.unit_noise[:11], m0.unit_noise)
     assert float(m1.noise_theta) == 1e-4 and m1.seed == 3 and m1.delay_states == m0.delay_states
+
+
+def test_readme_and_examples_write_under_jaxfin_out():
+    """Every output folder the README or an example suggests is under jaxfin-out/ (ignored by
+    git), so following them leaves no untracked files (a cluster's /shared/... aside)."""
+    texts = [(ROOT / "README.md").read_text()] + [p.read_text() for p in (ROOT / "examples").glob("*.toml")]
+    outs = [m for t in texts for m in re.findall(r"--out[ =](\S+)", t) + re.findall(r"\bout=\"([^\"]+)\"", t)]
+    outs = [o.strip("`]") for o in outs if o.strip("`]") not in ("DIR", "dir")]  # ([--out DIR]: a synopsis)
+    assert len(outs) >= 20
+    assert all(o.startswith(("jaxfin-out/", "/shared/jaxfin-out/")) for o in outs), sorted(set(outs))
+    assert "jaxfin-out/" in (ROOT / ".gitignore").read_text().split()
