@@ -31,7 +31,7 @@ class _OneLineParser(argparse.ArgumentParser):
         # has run: name the subcommand's help (`jaxfin simulate --help`), not `jaxfin --help`.
         args, extras = self.parse_known_args(args, namespace)
         if extras:
-            sub = self._subcommands.get(getattr(args, "command", None), self)
+            sub = getattr(self, "_subcommands", {}).get(getattr(args, "command", None), self)
             sub.error(f"unrecognized arguments: {' '.join(extras)}")
         return args
 
