@@ -85,7 +85,8 @@ def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
     write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"
                         f"The scenario simulated by `jaxfin simulate` from {source or 'the paper defaults'}.")
     plot_case(sol, out / "trajectory.png", title=f"jaxfin simulate: {source or 'paper case'}"
-              + ("" if run.ok else " (SOLVER FAILED)"), reference=sc.controller.reference, mu=float(sc.controller.mu))
+              + ("" if run.ok else " (SOLVER FAILED)"), reference=sc.controller.reference, mu=float(sc.controller.mu),
+              modal=sc.modal())
 
 
 # ------------------------------------------------------------------ reproduce
@@ -106,7 +107,7 @@ def reproduce_case(out: Path, alpha_deg: float, *, T: float | None = None) -> tu
     fig = out / f"fig_alpha_{alpha_deg:+g}.png"
     cmd_deg = math.degrees(float(sc.controller.theta_cmd))
     plot_case(run.solution, fig, title=f"Adaptive control: fin angle command {cmd_deg:g}°, angle of attack {alpha_deg:+g}°",
-              reference=sc.controller.reference, mu=float(sc.controller.mu))
+              reference=sc.controller.reference, mu=float(sc.controller.mu), modal=sc.modal())
     m = run.metrics
     record = {
         "alpha_deg": alpha_deg,

@@ -1,4 +1,8 @@
-"""The comparison figure of `jaxfin compare`: several adaptive laws on one scenario."""
+"""The comparison figure of `jaxfin compare`: several adaptive laws on one scenario.
+
+The command θ_cmd(t), its settling band, θ(t), u(t) and ±u_max are drawn by `run.py`, as
+in the single-run figure (`case.py`).
+"""
 
 from __future__ import annotations
 
@@ -9,47 +13,53 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .._io import write_figure
+from .run import draw_angle, draw_command, draw_limits, draw_voltage, legend_outside, saturates
 from .style import STYLE
 
 
 def plot_compare(sols: dict, path, *, title: str) -> None:
+    """`compare_figure(sols, title=title)` written to `path`."""
+    write_figure(path, compare_figure(sols, title=title))
+
+
+def compare_figure(sols: dict, *, title: str) -> Figure:
     """θ(t) with the command (and α(t) when it varies), u(t) with ±u_max, ν̂₁ and ν̂₂, ν̂₃:
-    one colour per law of `jaxfin compare`."""
+    one colour per law of `jaxfin compare` (`sols`: name -> `jaxfin.Solution`, one scenario)."""
     with mpl.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
-        fig = Figure(figsize=(10.0, 6.6), constrained_layout=True)
+        fig = Figure(figsize=(12.0, 6.6), constrained_layout=True)
         axes = fig.subplots(2, 2, sharex=True)
         first = next(iter(sols.values()))
         t = np.asarray(first.t)
         ax = axes[0, 0]
-        ax.plot(t, np.rad2deg(np.asarray(first.theta_cmd_t)), color="0.3", lw=1.0, ls=":", label="command θ_cmd(t)")
         for i, (name, s) in enumerate(sols.items()):
-            ax.plot(t, np.rad2deg(np.asarray(s.theta)), color=f"C{i}", lw=1.4, label=name)
+            draw_angle(ax, s, color=f"C{i}", label=name, lw=1.4)
+        draw_command(ax, first)
         alpha = np.asarray(first.alpha_deg)
-        if np.all(np.isfinite(alpha)):
+        maneuver = bool(np.all(np.isfinite(alpha)))
+        if maneuver:
             tw = ax.twinx()
             tw.plot(t, alpha, color="0.6", lw=0.9, ls="-.")
-            tw.set_ylabel("angle of attack α(t) [deg] (grey dash-dot)", color="0.45")
+            tw.set_ylabel("α(t) [deg]", color="0.45")
             tw.grid(False)
+            ax.plot([], [], color="0.6", lw=0.9, ls="-.", label="angle of attack α(t)\n(right axis)")
         ax.set_ylabel("fin angle θ [deg]")
         ax.set_title("(a) fin angle")
-        ax.legend(loc="lower left", fontsize=7)
+        # The legend beyond the twin axis' ticks and label, if any.
+        ax.legend(loc="upper left", bbox_to_anchor=(1.2 if maneuver else 1.01, 1.0), borderaxespad=0.0, fontsize=7.5)
 
         ax = axes[0, 1]
-        u_max = float(np.asarray(first.u_max))
         for i, (name, s) in enumerate(sols.items()):
-            ax.plot(t, np.asarray(s.u), color=f"C{i}", lw=1.3)
-        if np.isfinite(u_max):
-            for sgn in (1, -1):
-                ax.axhline(sgn * u_max, color="k", lw=0.8, ls="--")
-            ax.text(t[-1], u_max, " ±u_max", va="bottom", ha="right", fontsize=7)
+            draw_voltage(ax, s, color=f"C{i}", label=name, lw=1.3, law=False)
+        draw_limits(ax, first)
         ax.set_ylabel("applied voltage u [V]")
-        ax.set_title("(b) control input (saturated)")
+        ax.set_title("(b) control input" + (" (saturated)" if saturates(first) else ""))
+        legend_outside(ax)
 
         ax = axes[1, 0]
         for i, (name, s) in enumerate(sols.items()):
             ax.plot(t, np.asarray(s.nu)[:, 0], color=f"C{i}", lw=1.3)
-        ax.set_ylabel("ν̂₁ (output-feedback gain)")
+        ax.set_ylabel("ν̂₁ (output-feedback gain) [V·s/rad]")
         ax.set_xlabel("time [s]")
         ax.set_title("(c) adaptive parameter ν̂₁")
 
@@ -62,4 +72,4 @@ def plot_compare(sols: dict, path, *, title: str) -> None:
         ax.set_xlabel("time [s]")
         ax.set_title("(d) feed-forward gains ν̂₂, ν̂₃")
         fig.suptitle(title)
-        write_figure(path, fig)
+    return fig
