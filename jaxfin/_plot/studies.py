@@ -7,40 +7,77 @@ import math
 import matplotlib as mpl
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 
+from .labels import METRIC_UNITS, metric_text, param_text, quantity
 from .style import STYLE
 
 
+def _column(entries, key) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in (e[key] for e in entries)], dtype=float)
+
+
 def sensitivity_figure(r: SensitivityResult) -> Figure:
-    """Bar charts of S1 and ST with their 95 % CIs (and the DGSM bound), one panel per metric ."""
+    """Bar charts of S1 and ST with their 95 % CIs and the DGSM upper bound on ST (diamonds),
+    one panel per metric, at most three per row. Each panel's y-range holds [0, 1] and every
+    bar and interval; a DGSM bound above it is drawn as a triangle on the top edge with its
+    value."""
+    m = len(r.metrics)
+    ncols = min(m, 3)
+    nrows = math.ceil(m / ncols)
     with mpl.rc_context(STYLE):
-        fig = Figure(figsize=(3.2 * len(r.metrics) + 0.5, 3.4), constrained_layout=True)
-        axes = fig.subplots(1, len(r.metrics), squeeze=False)[0]
+        fig = Figure(figsize=(3.9 * ncols + 0.4, 2.9 * nrows + 0.7), constrained_layout=True)
+        axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
         pos = np.arange(len(r.names))
-        for ax, m in zip(axes, r.metrics):
+        for ax, name in zip(axes, r.metrics):
+            e = [r.indices[name][n] for n in r.names]
+            shown = [0.0, 1.0]
             for off, key, color in ((-0.2, "S1", "C0"), (0.2, "ST", "C1")):
-                e = [r.indices[m][n] for n in r.names]
-                v = np.array([np.nan if x[key] is None else x[key] for x in e])
-                lo = np.array([np.nan if x[key + "_ci"][0] is None else x[key + "_ci"][0] for x in e])
-                hi = np.array([np.nan if x[key + "_ci"][1] is None else x[key + "_ci"][1] for x in e])
+                v = _column(e, key)
+                lo = np.array([np.nan if x[key + "_ci"][0] is None else x[key + "_ci"][0] for x in e], dtype=float)
+                hi = np.array([np.nan if x[key + "_ci"][1] is None else x[key + "_ci"][1] for x in e], dtype=float)
                 err = np.abs(np.stack([v - lo, hi - v]))
-                ax.bar(pos + off, v, 0.4, yerr=err, color=color, capsize=3, label=key)
-            b = np.array([np.nan if r.indices[m][n]["st_bound"] is None else r.indices[m][n]["st_bound"] for n in r.names])
-            if np.isfinite(b).any():
-                ax.plot(pos + 0.2, np.minimum(b, 1.05), "k_", ms=14, mew=2, label="DGSM bound on ST")
-            ax.set_xticks(pos, r.names)
-            ax.set_ylim(-0.05, 1.1)
-            ax.set_title(f"{m} ({r.dropped[m]} rows dropped)" if r.dropped[m] else m)
-        axes[0].set_ylabel("Sobol index")
-        axes[0].legend(loc="upper right")
-        fig.suptitle(f"Sobol indices, N = {r.n_base} ({r.n_runs} runs), bars: 95 % bootstrap CI")
+                ax.bar(pos + off, v, 0.4, yerr=err, color=color, capsize=3, error_kw={"lw": 1.0}, label=key)
+                shown += [x for x in (*v, *lo, *hi) if np.isfinite(x)]
+            y0, y1 = min(shown), max(shown)
+            pad = 0.05 * (y1 - y0)
+            ax.set_ylim(y0 - pad, y1 + pad)
+            b = _column(e, "st_bound")
+            inside = np.isfinite(b) & (b <= y1 + pad)
+            above = np.isfinite(b) & ~inside
+            if inside.any():
+                ax.plot(pos[inside] + 0.2, b[inside], "D", ms=6, mfc="white", mec="k", mew=1.3, ls="none",
+                        label="DGSM bound on ST", gid="dgsm")
+            for i in np.flatnonzero(above):
+                ax.plot(pos[i] + 0.2, y1 + pad, "^", ms=7, mfc="white", mec="k", mew=1.3, clip_on=False, gid="dgsm_above")
+                ax.annotate(f"{b[i]:.3g}", (pos[i] + 0.2, y1 + pad), xytext=(0, 6), textcoords="offset points",
+                            ha="center", va="bottom", fontsize=7, annotation_clip=False)
+            ax.axhline(0.0, color="0.3", lw=0.6)
+            ax.set_xticks(pos, r.names, rotation=30 if len(r.names) > 4 else 0, ha="right" if len(r.names) > 4 else "center")
+            ax.set_title(f"{name} ({r.dropped[name]} rows dropped)" if r.dropped[name] else name, pad=14)
+        for ax in axes[m:]:
+            ax.set_visible(False)
+        for ax in axes[::ncols]:
+            ax.set_ylabel("Sobol index [-]")
+        handles = [
+            Patch(color="C0", label="S1 (first order)"),
+            Patch(color="C1", label="ST (total)"),
+            Line2D([], [], color="k", lw=1.0, label="95 % bootstrap CI"),
+            Line2D([], [], marker="D", ms=6, mfc="white", mec="k", mew=1.3, ls="none", label="DGSM bound on ST"),
+            Line2D([], [], marker="^", ms=7, mfc="white", mec="k", mew=1.3, ls="none",
+                             label="DGSM bound above the axis (value)"),
+        ]
+        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8)
+        fig.suptitle(f"Sobol indices, N = {r.n_base} ({r.n_runs} runs)")
         return fig
 
 
 def worst_case_figure(r: WorstCaseResult) -> Figure:
-    """θ(t) and u(t) of the worst point against the nominal ."""
+    """θ(t) and u(t) of the worst point against the nominal; the title gives the metric and
+    the worst point's parameters with their units (`labels`)."""
     with mpl.rc_context(STYLE):
-        fig = Figure(figsize=(10.0, 3.8), constrained_layout=True)
+        fig = Figure(figsize=(10.0, 4.2), constrained_layout=True)
         axes = fig.subplots(1, 2)
         for ax, worst, nom, scale, label in ((axes[0], r.theta, r.nominal_theta, 180 / math.pi, "fin angle θ [deg]"),
                                              (axes[1], r.u, r.nominal_u, 1.0, "control voltage u [V]")):
@@ -48,7 +85,9 @@ def worst_case_figure(r: WorstCaseResult) -> Figure:
             ax.plot(r.t, worst * scale, "C3", lw=1.3, label=f"worst {r.metric} ({r.status})")
             ax.set_xlabel("time [s]")
             ax.set_ylabel(label)
-            ax.legend(loc="best")
-        pars = ", ".join(f"{k} = {v:.4g}" for k, v in r.params.items())
-        fig.suptitle(f"{r.direction} {r.metric} = {r.value:.4g} (Monte Carlo best {r.mc_best:.4g}); {pars}", fontsize=9)
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2)
+        pars = ", ".join(param_text(k, v) for k, v in r.params.items())
+        unit = METRIC_UNITS.get(r.metric, "-")
+        fig.suptitle(f"{r.direction} {metric_text(r.metric, r.value, 4)} (Monte Carlo best {quantity(r.mc_best, unit, 4)})\n"
+                     f"at {pars}", fontsize=9)
         return fig
