@@ -23,50 +23,89 @@ _HIST_LABELS = {"settling_time": "settling time [s]", "peak_voltage": "peak |u| 
                 "ise_theta": "ISE ∫(θ−θ_cmd)² dt [rad²·s]"}
 
 
+PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+
+
+def _bands(ax, t, d) -> None:
+    """The 1–99, 5–95, 25–75 % bands and the median of the rows of `d` (nothing for no rows)."""
+    if not d.shape[0]:
+        return
+    q = np.percentile(d, PERCENTILES, axis=0)
+    ax.fill_between(t, q[0], q[6], color="C0", alpha=0.15, lw=0, label="1–99 %")
+    ax.fill_between(t, q[1], q[5], color="C0", alpha=0.25, lw=0, label="5–95 %")
+    ax.fill_between(t, q[2], q[4], color="C0", alpha=0.4, lw=0, label="25–75 %")
+    ax.plot(t, q[3], color="C0", lw=1.2, label="median")
+
+
 def envelope_figure(r, title: str = "") -> Figure:
     # `r`: a `jaxfin.SweepResult` (duck-typed: the figures sit below the sweep).
-    """θ(t) and u(t) percentile bands over the finished samples, the nominal on top (call
-    under `matplotlib.rc_context(STYLE)`, as `plot_envelope` does)."""
+    """θ(t) and u(t) percentile bands over the finished samples with the nominal on top (top
+    row), and the same bands of the deviations θ − θ_nom, u − u_nom from the nominal (bottom
+    row), where a spread small against the signal stays visible. One legend, below. (Call
+    under `matplotlib.rc_context(STYLE)`, as `plot_envelope` does.)"""
     sel = r.finished
     t = r.t
-    fig = Figure(figsize=(10.0, 4.0), constrained_layout=True)
-    axes = fig.subplots(1, 2)
-    for ax, data, nom, scale, label in (
-        (axes[0], r.theta, r.nominal["theta"], 180.0 / math.pi, "fin angle θ [deg]"),
-        (axes[1], r.u, r.nominal["u"], 1.0, "control voltage u [V]"),
-    ):
+    fig = Figure(figsize=(10.0, 6.6), constrained_layout=True)
+    axes = fig.subplots(2, 2, sharex=True)
+    for j, (data, nom, scale, what, unit) in enumerate((
+        (r.theta, r.nominal["theta"], 180.0 / math.pi, "fin angle θ", "deg"),
+        (r.u, r.nominal["u"], 1.0, "control voltage u", "V"),
+    )):
         d = data[sel] * scale
-        if d.shape[0]:
-            q = np.percentile(d, [1, 5, 25, 50, 75, 95, 99], axis=0)
-            ax.fill_between(t, q[0], q[6], color="C0", alpha=0.15, lw=0, label="1–99 %")
-            ax.fill_between(t, q[1], q[5], color="C0", alpha=0.25, lw=0, label="5–95 %")
-            ax.fill_between(t, q[2], q[4], color="C0", alpha=0.4, lw=0, label="25–75 %")
-            ax.plot(t, q[3], color="C0", lw=1.2, label="median")
-        ax.plot(t, np.asarray(nom) * scale, color="k", lw=1.4, ls="--", label="nominal")
+        nom = np.asarray(nom) * scale
+        ax = axes[0, j]
+        _bands(ax, t, d)
+        ax.plot(t, nom, color="k", lw=1.4, ls="--", label="nominal")
+        ax.set_ylabel(f"{what} [{unit}]")
+        ax = axes[1, j]
+        _bands(ax, t, d - nom)
+        ax.axhline(0.0, color="k", lw=1.4, ls="--")
+        sym = what.split()[-1]
+        ax.set_ylabel(f"{sym} − {sym}_nominal [{unit}]")
         ax.set_xlabel("time [s]")
-        ax.set_ylabel(label)
-        ax.legend(loc="best")
-    axes[0].set_title(f"fin angle: {int(sel.sum())} of {r.n_samples} samples finished")
-    axes[1].set_title("control input")
+    axes[0, 0].set_title(f"fin angle: {int(sel.sum())} of {r.n_samples} samples finished")
+    axes[0, 1].set_title("control input")
+    axes[1, 0].set_title("fin angle: deviation from the nominal")
+    axes[1, 1].set_title("control input: deviation from the nominal")
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=5)
     if title:
         fig.suptitle(title)
     return fig
 
 
+HIST_MAX_BINS = 40
+
+
+def hist_bins(x: np.ndarray) -> int:
+    """The number of bins for the samples `x`: the Freedman–Diaconis width 2·IQR·n^(−1/3)
+    (the square-root rule when the IQR is 0), capped at √n and at `HIST_MAX_BINS`."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    span = float(x.max() - x.min()) if n else 0.0
+    if n < 2 or span == 0.0:
+        return 1
+    cap = min(math.ceil(math.sqrt(n)), HIST_MAX_BINS)
+    q75, q25 = np.percentile(x, [75, 25])
+    width = 2.0 * (q75 - q25) * n ** (-1.0 / 3.0)
+    k = math.ceil(span / width) if width > 0 else cap
+    return max(1, min(k, cap))
+
+
 def histograms_figure(r, title: str = "") -> Figure:
     """Histograms of settling time, peak voltage and ISE; SPR-violating samples stacked in
-    red (call under `matplotlib.rc_context(STYLE)`, as `plot_histograms` does)."""
+    red; bins from the number of samples (`hist_bins`); each legend above its panel (call
+    under `matplotlib.rc_context(STYLE)`, as `plot_histograms` does)."""
     sel = r.finished
-    fig = Figure(figsize=(12.0, 3.8), constrained_layout=True)
+    fig = Figure(figsize=(12.0, 4.0), constrained_layout=True)
     axes = fig.subplots(1, len(HIST_METRICS))
     for ax, k in zip(axes, HIST_METRICS):
         x = r.metrics[k]
-        fin = sel & np.isfinite(x)  # settling/rise: NaN when never reached (counted in the title)
+        fin = sel & np.isfinite(x)  # settling/rise: NaN when never reached (counted in the legend)
         a, b = x[fin & r.spr_ok], x[fin & ~r.spr_ok]
         both = np.concatenate([a, b])
         if both.size:
             lo, hi = float(both.min()), float(both.max())
-            edges = np.linspace(lo, hi if hi > lo else lo + 1.0, 41)
+            edges = np.linspace(lo, hi if hi > lo else lo + 1.0, hist_bins(both) + 1)
             ax.hist([a, b], bins=edges, stacked=True, color=["C0", "C3"],
                     label=[f"SPR ok ({a.size})", f"SPR violated ({b.size})"])
         nom = float(r.nominal["metrics"][k])
@@ -78,9 +117,9 @@ def histograms_figure(r, title: str = "") -> Figure:
         if k in NOT_REACHED_NAN:
             n_nr = int(np.sum(sel & np.isnan(x)))
             if n_nr:
-                ax.set_title(f"{n_nr} finished sample(s) never reach it within T (not shown)", fontsize=8)
+                ax.plot([], [], ls="none", label=f"{n_nr} never reach it within T (not shown)")
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="best")
+            ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=2, fontsize=7.5)
     n_bad = int(np.sum(~sel))
     fig.suptitle((title + ": " if title else "") + f"{int(sel.sum())} finished samples ({n_bad} excluded: unstable/failed/invalid)")
     return fig
