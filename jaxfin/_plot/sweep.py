@@ -114,10 +114,17 @@ def histograms_figure(r, title: str = "") -> Figure:
         ax.set_xlabel(_HIST_LABELS.get(k, k))
         ax.set_ylabel("samples")
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
-        if k in NOT_REACHED_NAN:
-            n_nr = int(np.sum(sel & np.isnan(x)))
-            if n_nr:
-                ax.plot([], [], ls="none", label=f"{n_nr} never reach it within T (not shown)")
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
+        n_nr = int(np.sum(sel & np.isnan(x))) if k in NOT_REACHED_NAN else 0
+        if not both.size:  # nothing to draw: say why, in the empty panel
+            ax.set_ylim(0.0, 1.0)
+            ax.set_yticks([])
+            ax.set_xticks([])
+            ax.text(0.5, 0.5, f"none of the {int(sel.sum())} finished samples\nreaches it within T" if n_nr else
+                    "no finished sample", transform=ax.transAxes, ha="center", va="center", fontsize=8)
+            n_nr = 0
+        if n_nr:
+            ax.plot([], [], ls="none", label=f"{n_nr} never reach it within T (not shown)")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=2, fontsize=7.5)
     n_bad = int(np.sum(~sel))

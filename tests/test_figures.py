@@ -1,0 +1,241 @@
+"""The figures draw what the run computed: read back from the `matplotlib.figure.Figure`.
+
+One compiled solve serves the run-based tests: `examples/command_schedule.toml` at its full
+length (the schedule's step at 6 s and ramp from 9 to 11 s), and the same scenario with a
+voltage limit (`u_max` is an array leaf: the same program). The study and sweep figures are
+fed small synthetic results: those tests are about the drawing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
+from matplotlib.patches import Rectangle
+
+import jaxfin
+from jaxfin._plot.case import case_figure
+from jaxfin._plot.compare import compare_figure
+from jaxfin._plot.labels import param_text, quantity
+from jaxfin._plot.studies import sensitivity_figure, worst_case_figure
+from jaxfin._plot.sweep import envelope_figure, histograms_figure
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHEDULE = ROOT / "examples" / "command_schedule.toml"
+
+
+def schedule_deg(t: np.ndarray, pairs) -> np.ndarray:
+    """θ_cmd(t) [deg] of a `schedule_deg` table by a plain loop: linear on each segment of
+    positive length, a repeated time a step, constant before the first and after the last."""
+    out = np.empty(t.size)
+    for k, tk in enumerate(t):
+        v = pairs[0][1]
+        for (t0, v0), (t1, v1) in zip(pairs[:-1], pairs[1:]):
+            if tk >= t1:
+                v = v1
+            elif tk >= t0 and t1 > t0:
+                v = v0 + (v1 - v0) * (tk - t0) / (t1 - t0)
+                break
+        out[k] = v
+    return out
+
+
+def by_gid(ax, gid):
+    return [a for a in (*ax.lines, *ax.collections) if a.get_gid() == gid]
+
+
+def assert_legends_cover_no_data(fig):
+    """Every legend lies outside every plotting area of the figure."""
+    r = FigureCanvasAgg(fig).get_renderer()
+    fig.draw(r)
+    legends = [*fig.legends, *(ax.get_legend() for ax in fig.axes if ax.get_legend() is not None)]
+    assert legends
+    for leg in legends:
+        box = leg.get_window_extent(r)
+        for ax in fig.axes:
+            if ax.get_visible():
+                assert not box.overlaps(ax.get_window_extent(r)), (leg.get_texts()[0].get_text(), ax.get_title())
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """The scheduled command at full length, without and with an 800 V limit."""
+    sc = jaxfin.load_scenario(str(SCHEDULE))
+    sat = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, u_max=800.0))
+    return sc, jaxfin.simulate(sc), jaxfin.simulate(sat)
+
+
+def test_case_figure_draws_the_command_schedule(runs):
+    """Panel (a)'s command line is the file's schedule at the saved instants (was: a flat line
+    at the final −4°), the settling band lies about −4° only from 11 s, where the command gets
+    there; the legends cover no data; panels (c), (d) carry units."""
+    sc, sol, _ = runs
+    assert sol.ok
+    pairs = tomllib.loads(SCHEDULE.read_text())["command"]["schedule_deg"]
+    fig = case_figure(sol, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu), modal=sc.modal())
+    ax_a, ax_b, ax_c, ax_d = fig.axes[:4]
+    (line,) = by_gid(ax_a, "command")
+    t, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+    np.testing.assert_array_equal(t, np.asarray(sol.t))
+    want = schedule_deg(t, pairs)
+    assert want.max() == 10.0 and want.min() == -4.0 and np.any(want == 4.0)
+    np.testing.assert_allclose(y, want, rtol=0, atol=1e-9)
+    (band,) = by_gid(ax_a, "band")
+    xy = np.concatenate([p.vertices for p in band.get_paths()])
+    t11 = t[np.searchsorted(t, 11.0)]  # the first saved instant at the final command
+    assert xy[:, 0].min() == pytest.approx(t11) and xy[:, 0].max() == pytest.approx(14.0)
+    np.testing.assert_allclose([xy[:, 1].min(), xy[:, 1].max()], [-4.08, -3.92], rtol=1e-12)
+    assert not by_gid(ax_b, "u_cmd") and not by_gid(ax_b, "u_max")  # no limit: neither drawn
+    ticks = [x.get_text() for x in ax_c.get_yticklabels()]
+    assert len(ticks) == 4 and all("rad/s" in x and "°" in x for x in ticks)
+    assert all("V·s/rad" in x.get_text() for x in ax_d.get_legend().get_texts())
+    assert_legends_cover_no_data(fig)
+
+
+def test_case_and_compare_figures_draw_the_voltage_limit(runs):
+    """Under u_max = 800 V panel (b) draws the law's u_cmd and ±u_max (was: neither); the
+    compare figure draws the same command line (one drawing of a run)."""
+    sc, sol, sat = runs
+    assert sat.ok
+    fig = case_figure(sat, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu))
+    ax_b = fig.axes[1]
+    (u_cmd,) = by_gid(ax_b, "u_cmd")
+    np.testing.assert_array_equal(u_cmd.get_ydata(), np.asarray(sat.u_cmd))
+    assert np.max(np.abs(sat.u_cmd)) > 800.0 >= np.max(np.abs(sat.u)) - 1e-9  # it does saturate
+    limits = sorted(float(np.unique(x.get_ydata())[0]) for x in by_gid(ax_b, "u_max"))
+    assert limits == [-800.0, 800.0]
+    assert_legends_cover_no_data(fig)
+
+    fig = compare_figure({"no limit": sol, "800 V": sat}, title="t")
+    (line,) = by_gid(fig.axes[0], "command")
+    pairs = tomllib.loads(SCHEDULE.read_text())["command"]["schedule_deg"]
+    np.testing.assert_allclose(line.get_ydata(), schedule_deg(np.asarray(sol.t), pairs), rtol=0, atol=1e-9)
+    assert sorted(float(np.unique(x.get_ydata())[0]) for x in by_gid(fig.axes[1], "u_max")) == [-800.0, 800.0]
+    assert_legends_cover_no_data(fig)
+
+
+# ----------------------------------------------------------------------------- studies
+
+
+def sensitivity_result(bound_above=3.0):
+    """Five metrics, four parameters; S1/ST and their intervals reach −0.2 and 1.9, one DGSM
+    bound lies above every bar."""
+    names = ("zeta", "p_a", "E_b", "alpha_deg")
+    metrics = ("mu_star", "spr_margin", "settling_time", "peak_voltage", "ise_theta")
+    ind = {}
+    for j, m in enumerate(metrics):
+        ind[m] = {}
+        for i, n in enumerate(names):
+            s1 = (0.6, 0.2, -0.05, 0.1)[i] * (1 + 0.3 * j)
+            st = s1 + 0.1 * (1 + j)
+            ind[m][n] = {"S1": s1, "S1_ci": [s1 - 0.15, s1 + 0.1], "ST": st, "ST_ci": [st - 0.1, st + 0.3],
+                         "dgsm": 1.0, "st_bound": (0.9, 0.5, bound_above, None)[i], "nu": 1.0}
+    return types.SimpleNamespace(n_base=64, n_runs=64 * 6, n_gradient_runs=64, names=names, metrics=metrics,
+                                 indices=ind, dropped={m: 0 for m in metrics}, status_counts={}, variance={})
+
+
+def test_sensitivity_figure_holds_every_bar_and_interval():
+    """The y-range of every panel holds every bar and CI (was: clipped at 1.1); the DGSM
+    bound is a diamond, or a triangle on the top edge when above the range; the figure is
+    not a strip (was 1815×374 px)."""
+    r = sensitivity_result()
+    fig = sensitivity_figure(r)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(axes) == len(r.metrics)
+    for ax, m in zip(axes, r.metrics):
+        e = r.indices[m].values()
+        lo = min(min(x["S1_ci"][0], x["ST_ci"][0]) for x in e)
+        hi = max(max(x["S1_ci"][1], x["ST_ci"][1]) for x in e)
+        y0, y1 = ax.get_ylim()
+        assert y0 <= min(lo, 0.0) and y1 >= max(hi, 1.0), (m, (y0, y1), (lo, hi))
+        heights = [p.get_height() for p in ax.patches if isinstance(p, Rectangle)]
+        assert len(heights) == 8 and all(y0 <= h <= y1 for h in heights)
+        (inside,) = [x for x in ax.lines if x.get_gid() == "dgsm"]
+        assert inside.get_marker() == "D" and list(inside.get_ydata()) == [0.9, 0.5]
+        (above,) = [x for x in ax.lines if x.get_gid() == "dgsm_above"]
+        assert above.get_marker() == "^" and above.get_ydata()[0] == pytest.approx(y1)
+    w, h = fig.get_size_inches()
+    assert w / h < 2.5
+    assert_legends_cover_no_data(fig)
+
+
+def test_worst_case_title_has_units():
+    t = np.linspace(0.0, 1.0, 11)
+    r = types.SimpleNamespace(metric="peak_voltage", direction="max", value=1223.72, mc_best=1180.3, status="ok",
+                              params={"zeta": 0.004, "E_b": 5.95e10, "alpha_deg": -9.1, "h_p": 1.27e-4}, t=t,
+                              theta=t, nominal_theta=t, u=t, nominal_u=t)
+    title = worst_case_figure(r)._suptitle.get_text()
+    for s in ("peak_voltage = 1.224 kV", "best 1.18 kV", "zeta = 0.004", "E_b = 59.5 GPa", "alpha_deg = -9.1°",
+              "h_p = 127 µm"):
+        assert s in title, (s, title)
+    assert "e+" not in title
+
+
+@pytest.mark.parametrize("value, unit, text", [
+    (5.95e10, "Pa", "59.5 GPa"), (0.14, "m", "140 mm"), (1.27e-4, "m", "127 µm"), (1.8e-10, "m/V", "180 pm/V"),
+    (8300.0, "kg/m³", "8300 kg/m³"), (-10.0, "deg", "-10°"), (0.005, "-", "0.005"), (math.nan, "V", "n/a"),
+])
+def test_quantity(value, unit, text):
+    assert quantity(value, unit) == text
+
+
+def test_param_text_uses_the_registry_unit():
+    assert param_text("E_b", 7e10) == "E_b = 70 GPa" and param_text("controller.u_max", 800.0) == "controller.u_max = 800 V"
+    with pytest.raises(KeyError, match="not a declared parameter"):
+        param_text("nope", 1.0)
+
+
+# ----------------------------------------------------------------------------- sweep
+
+
+def sweep_result(n=64, seed=0):
+    """A duck-typed `SweepResult`: n samples of a first-order step, a 3 % spread of τ."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 10.0, 101)
+    tau = 2.0 * (1 + 0.03 * rng.standard_normal(n))
+    theta = np.deg2rad(10.0) * (1 - np.exp(-t[None] / tau[:, None]))
+    u = 1100.0 * (1 - np.exp(-t[None] / tau[:, None]))
+    fin = np.ones(n, bool)
+    fin[:2] = False
+    metrics = {"settling_time": 4 * tau, "peak_voltage": u.max(axis=1) + 10 * rng.standard_normal(n), "ise_theta": 0.1 * tau}
+    metrics["settling_time"][2:5] = np.nan
+    nom = {"theta": np.deg2rad(10.0) * (1 - np.exp(-t / 2)), "u": 1100.0 * (1 - np.exp(-t / 2)),
+           "metrics": {"settling_time": 8.0, "peak_voltage": 1100.0, "ise_theta": 0.2}}
+    return types.SimpleNamespace(finished=fin, t=t, theta=theta, u=u, nominal=nom, n_samples=n, metrics=metrics,
+                                 spr_ok=rng.random(n) > 0.3)
+
+
+def test_histogram_bins_follow_n():
+    """N = 64: at most √64 = 8 bins per panel (was 40), at least 3 for a bell-shaped sample."""
+    r = sweep_result(64)
+    fig = histograms_figure(r)
+    for ax in fig.axes[:3]:
+        lefts = {round(p.get_x(), 12) for p in ax.patches if isinstance(p, Rectangle)}
+        assert 3 <= len(lefts) <= 8, (ax.get_xlabel(), len(lefts))
+    assert "3 never reach it within T" in " ".join(x.get_text() for x in fig.axes[0].get_legend().get_texts())
+    assert_legends_cover_no_data(fig)
+
+
+def test_envelope_draws_the_deviation_from_the_nominal():
+    """The bottom row is the bands of θ − θ_nom [deg]: its median is the samples' median minus
+    the nominal, computed here with numpy."""
+    r = sweep_result(64)
+    fig = envelope_figure(r)
+    ax = fig.axes[2]
+    assert "θ_nominal [deg]" in ax.get_ylabel()
+    (median,) = [x for x in ax.lines if x.get_label() == "median"]
+    want = np.rad2deg(np.median(r.theta[r.finished], axis=0) - r.nominal["theta"])
+    np.testing.assert_allclose(median.get_ydata(), want, rtol=0, atol=1e-12)
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 3
+    d = np.rad2deg(r.theta[r.finished] - r.nominal["theta"])
+    spread = np.max(np.percentile(d, 99, axis=0) - np.percentile(d, 1, axis=0))
+    assert spread > 0.5 * np.ptp(ax.get_ylim())  # the spread fills the panel (a sliver of the top row's)
+    assert_legends_cover_no_data(fig)
