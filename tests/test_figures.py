@@ -79,7 +79,9 @@ def test_case_figure_draws_the_command_schedule(runs):
     sc, sol, _ = runs
     assert sol.ok
     pairs = tomllib.loads(SCHEDULE.read_text())["command"]["schedule_deg"]
-    fig = case_figure(sol, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu), modal=sc.modal())
+    n = np.asarray(sol.eta).shape[1]
+    modal = types.SimpleNamespace(c0=np.linspace(1.0, 0.1, n), omega=np.arange(1.0, n + 1) * 50.0)  # (drawing only)
+    fig = case_figure(sol, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu), modal=modal)
     ax_a, ax_b, ax_c, ax_d = fig.axes[:4]
     (line,) = by_gid(ax_a, "command")
     t, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
@@ -93,8 +95,14 @@ def test_case_figure_draws_the_command_schedule(runs):
     assert xy[:, 0].min() == pytest.approx(t11) and xy[:, 0].max() == pytest.approx(14.0)
     np.testing.assert_allclose([xy[:, 1].min(), xy[:, 1].max()], [-4.08, -3.92], rtol=1e-12)
     assert not by_gid(ax_b, "u_cmd") and not by_gid(ax_b, "u_max")  # no limit: neither drawn
+    # (c): mode i's share of θ, c₀ᵢηᵢ [deg], scaled to ±0.45 about its own offset 3 − i.
+    strips = [x for x in ax_c.lines if np.asarray(x.get_xdata()).size == t.size]
+    assert len(strips) == 4
+    for i, line in enumerate(strips):
+        share = np.rad2deg(modal.c0[i] * np.asarray(sol.eta)[:, i])
+        np.testing.assert_allclose(line.get_ydata(), 3 - i + 0.45 * share / np.max(np.abs(share)), rtol=0, atol=1e-12)
     ticks = [x.get_text() for x in ax_c.get_yticklabels()]
-    assert len(ticks) == 4 and all("rad/s" in x and "°" in x for x in ticks)
+    assert len(ticks) == 4 and all("rad/s" in x and "°" in x for x in ticks) and "ω = 100 rad/s" in ticks[1]
     assert all("V·s/rad" in x.get_text() for x in ax_d.get_legend().get_texts())
     assert_legends_cover_no_data(fig)
 

@@ -51,9 +51,9 @@ def compare_figure(sols: dict, *, title: str) -> Figure:
         ax = axes[0, 1]
         for i, (name, s) in enumerate(sols.items()):
             draw_voltage(ax, s, color=f"C{i}", label=name, lw=1.3, law=False)
-        draw_limits(ax, first)
+        draw_limits(ax, next((s for s in sols.values() if saturates(s)), first))  # one scenario: one limit
         ax.set_ylabel("applied voltage u [V]")
-        ax.set_title("(b) control input" + (" (saturated)" if saturates(first) else ""))
+        ax.set_title("(b) control input" + (" (saturated)" if any(saturates(s) for s in sols.values()) else ""))
         legend_outside(ax)
 
         ax = axes[1, 0]
