@@ -51,6 +51,12 @@ def by_gid(ax, gid):
     return [a for a in (*ax.lines, *ax.collections) if a.get_gid() == gid]
 
 
+def command_line(ax):
+    """The one line of `ax` whose legend label names the command."""
+    (line,) = [x for x in ax.lines if x.get_label().startswith("command")]
+    return line
+
+
 def assert_legends_cover_no_data(fig):
     """Every legend lies outside every plotting area of the figure."""
     r = FigureCanvasAgg(fig).get_renderer()
@@ -83,7 +89,7 @@ def test_case_figure_draws_the_command_schedule(runs):
     modal = types.SimpleNamespace(c0=np.linspace(1.0, 0.1, n), omega=np.arange(1.0, n + 1) * 50.0)  # (drawing only)
     fig = case_figure(sol, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu), modal=modal)
     ax_a, ax_b, ax_c, ax_d = fig.axes[:4]
-    (line,) = by_gid(ax_a, "command")
+    line = command_line(ax_a)
     t, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
     np.testing.assert_array_equal(t, np.asarray(sol.t))
     want = schedule_deg(t, pairs)
@@ -114,7 +120,7 @@ def test_case_and_compare_figures_draw_the_voltage_limit(runs):
     assert sat.ok
     fig = case_figure(sat, title="t", reference=sc.controller.reference, mu=float(sc.controller.mu))
     ax_b = fig.axes[1]
-    (u_cmd,) = by_gid(ax_b, "u_cmd")
+    (u_cmd,) = [x for x in ax_b.lines if "u_cmd" in x.get_label()]
     np.testing.assert_array_equal(u_cmd.get_ydata(), np.asarray(sat.u_cmd))
     assert np.max(np.abs(sat.u_cmd)) > 800.0 >= np.max(np.abs(sat.u)) - 1e-9  # it does saturate
     limits = sorted(float(np.unique(x.get_ydata())[0]) for x in by_gid(ax_b, "u_max"))
@@ -122,7 +128,7 @@ def test_case_and_compare_figures_draw_the_voltage_limit(runs):
     assert_legends_cover_no_data(fig)
 
     fig = compare_figure({"no limit": sol, "800 V": sat}, title="t")
-    (line,) = by_gid(fig.axes[0], "command")
+    line = command_line(fig.axes[0])
     pairs = tomllib.loads(SCHEDULE.read_text())["command"]["schedule_deg"]
     np.testing.assert_allclose(line.get_ydata(), schedule_deg(np.asarray(sol.t), pairs), rtol=0, atol=1e-9)
     assert sorted(float(np.unique(x.get_ydata())[0]) for x in by_gid(fig.axes[1], "u_max")) == [-800.0, 800.0]
