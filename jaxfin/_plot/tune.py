@@ -11,6 +11,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from .._io import write_figure
+from .labels import quantity
 from .style import STYLE
 
 
@@ -36,8 +37,8 @@ def plot_tuning(run, path) -> None:
         ax.legend()
         ax = axes[1]
         mu0, mu1 = run.initial["mu"], run.tuned["mu"]
-        ax.plot(t, np.rad2deg(tr.theta_before), color="0.4", lw=1.4, label=f"before (μ = {mu0:.3g})")
-        ax.plot(t, np.rad2deg(tr.theta_after), color="C0", lw=1.6, label=f"tuned (μ = {mu1:.3g})")
+        ax.plot(t, np.rad2deg(tr.theta_before), color="0.4", lw=1.4, label=f"before (μ = {quantity(mu0, '1/s')})")
+        ax.plot(t, np.rad2deg(tr.theta_after), color="C0", lw=1.6, label=f"tuned (μ = {quantity(mu1, '1/s')})")
         ax.axhline(np.rad2deg(tr.theta_cmd), color="0.4", lw=0.8, ls=":", label="command")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("fin angle θ [deg]")
