@@ -12,6 +12,7 @@ import dataclasses
 import math
 import tomllib
 import types
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -253,3 +254,20 @@ def test_envelope_draws_the_deviation_from_the_nominal():
     spread = np.max(np.percentile(d, 99, axis=0) - np.percentile(d, 1, axis=0))
     assert spread > 0.5 * np.ptp(ax.get_ylim())  # the spread fills the panel (a sliver of the top row's)
     assert_legends_cover_no_data(fig)
+
+
+def test_case_figure_of_a_failed_solve(runs):
+    """A failed solve's grid ends in inf and its signals in NaN: the figure is drawn, the band
+    lies about the last finite command (10° at 5 s here), no warning reaches the console."""
+    sc, sol, _ = runs
+    half = np.asarray(sol.t) < 5.0
+    cut = lambda a: np.where(half.reshape((-1,) + (1,) * (np.ndim(a) - 1)), np.asarray(a), np.nan)
+    failed = dataclasses.replace(sol, t=np.where(half, np.asarray(sol.t), np.inf),
+                                 **{k: cut(getattr(sol, k)) for k in ("theta", "u", "u_cmd", "nu", "eta", "theta_ref", "y_m", "theta_cmd_t")})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = case_figure(failed, title="failed", reference=sc.controller.reference, mu=float(sc.controller.mu))
+    (band,) = by_gid(fig.axes[0], "band")
+    xy = np.concatenate([p.vertices for p in band.get_paths()])
+    np.testing.assert_allclose([xy[:, 1].min(), xy[:, 1].max()], [9.8, 10.2], rtol=1e-12)
+    assert "10°" in command_line(fig.axes[0]).get_label()

@@ -17,23 +17,27 @@ BAND = 0.02  # the settling band |θ − θ_cmd,f| ≤ 2 % |θ_cmd,f| (`jaxfin.M
 
 def final_command_start(t: np.ndarray, cmd: np.ndarray) -> float:
     """The first saved instant from which θ_cmd(t) stays at its final value [s] (t[0] for a
-    constant command): where the settling band about θ_cmd,f applies."""
+    constant command): where the settling band about θ_cmd,f applies. Only the finite part
+    counts (a failed solve's grid ends in NaN/inf)."""
+    ok = np.isfinite(t) & np.isfinite(cmd)
+    t, cmd = t[ok], cmd[ok]
     moving = np.flatnonzero(cmd != cmd[-1])
     return float(t[0] if moving.size == 0 else t[min(moving[-1] + 1, t.size - 1)])
 
 
 def draw_command(ax: Axes, sol, *, band: bool = True) -> None:
     """θ_cmd(t) [deg] and, with `band`, the ±2 % settling band about the final command,
-    from the instant the command reaches it (`final_command_start`) to T."""
+    from the instant the command reaches it (`final_command_start`) to the last instant."""
     t = np.asarray(sol.t)
     cmd = np.rad2deg(np.asarray(sol.theta_cmd_t))
-    constant = bool(np.all(cmd == cmd[-1]))
-    label = f"command θ_cmd = {cmd[-1]:g}°" if constant else "command θ_cmd(t)"
+    ok = np.isfinite(t) & np.isfinite(cmd)
+    f = cmd[ok][-1] if ok.any() else np.nan
+    constant = bool(np.all(cmd[ok] == f))
+    label = f"command θ_cmd = {f:g}°" if constant else "command θ_cmd(t)"
     ax.plot(t, cmd, color="0.3", lw=1.0, ls=":", label=label, gid="command")
-    if band:
+    if band and ok.any():
         t0 = final_command_start(t, cmd)
-        f = cmd[-1]
-        ax.fill_between([t0, t[-1]], f - BAND * abs(f), f + BAND * abs(f), color="0.5", alpha=0.15, lw=0,
+        ax.fill_between([t0, t[ok][-1]], f - BAND * abs(f), f + BAND * abs(f), color="0.5", alpha=0.15, lw=0,
                         label=f"±2 % band about {f:g}°", gid="band")
 
 
