@@ -26,7 +26,7 @@ from jaxfin._plot.case import case_figure
 from jaxfin._plot.compare import compare_figure
 from jaxfin._plot.labels import param_text, quantity
 from jaxfin._plot.studies import sensitivity_figure, worst_case_figure
-from jaxfin._plot.sweep import envelope_figure, histograms_figure
+from jaxfin._plot.sweep import envelope_figure, hist_bins, histograms_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEDULE = ROOT / "examples" / "command_schedule.toml"
@@ -236,6 +236,15 @@ def test_histogram_bins_follow_n():
         assert 3 <= len(lefts) <= 8, (ax.get_xlabel(), len(lefts))
     assert "3 never reach it within T" in " ".join(x.get_text() for x in fig.axes[0].get_legend().get_texts())
     assert_legends_cover_no_data(fig)
+
+
+def test_hist_bins_is_freedman_diaconis_capped():
+    """numpy's Freedman–Diaconis count where it is below the caps; √N, 40, 1 otherwise."""
+    x = np.random.default_rng(3).standard_normal(1000)
+    fd = len(np.histogram_bin_edges(x, bins="fd")) - 1
+    assert fd < math.sqrt(1000) and hist_bins(x) == fd
+    assert hist_bins(np.r_[np.zeros(60), 1.0, -1.0, 2.0, 5.0]) == 8  # IQR 0: the √N cap
+    assert hist_bins(np.random.default_rng(0).standard_normal(10**5)) == 40 and hist_bins(np.ones(5)) == 1
 
 
 def test_envelope_draws_the_deviation_from_the_nominal():
