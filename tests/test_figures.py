@@ -271,8 +271,8 @@ def test_case_figure_of_a_failed_solve(runs):
     sc, sol, _ = runs
     half = np.asarray(sol.t) < 5.0
     cut = lambda a: np.where(half.reshape((-1,) + (1,) * (np.ndim(a) - 1)), np.asarray(a), np.nan)
-    failed = dataclasses.replace(sol, t=np.where(half, np.asarray(sol.t), np.inf),
-                                 **{k: cut(getattr(sol, k)) for k in ("theta", "u", "u_cmd", "nu", "eta", "theta_ref", "y_m", "theta_cmd_t")})
+    signals = ("theta", "u", "u_cmd", "nu", "eta", "theta_ref", "y_m", "theta_cmd_t")
+    failed = dataclasses.replace(sol, t=np.where(half, np.asarray(sol.t), np.inf), **{k: cut(getattr(sol, k)) for k in signals})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         fig = case_figure(failed, title="failed", reference=sc.controller.reference, mu=float(sc.controller.mu))
