@@ -179,6 +179,15 @@ def test_sensitivity_figure_holds_every_bar_and_interval():
     w, h = fig.get_size_inches()
     assert w / h < 2.5
     assert_legends_cover_no_data(fig)
+    labels = [x.get_text() for x in fig.legends[0].get_texts()]
+    assert "DGSM bound on ST" in labels and any("above the axis" in x for x in labels)
+    # Without DGSM (`--no-dgsm`: every bound None) neither marker nor its legend entry.
+    for m in r.metrics:
+        for e in r.indices[m].values():
+            e["st_bound"] = None
+    fig = sensitivity_figure(r)
+    assert not [x for ax in fig.axes for x in ax.lines if x.get_gid() in ("dgsm", "dgsm_above")]
+    assert not [x for x in fig.legends[0].get_texts() if "DGSM" in x.get_text()]
 
 
 def test_worst_case_title_has_units():

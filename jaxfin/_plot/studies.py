@@ -30,6 +30,7 @@ def sensitivity_figure(r: SensitivityResult) -> Figure:
         fig = Figure(figsize=(3.9 * ncols + 0.4, 2.9 * nrows + 0.7), constrained_layout=True)
         axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
         pos = np.arange(len(r.names))
+        n_inside = n_above = 0
         for ax, name in zip(axes, r.metrics):
             e = [r.indices[name][n] for n in r.names]
             shown = [0.0, 1.0]
@@ -46,6 +47,7 @@ def sensitivity_figure(r: SensitivityResult) -> Figure:
             b = _column(e, "st_bound")
             inside = np.isfinite(b) & (b <= y1 + pad)
             above = np.isfinite(b) & ~inside
+            n_inside, n_above = n_inside + int(inside.sum()), n_above + int(above.sum())
             if inside.any():
                 ax.plot(pos[inside] + 0.2, b[inside], "D", ms=6, mfc="white", mec="k", mew=1.3, ls="none",
                         label="DGSM bound on ST", gid="dgsm")
@@ -64,10 +66,13 @@ def sensitivity_figure(r: SensitivityResult) -> Figure:
             Patch(color="C0", label="S1 (first order)"),
             Patch(color="C1", label="ST (total)"),
             Line2D([], [], color="k", lw=1.0, label="95 % bootstrap CI"),
-            Line2D([], [], marker="D", ms=6, mfc="white", mec="k", mew=1.3, ls="none", label="DGSM bound on ST"),
-            Line2D([], [], marker="^", ms=7, mfc="white", mec="k", mew=1.3, ls="none",
-                             label="DGSM bound above the axis (value)"),
         ]
+        if n_inside:  # the DGSM entries only where drawn (`--no-dgsm`: none)
+            handles.append(Line2D([], [], marker="D", ms=6, mfc="white", mec="k", mew=1.3, ls="none",
+                                  label="DGSM bound on ST"))
+        if n_above:
+            handles.append(Line2D([], [], marker="^", ms=7, mfc="white", mec="k", mew=1.3, ls="none",
+                                  label="DGSM bound above the axis (value)"))
         fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8)
         fig.suptitle(f"Sobol indices, N = {r.n_base} ({r.n_runs} runs)")
         return fig
