@@ -70,6 +70,8 @@ UNITS = {
     "theta_final_deg": "deg", "peak_voltage": "V", "final_voltage": "V", "ise_theta": "rad²·s", "iae_theta": "rad·s",
     "ise_ref": "rad²·s", "ise_y": "rad²/s", "iae_y": "rad", "ise_u": "V²·s", "time_saturated": "s",
 }
+# The same, with the SPR certificate's μ* and margin [1/s]: every metric a study or figure names.
+METRIC_UNITS = {**UNITS, "mu_star": "1/s", "spr_margin": "1/s"}
 
 
 def _trapz(f, t):

@@ -40,7 +40,7 @@ from ._distributions import Distribution, UncertainSpec, parse_uncertain
 from ._ensemble import run_points
 from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import sensitivity_figure
-from ._metrics import SCALAR_METRICS, UNITS
+from ._metrics import METRIC_UNITS, SCALAR_METRICS
 from ._scenario import Scenario
 from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
 from ._validate import check_int, did_you_mean
@@ -206,8 +206,6 @@ def fin_gradients(metrics: tuple[str, ...], run: Callable) -> dict:
 
 DEFAULT_METRICS = ("mu_star", "spr_margin", "settling_time", "peak_voltage", "ise_theta")
 METRIC_NAMES = (*SCALAR_METRICS, "mu_star", "spr_margin")
-# Their units (`jaxfin._metrics.UNITS`, and the SPR certificate's μ* and margin in 1/s).
-METRIC_UNITS = {**UNITS, "mu_star": "1/s", "spr_margin": "1/s"}
 
 
 def check_metrics(metrics) -> tuple[str, ...]:

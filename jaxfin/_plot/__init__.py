@@ -6,7 +6,7 @@ writes it. `case`: one run (the paper's Fig 2/3); `sweep`: envelope and histogra
 `tune`: the tuning history; `compare`: laws side by side; `studies`: sensitivity and
 worst-case bars. `run` is the one drawing of a run's command, θ, u, u_cmd and ±u_max that
 `case` and `compare` share; `labels` prints numbers with their units (the registry's for
-parameters, `labels.METRIC_UNITS` for metrics).
+parameters, `jaxfin._metrics.METRIC_UNITS` for metrics).
 """
 
 from .style import STYLE as STYLE

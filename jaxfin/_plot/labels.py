@@ -1,7 +1,7 @@
 """Numbers with units, as the figures print them in titles, legends and tick labels.
 
 A parameter's unit is its declaration's (`jaxfin._params`, the registry); a metric's is
-`METRIC_UNITS` below (the units of `jaxfin.Metrics` and of the SPR certificate). Values of
+`jaxfin._metrics.METRIC_UNITS` (the units of `jaxfin.Metrics` and of the SPR certificate). Values of
 the simple SI units get an SI prefix (`E_b = 59.5 GPa`, `h_p = 127 µm`); compound units
 (`kg/m³`, `N·m/rad`) are printed as they are, with the number in `%.3g`.
 """
@@ -10,18 +10,9 @@ from __future__ import annotations
 
 import math
 
+from .._metrics import METRIC_UNITS
 from .._params import BY_PATH, UNCERTAIN
 
-# The units of the scalar metrics (`jaxfin.Metrics`' docstring) and of the certificate's
-# μ* and SPR margin [1/s]; "deg" prints as °, "%" after the number, "-" as nothing.
-METRIC_UNITS: dict[str, str] = {
-    "settling_time": "s", "settled": "-", "rise_time": "s", "overshoot": "%",
-    "theta_6s_deg": "deg", "theta_final_deg": "deg",
-    "peak_voltage": "V", "final_voltage": "V",
-    "ise_theta": "rad²·s", "iae_theta": "rad·s", "ise_ref": "rad²·s",
-    "ise_y": "rad²/s", "iae_y": "rad", "ise_u": "V²·s",
-    "time_saturated": "s", "mu_star": "1/s", "spr_margin": "1/s",
-}
 
 # The units that take an SI prefix; the prefixes, by power of 1000.
 _PREFIXABLE = ("Pa", "m", "V", "s", "N·m", "m/V")
@@ -73,5 +64,5 @@ def metric_text(name: str, value: float, digits: int = 3) -> str:
 
 def metric_label(name: str) -> str:
     """An axis label: `"peak_voltage [V]"` (`"[-]"` for a dimensionless metric)."""
-    unit = METRIC_UNITS.get(name, "-")
+    unit = METRIC_UNITS.get(name) or "-"
     return f"{name} [{'°' if unit == 'deg' else unit}]"
