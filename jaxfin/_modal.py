@@ -14,6 +14,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._aero import AeroPoint
 from ._beam import FEModel
+from ._state_space import StateSpace
 from ._validate import is_tracer, warn
 
 _Modes = Float[Array, " 2n"]
@@ -62,6 +63,48 @@ class ModalModel(eqx.Module):
     @property
     def stable(self) -> Bool[Array, ""]:
         return jnp.all(self.omega_sq > 0)
+
+    @property
+    def frequency_hz(self) -> _Modes:
+        """Natural frequencies f_i = ω_i/2π [Hz]."""
+        return self.omega / (2.0 * jnp.pi)
+
+    def state_space(self, mu) -> StateSpace:
+        """The plant of eq (19) as a linear system (docs/model.md §11), x = (η, η̇) ∈ R^{4n}:
+
+            ẋ = [[0, I], [−Ω², −2ZΩ]] x + [[0, 0], [b₁, b_a]] (u, m_a),
+            (θ, θ̇, y, w_tip) = [[C₀, 0], [0, C₀], [μC₀, C₀], [L·C₀, 0]] x,   D = 0,
+
+        with Ω² = diag(ω_i²), 2ZΩ = diag(2ζ_iω_i), y = θ̇ + μθ the SPR output of eq (26) and
+        w_tip = L·θ the tip displacement w_{n+1} (eq 13). The second input m_a [N·m] is the
+        aerodynamic moment beyond the stiffness p_a·θ already in K_m: the simulated plant gets
+        m_a = m_a0 (d = b_a·m_a0, eq 18). Jittable and differentiable in every field and in `mu`
+        [1/s]. A non-positive ω_i² (an aerodynamically unstable plant) is kept as it is: A then
+        has an eigenvalue with a non-negative real part.
+
+        **Returns:** a `StateSpace` with inputs (`u` [V], `m_a` [N·m]) and outputs (`theta`
+        [rad], `theta_dot` [rad/s], `y` [rad/s], `w_tip` [m]).
+        """
+        mu = jnp.asarray(mu, dtype=jnp.float64)
+        n = self.omega_sq.shape[0]
+        zero, eye = jnp.zeros((n, n)), jnp.eye(n)
+        A = jnp.block([[zero, eye], [-jnp.diag(self.omega_sq), -jnp.diag(self.damping)]])
+        B = jnp.concatenate([jnp.zeros((n, 2)), jnp.stack([self.b1, self.ba], axis=1)], axis=0)
+        z = jnp.zeros(n)
+        # w_{n+1} = e*ᵀ V η (the tip displacement row of V; c₀ = that row / L).
+        w_row = self.V[self.V.shape[0] - 2]
+        C = jnp.stack([
+            jnp.concatenate([self.c0, z]),
+            jnp.concatenate([z, self.c0]),
+            jnp.concatenate([mu * self.c0, self.c0]),
+            jnp.concatenate([w_row, z]),
+        ])
+        return StateSpace(
+            A=A, B=B, C=C, D=jnp.zeros((4, 2)),
+            states=tuple(f"eta{i + 1}" for i in range(n)) + tuple(f"eta_dot{i + 1}" for i in range(n)),
+            inputs=("u", "m_a"), outputs=("theta", "theta_dot", "y", "w_tip"),
+            input_units=("V", "N*m"), output_units=("rad", "rad/s", "rad/s", "m"),
+        )
 
 
 def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
