@@ -53,10 +53,10 @@ class StateSpace(eqx.Module):
             for n in names:
                 if n not in have:
                     raise ValueError(f"StateSpace has no {kind} {n!r}: valid: {', '.join(have)}")
-        io = [self.outputs.index(n) for n in outputs]
-        ii = [self.inputs.index(n) for n in inputs]
-        return StateSpace(
-            A=self.A, B=self.B[:, ii], C=self.C[io, :], D=self.D[io][:, ii], states=self.states, inputs=inputs,
+        io = np.array([self.outputs.index(n) for n in outputs])
+        ii = np.array([self.inputs.index(n) for n in inputs])
+        return StateSpace(  # `...`: a batched system (leading sample axes) selects the same way
+            A=self.A, B=self.B[..., ii], C=self.C[..., io, :], D=self.D[..., io, :][..., ii], states=self.states, inputs=inputs,
             outputs=outputs, input_units=tuple(self.input_units[i] for i in ii),
             output_units=tuple(self.output_units[i] for i in io),
         )
