@@ -21,6 +21,7 @@ from ._modal import (
     modal_model as modal_model,
     spr_certificate as spr_certificate,
 )
+from ._state_space import StateSpace as StateSpace
 from ._scenario import Scenario as Scenario, SimulationOptions as SimulationOptions, simulate as simulate
 from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxSolver
 from ._solver import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4
@@ -42,5 +43,20 @@ from ._results import (
 )
 from ._sensitivity import SensitivityResult as SensitivityResult, sensitivity as sensitivity
 from ._worst_case import WorstCaseResult as WorstCaseResult, worst_case as worst_case
+from ._frequency import (
+    EnsembleResponse as EnsembleResponse,
+    FrozenLoop as FrozenLoop,
+    Margins as Margins,
+    ModeShapes as ModeShapes,
+    PlantResponse as PlantResponse,
+    ensemble_response as ensemble_response,
+    frequency_grid as frequency_grid,
+    frequency_response as frequency_response,
+    frozen_loop as frozen_loop,
+    mode_shapes as mode_shapes,
+    plant_response as plant_response,
+    stability_margins as stability_margins,
+    write_state_space as write_state_space,
+)
 
 from ._version import __version__ as __version__

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ._closed_loop import Solution
-from ._io import scenario_to_dict, write_json, write_npz, write_scenario_toml
+from ._io import scenario_to_dict, write_csv, write_json, write_npz, write_scenario_toml
 from ._io.scenario_file import _check_keys, _check_type
 from ._metrics import compute_metrics, metrics_to_dict
 from ._modal import SPRCertificate, warn_if_unsafe
@@ -73,11 +73,27 @@ def _certificate(cert: SPRCertificate) -> dict:
 # ------------------------------------------------------------------ simulate
 
 
-def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
-    """`jaxfin simulate`'s files: trajectory.npz, metrics.json, scenario.toml, trajectory.png
-    (`source`: the config it came from, None for the paper defaults)."""
+def trajectory_columns(sol: Solution) -> dict[str, np.ndarray]:
+    """The arrays of trajectory.npz as one column each (`nu` → nu1..nu3, `eta` → eta1..eta2n,
+    `eta_dot` → eta_dot1..), for trajectory.csv."""
+    cols = {}
+    for k in TRAJECTORY_KEYS:
+        a = np.asarray(getattr(sol, k))
+        if a.ndim == 1:
+            cols[k] = a
+        else:
+            cols |= {f"{k}{i + 1}": a[:, i] for i in range(a.shape[1])}
+    return cols
+
+
+def write_simulate(out: Path, run: CaseRun, *, source: str | None, csv: bool = False) -> None:
+    """`jaxfin simulate`'s files: trajectory.npz, metrics.json, scenario.toml, trajectory.png,
+    and with `csv` trajectory.csv (the same arrays, one column each) (`source`: the config it
+    came from, None for the paper defaults)."""
     sol, sc = run.solution, run.scenario
     write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
+    if csv:
+        write_csv(out / "trajectory.csv", trajectory_columns(sol))
     write_json(out / "metrics.json", {
         "metrics": run.metrics, "solver_ok": run.ok, "solver_result": str(sol.result), "num_steps": int(sol.num_steps),
         **_certificate(run.cert), "scenario": scenario_to_dict(sc),

@@ -16,6 +16,8 @@ def add_parser(sub):
     )
     add_config(p, required=False)
     add_horizon(p)
+    p.add_argument("--csv", action="store_true",
+                   help="also write trajectory.csv: the arrays of trajectory.npz, one column each (nu1..nu3, eta1.., eta_dot1..)")
     add_out(p, "simulate")
     return p
 
@@ -32,7 +34,7 @@ def run(args) -> int:
     r = run_case(sc)
     if not r.ok:  # the failure first: nothing below is a result
         print(f"jaxfin simulate: the solver failed: {r.failure()}; the files in {out} record the failed run")
-    write_simulate(out, r, source=args.config)
+    write_simulate(out, r, source=args.config, csv=args.csv)
     if not r.ok:
         print(f"wrote {out}")
         return 1
