@@ -34,7 +34,7 @@ SHORT = {
     "simulate": ["--T", T_SHORT],
     "compare": ["--T", T_SHORT],
     "reproduce": [],
-    "modal": [],
+    "modal": ["--T", T_SHORT],  # the horizon of --loop's run
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
     "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
@@ -97,6 +97,12 @@ def check_files(out: Path, command: str):
         assert stat.S_IMODE(p.stat().st_mode) == 0o644, (p.name, oct(p.stat().st_mode))
         if p.suffix == ".json":
             strict_json(p)
+    if (out / "trajectory.csv").exists():  # simulate --csv: the NPZ's arrays, one column each
+        rows = list(csv.DictReader((out / "trajectory.csv").open()))
+        npz = np.load(out / "trajectory.npz")
+        assert nan_equal([float(r["theta"]) for r in rows], npz["theta"])
+        assert nan_equal([float(r["nu1"]) for r in rows], npz["nu"][:, 0])
+        assert nan_equal([float(r[f"eta_dot{npz['eta'].shape[1]}"]) for r in rows], npz["eta_dot"][:, -1])
     assert strict_json(out / JOB_MARKER)["command"] == command
 
 
@@ -282,3 +288,5 @@ def test_readme_command_runs(c, tmp_path, capsys):
     if argv[0] != "modal":
         check_files(out, argv[0])
         check_load_round_trip(out, argv)
+    elif "--out" in argv:  # modal --bode/--shapes/--mat: its files (no jaxfin.load kind)
+        check_files(out, "modal")

@@ -126,6 +126,9 @@ def test_state_space_jits_and_differentiates(paper):
     assert float(jax.jit(gain)(m, MU, w0)) == pytest.approx(float(gain(m, MU, w0)), rel=1e-13)
 
 
+# The README's `jaxfin modal --config examples/sweep_paper.toml --bode --n-samples 24` runs the same
+# 24-sample ensemble in the "single" group of tests/test_examples.py: one worker, shared programs.
+@pytest.mark.xdist_group("single")
 def test_spr_shading_agrees_with_certificate_on_both_sides_of_mu_star():
     sc, spec = load_sweep_config(ROOT / "examples" / "sweep_paper.toml")
     nominal, ens = jaxfin.ensemble_response(sc, spec, n_samples=24, seed=0)
