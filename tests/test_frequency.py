@@ -283,6 +283,20 @@ def test_bad_modal_flags_are_one_line_errors(capsys):
     assert "give three numbers" in capsys.readouterr().err
 
 
+def test_bad_inputs_name_the_value(paper):
+    sc, m = paper
+    with pytest.raises(ValueError, match=r"nu_hat has shape \(2,\): must be \(3,\)"):
+        jaxfin.frozen_loop(m, sc.controller, [1.0, 2.0])
+    with pytest.raises(ValueError, match=r"w_min = 10, w_max = 1 rad/s are invalid"):
+        jaxfin.frequency_grid(m, w_min=10.0, w_max=1.0)
+    with pytest.raises(ValueError, match=r"no output 'phi': valid: theta, theta_dot, y, w_tip"):
+        m.state_space(MU).select("phi", "u")
+    with pytest.raises(ValueError, match=r"needs a SISO loop, got 4 outputs x 2 inputs"):
+        jaxfin.stability_margins(m.state_space(MU))
+    with pytest.raises(ValueError, match=r"n_samples = 0 is invalid: must be an integer >= 1"):
+        jaxfin.ensemble_response(sc, None, n_samples=0)
+
+
 def test_magnitude_phase_unwraps():
     w = np.logspace(-1, 3, 400)
     G = 1.0 / (1j * w + 1.0) ** 3  # phase from 0 to −270°: unwrapped, not folded to ±180

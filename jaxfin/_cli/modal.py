@@ -32,6 +32,18 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _nonneg_int(text: str) -> int:
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid: must be an integer >= 0")
+    return v
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "modal",
@@ -51,7 +63,7 @@ def add_parser(sub):
     p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
                    help="with --bode and a sweep file: bands over the first N samples of its [uncertain] table "
                    "(the samples `jaxfin sweep` draws with the same --seed)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="the sweep's seed for --n-samples (default 0)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="the sweep's seed for --n-samples (default 0)")
     p.add_argument("--loop", action="store_true",
                    help="gain and phase margins of the loop with the controller's gains frozen at the end of a run "
                    "(or at --nu); a linear diagnostic of a nonlinear adaptive loop")
