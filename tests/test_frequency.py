@@ -175,6 +175,7 @@ def _siso(A, B, C):
                              outputs=("v",), input_units=("V",), output_units=("V",))
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # python-control's polynomials
 def test_margins_match_python_control(paper):
     sc, m = paper
     # A loop with finite margins: 20/((s+1)(s+2)(s+3)).
@@ -271,6 +272,9 @@ def test_modal_json_reports_hz_and_spr_terms(paper, tmp_path, capsys):
     assert 90.0 < written["loop"]["phase_margin_deg"] < 91.0
     ss = np.load(out / "state_space.npz")
     assert np.array_equal(ss["A"], np.asarray(m.state_space(MU).A))
+    loop = np.load(out / "loop_state_space.npz")  # k·(μC₀, C₀) with k = ν̂₁ = 2000
+    np.testing.assert_allclose(loop["C"][0], 2000.0 * ss["C"][2], rtol=1e-15)
+    assert (out / "loop.png").stat().st_size > 0
 
 
 def test_bad_modal_flags_are_one_line_errors(capsys):

@@ -107,7 +107,8 @@ def _modal_data(sc, modal, cert) -> dict:
     }
 
 
-def _loop(args, sc, modal) -> dict:
+def _loop(args, sc, modal):
+    """(the `loop` record of modal.json, the `FrozenLoop`, its `Margins`)."""
     import numpy as np
 
     from .._frequency import frozen_loop
@@ -127,18 +128,19 @@ def _loop(args, sc, modal) -> dict:
             "gain_margin_db": 20 * np.log10(m.gm) if np.isfinite(m.gm) else m.gm, "phase_margin_deg": m.pm,
             "phase_crossover_rad_s": m.wcg, "gain_crossover_rad_s": m.wcp,
             "caveat": "the adaptive loop is nonlinear and time-varying: these are the margins of the linear loop "
-            "with the gains frozen, not a guarantee for the adaptive one"}
+            "with the gains frozen, not a guarantee for the adaptive one"}, fl, m
 
 
-def _write(args, out, sc, modal, cert, data) -> list[str]:
-    """The files of --bode/--shapes/--mat; returns their names."""
+def _write(args, out, sc, modal, cert, data, loop) -> list[str]:
+    """The files of --bode/--shapes/--mat/--loop (`loop`: (FrozenLoop, Margins) or None);
+    returns their names."""
     import jax.numpy as jnp
     import numpy as np
 
-    from .._frequency import (ensemble_response, frequency_grid, magnitude_phase, mode_shapes, plant_response,
-                              write_state_space)
+    from .._frequency import (ensemble_response, frequency_grid, frequency_response, magnitude_phase, mode_shapes,
+                              plant_response, write_state_space)
     from .._io import write_csv, write_json, write_npz
-    from .._plot.frequency import plot_bode, plot_mode_shapes, plot_spr
+    from .._plot.frequency import plot_bode, plot_loop, plot_mode_shapes, plot_spr
     from .._sweep.api import load_sweep_config
 
     written = []
@@ -183,6 +185,13 @@ def _write(args, out, sc, modal, cert, data) -> list[str]:
                                            ("x", "w", "tip_rotation", "fin_angle", "frequency_hz")})
         plot_mode_shapes(out / "mode_shapes.png", shapes, title=f"jaxfin modal --shapes: {src}")
         written += ["mode_shapes.png", "mode_shapes.npz"]
+    if loop is not None:
+        fl, m = loop
+        w = frequency_grid(modal)
+        write_state_space(out / "loop_state_space.npz", fl.loop)
+        plot_loop(out / "loop.png", w, np.asarray(frequency_response(fl.loop, w))[:, 0, 0], m,
+                  title=f"jaxfin modal --loop: {src}")
+        written += ["loop.png", "loop_state_space.npz"]
     write_json(out / "modal.json", data)
     return ["modal.json", *written]
 
@@ -204,12 +213,13 @@ def run(args) -> int:
     cert = sc.spr()
     warn_if_unsafe(cert)  # legal but dangerous: a warning with numbers, then the table
     data = _modal_data(sc, modal, cert)
+    loop = None
     if args.loop:
-        data["loop"] = _loop(args, sc, modal)
+        data["loop"], *loop = _loop(args, sc, modal)
     written = []
-    if args.bode or args.shapes or args.mat or args.out:
+    if args.bode or args.shapes or args.mat or args.out:  # with --loop: loop.png too
         out = prepare_out_dir(Path(args.out or DEFAULT_OUT), command="modal", config=args.config, force=args.force)
-        written = _write(args, out, sc, modal, cert, data)
+        written = _write(args, out, sc, modal, cert, data, loop)
     if args.json:
         print(json.dumps(to_jsonable(data), indent=2))
         return 0

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from .._frequency import EnsembleResponse, ModeShapes, PlantResponse, magnitude_phase
+from .._frequency import EnsembleResponse, Margins, ModeShapes, PlantResponse, magnitude_phase
 from .._io import write_figure
 from .style import STYLE
 
@@ -197,6 +197,50 @@ def mode_shapes_figure(shapes: ModeShapes, *, n_modes: int = 4, title: str = "")
     if title:
         fig.suptitle(title)
     return fig
+
+
+def loop_figure(w, L, margins: Margins, *, title: str = "") -> Figure:
+    """|L(jω)| [-] and ∠L(jω) [deg] of the frozen-controller loop (`jaxfin.frozen_loop`) with
+    the gain crossover, the −180° line and the margins (python-control's `margin`)."""
+    w = np.asarray(w)
+    mag, ph = magnitude_phase(L)
+    fig = Figure(figsize=(9.0, 5.8), layout="constrained")
+    ax_m, ax_p = fig.subplots(2, 1, sharex=True)
+    ax_m.loglog(w, mag, color="C0", lw=1.3)
+    ax_m.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax_p.semilogx(w, ph, color="C0", lw=1.3)
+    ax_p.axhline(-180.0, color="C3", lw=0.8, ls="--")
+    handles = [Line2D([], [], color="C0", lw=1.3, label="L(jω) = k·G_y(jω)·A(jω)"),
+               Line2D([], [], color="k", lw=0.8, ls="--", label="|L| = 1"),
+               Line2D([], [], color="C3", lw=0.8, ls="--", label="∠L = −180°")]
+    if np.isfinite(margins.wcp):
+        for ax in (ax_m, ax_p):
+            ax.axvline(margins.wcp, color="C2", lw=1.0, ls=":")
+        handles.append(Line2D([], [], color="C2", lw=1.0, ls=":", label=f"gain crossover {margins.wcp:.4g} rad/s: "
+                              f"phase margin {margins.pm:.3g}°"))
+    if np.isfinite(margins.wcg):
+        for ax in (ax_m, ax_p):
+            ax.axvline(margins.wcg, color="C1", lw=1.0, ls=":")
+        handles.append(Line2D([], [], color="C1", lw=1.0, ls=":", label=f"phase crossover {margins.wcg:.4g} rad/s: "
+                              f"gain margin {margins.gm:.3g}"))
+    ax_m.set_ylabel("|L(jω)| [-]")
+    ax_p.set_ylabel("∠L(jω) [deg]")
+    ax_p.set_xlabel("ω [rad/s]")
+    ax_p.yaxis.set_major_locator(mpl.ticker.MultipleLocator(90))
+    gm = "∞" if np.isinf(margins.gm) else f"{margins.gm:.3g}"
+    ax_m.set_title(f"Loop of the frozen controller: gain margin {gm}, phase margin {margins.pm:.3g}° "
+                   "(a linear diagnostic: the adaptive loop is nonlinear)")
+    _hz_axis(ax_m)
+    _outside_legend(fig, handles, ncol=2)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def plot_loop(path, w, L, margins: Margins, *, title: str = "") -> None:
+    """`loop_figure` written as PNG to `path`, in the house style."""
+    with mpl.rc_context(STYLE):
+        write_figure(path, loop_figure(w, L, margins, title=title))
 
 
 def plot_bode(path, nominal: PlantResponse, ensemble: EnsembleResponse | None = None, *, title: str = "") -> None:
