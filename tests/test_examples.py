@@ -34,7 +34,7 @@ SHORT = {
     "simulate": ["--T", T_SHORT],
     "compare": ["--T", T_SHORT],
     "reproduce": [],
-    "modal": ["--T", T_SHORT],  # the horizon of --loop's run
+    "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
     "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
@@ -55,8 +55,8 @@ def short_form(argv: list[str], out: Path) -> list[str]:
         argv[i + 1] = str(out)
     elif argv[0] not in ("modal",):
         argv += ["--out", str(out)]
-    if argv[0] == "reproduce":
-        argv += ["--T", T_SHORT]
+    if argv[0] == "reproduce" or (argv[0] == "modal" and "--loop" in argv and "--nu" not in argv):
+        argv += ["--T", T_SHORT]  # modal: the horizon of --loop's run
     return argv + SHORT[argv[0]]
 
 

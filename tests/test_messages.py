@@ -196,3 +196,11 @@ def test_readme_and_examples_write_under_jaxfin_out():
     assert len(outs) >= 20
     assert all(o.startswith(("jaxfin-out/", "/shared/jaxfin-out/")) for o in outs), sorted(set(outs))
     assert "jaxfin-out/" in (ROOT / ".gitignore").read_text().split()
+
+
+def test_modal_refuses_a_horizon_it_would_not_use(capsys):
+    """`modal --T` is the horizon of `--loop`'s run; without a run to use it, it is refused
+    (was: silently ignored)."""
+    for argv in (["modal", "--T", "1"], ["modal", "--bode", "--T", "1"], ["modal", "--loop", "--nu", "1,2,3", "--T", "1"]):
+        rc, _, err = run(argv, capsys)
+        assert rc == 2 and "--T 1 is the horizon of --loop's run" in err, (argv, err)

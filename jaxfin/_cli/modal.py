@@ -207,6 +207,9 @@ def run(args) -> int:
         raise ValueError("--n-samples needs --bode and a sweep file (--config with an [uncertain] table)")
     if args.nu is not None and not args.loop:
         raise ValueError("--nu is the gains of --loop: add --loop")
+    if args.T is not None and (not args.loop or args.nu is not None):
+        raise ValueError(f"--T {args.T:g} is the horizon of --loop's run (the gains at its end): "
+                         "add --loop, or drop --T (--nu gives the gains without a run)")
     sc = read_scenario_part(args.config)  # any file kind: its scenario part
     modal = sc.modal()
     cert = sc.spr()
