@@ -17,6 +17,7 @@ from ._control import CGTController, ControlSignals
 from ._schedule import check_schedule, piecewise_linear
 from ._modal import ModalModel
 from ._small import msum
+from ._solver.base import outcome_word
 from ._validate import as_float
 
 
@@ -52,6 +53,14 @@ class Maneuver(eqx.Module):
         """(Δm_a0(t) [N·m], Δp_a(t) [N·m/rad]) relative to the nominal α₀ [deg]."""
         now, nom = poly(self.alpha(t)), poly(alpha_nominal_deg)
         return now.m_a0 - nom.m_a0, now.p_a - nom.p_a
+
+
+# The divergence bound (`ClosedLoop.diverged`): far outside anything the model describes or a
+# run of the paper's design reaches (|θ| ≲ 0.2 rad, |u| ≲ 2.5 kV), so a run that crosses it
+# has blown up. An unstable loop grows exponentially (or faster, as ν̂ feeds back), so the
+# crossing time is within a few growth times of the onset that the solver resolved.
+THETA_DIVERGED = 1.0  # |θ| [rad] (57°; the small-angle model of eq (13) is meaningless beyond)
+U_DIVERGED = 1e6  # |u_cmd| [V] (the law's voltage before saturation; 400× the paper's peak)
 
 
 class ClosedLoop(eqx.Module):
@@ -120,6 +129,14 @@ class ClosedLoop(eqx.Module):
         theta, theta_dot = self.measure(y)
         return self.controller(t, theta, theta_dot, self.split(y)[2])
 
+    def diverged(self, t, y):
+        """Whether the state y at t is beyond the divergence bound: |θ| > `THETA_DIVERGED`
+        (1 rad) or |u_cmd| > `U_DIVERGED` (1e6 V), or not finite. The solver stops there with
+        the outcome "diverged" (`jaxfin._solver.outcome_word`): the model blew up."""
+        theta, _ = self.measure(y)
+        u_cmd = self.signals(t, y).u_cmd
+        return ~(jnp.abs(theta) <= THETA_DIVERGED) | ~(jnp.abs(u_cmd) <= U_DIVERGED)
+
     def aero_force(self, t, theta):
         """Scalar aerodynamic moment change Δm_a(t, θ) [N·m] of a maneuver (0 without one).
 
@@ -176,7 +193,11 @@ class Solution(eqx.Module):
     - `eta`, `eta_dot` (n_t, 2n): modal coordinates.
     - `theta_cmd` [rad]: the command (its final value for a schedule); `theta_ref` (n_t,): the reference angle trajectory
       (C_m x_m/μ-scaled in the "paper" reading, C_m x_m in the "angle" reading).
-    - `result`: the solver outcome (`diffrax.RESULTS`); `num_steps`, `num_rejected`.
+    - `result`: the solver outcome (`diffrax.RESULTS`; its word: `outcome`); `num_steps`,
+      `num_rejected` (accepted and rejected steps).
+    - `t_stop` [s], `y_stop` (n_state,): where the integration ended, T on success; for a run
+      that diverged, the first state beyond the bound (`ClosedLoop.diverged`). Save times
+      after `t_stop` hold inf.
     """
 
     t: Float[Array, " n_t"]
@@ -198,10 +219,22 @@ class Solution(eqx.Module):
     u_max: Float[Array, ""] = None
     theta_cmd_t: Float[Array, " n_t"] = None
     alpha_deg: Float[Array, " n_t"] = None
+    t_stop: Float[Array, ""] = None
+    y_stop: Float[Array, " n_state"] = None
 
     @property
     def ok(self):
         return self.result == diffrax.RESULTS.successful
+
+    @property
+    def diverged(self):
+        """Whether the closed loop diverged (a signal crossed the bound at `t_stop`)."""
+        return self.result == diffrax.RESULTS.event_occurred
+
+    @property
+    def outcome(self) -> str:
+        """The outcome's word: "ok", "diverged", "step_size_collapsed", "max_steps_reached", …"""
+        return outcome_word(self.result)
 
     @property
     def theta_atan(self):
@@ -209,7 +242,7 @@ class Solution(eqx.Module):
         return jnp.arctan(self.theta)
 
 
-def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_rejected) -> Solution:
+def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_rejected, t_stop=None, y_stop=None) -> Solution:
     eta, eta_dot, z = closed_loop.split(ys)
     sig = jax.vmap(closed_loop.signals)(ts, ys)
     theta, theta_dot = closed_loop.measure(ys)
@@ -240,4 +273,6 @@ def make_solution(closed_loop: ClosedLoop, ts, ys, result, num_steps, num_reject
         u_max=ctrl.u_max,
         theta_cmd_t=sig.theta_cmd,
         alpha_deg=alpha,
+        t_stop=t_stop,
+        y_stop=y_stop,
     )

@@ -34,6 +34,7 @@ from ._closed_loop import ClosedLoop
 from ._metrics import Metrics, compute_metrics
 from ._scenario import Scenario, simulate
 from ._solver import AbstractObserver
+from ._solver.base import outcome_word
 from ._solver.rodas4 import _msum
 from ._solver.rosenbrock import points_per_step
 
@@ -289,7 +290,8 @@ class OnlineResult(eqx.Module):
     """`simulate_metrics`' output.
 
     **Fields:** `metrics` (`Metrics`), `t` (n_traj,) [s], `theta` [rad] and `u` [V] on it,
-    `result` (`diffrax.RESULTS`), `num_steps`, `num_rejected`.
+    `result` (`diffrax.RESULTS`; its word: `outcome`), `num_steps`, `num_rejected`, and
+    `t_stop` [s], `y_stop` where the integration ended (see `Solution`).
     """
 
     metrics: Metrics
@@ -299,10 +301,20 @@ class OnlineResult(eqx.Module):
     result: object
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
+    t_stop: Float[Array, ""] = None
+    y_stop: Float[Array, " n_state"] = None
 
     @property
     def ok(self):
         return self.result == diffrax.RESULTS.successful
+
+    @property
+    def diverged(self):
+        return self.result == diffrax.RESULTS.event_occurred
+
+    @property
+    def outcome(self) -> str:
+        return outcome_word(self.result)
 
 
 def forward_mode(scenario: Scenario) -> Scenario:
@@ -334,13 +346,15 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
             result=sol.result,
             num_steps=sol.num_steps,
             num_rejected=sol.num_rejected,
+            t_stop=sol.t_stop,
+            y_stop=sol.y_stop,
         )
     cl = scenario.closed_loop(plant)
     per_step = points_per_step(solver.h_max, ts_c)
     obs = MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c), per_step=per_step)
     rtol, atol = opts.tolerances
     y0 = cl.init()
-    st, result, n_acc, n_rej = solver.observe(cl, y0, 0.0, T, obs, rtol=rtol, atol=atol, max_steps=opts.max_steps)
+    st, result, n_acc, n_rej, t_stop, y_stop = solver.observe(cl, y0, 0.0, T, obs, rtol=rtol, atol=atol, max_steps=opts.max_steps)
     done = result == diffrax.RESULTS.successful
     m = obs.metrics(st, st.theta_c[-1], done)
 
@@ -352,4 +366,6 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
         result=result,
         num_steps=n_acc,
         num_rejected=n_rej,
+        t_stop=t_stop,
+        y_stop=y_stop,
     )

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ._closed_loop import Solution
+from ._closed_loop import THETA_DIVERGED, U_DIVERGED, Solution
 from ._io import scenario_to_dict, write_json, write_npz, write_scenario_toml
 from ._io.scenario_file import _check_keys, _check_type
 from ._metrics import compute_metrics, metrics_to_dict
@@ -25,6 +25,7 @@ from ._online import forward_mode
 from ._plot.case import plot_case
 from ._plot.compare import plot_compare
 from ._scenario import Scenario, simulate
+from ._solver.loop import H_FLOOR
 
 TRAJECTORY_KEYS = ("t", "theta", "theta_dot", "u", "nu", "eta", "eta_dot", "x_m", "y_m", "y_tilde", "theta_ref")
 
@@ -48,9 +49,47 @@ class CaseRun:
     def ok(self) -> bool:
         return bool(self.solution.ok)
 
+    @property
+    def diverged(self) -> bool:
+        return bool(self.solution.diverged)
+
     def failure(self) -> str:
-        """The solver's result code and step count, in words."""
-        return f"{self.solution.result} after {int(self.solution.num_steps)} steps"
+        """Why the run did not reach T, in words (`outcome_message`)."""
+        return outcome_message(self.solution, self.scenario)
+
+
+def outcome_message(sol, sc: Scenario) -> str:
+    """One run's outcome in words: where it stopped, why, and what to do; every message counts
+    the accepted and the rejected steps, and only a used-up budget advises raising max_steps.
+
+    `sol`: a `Solution` or `OnlineResult` of `sc`."""
+    word, T = sol.outcome, float(sc.options.T)
+    n_acc, n_rej = int(sol.num_steps), int(sol.num_rejected)
+    steps = f"{n_acc} accepted and {n_rej} rejected steps"
+    t = math.nan if sol.t_stop is None else float(sol.t_stop)
+    if word == "ok":
+        return f"reached T = {T:g} s after {steps}"
+    if word == "diverged":
+        cl = sc.closed_loop()
+        theta = float(cl.measure(sol.y_stop)[0])
+        u_cmd = float(cl.signals(sol.t_stop, sol.y_stop).u_cmd)
+        if not abs(u_cmd) <= U_DIVERGED:
+            signal = f"|u_cmd| = {abs(u_cmd):.3g} V > {U_DIVERGED:g} V"
+        else:
+            signal = f"|θ| = {abs(theta):.3g} rad > {THETA_DIVERGED:g} rad"
+        return (f"the closed loop diverged at t = {t:.6g} s of T = {T:g} s: {signal} (the divergence bound), after "
+                f"{steps}. The loop is unstable; this is not a solver failure")
+    if word == "step_size_collapsed":
+        return (f"the step size collapsed at t = {t:.6g} s of T = {T:g} s after {steps}: no step above "
+                f"{H_FLOOR * T:.2g} s met the tolerances, so a larger max_steps would not help; look for a "
+                f"discontinuity or a very fast mode there, or cross-check with solver = \"kvaerno5\"")
+    if word == "max_steps_reached":
+        budget = int(sc.options.max_steps)
+        advice = ("raise [simulation] max_steps" if n_rej <= n_acc else
+                  "most attempts were rejected, so a larger max_steps is unlikely to help; look for a discontinuity "
+                  "or a very fast mode there")
+        return f"the step budget max_steps = {budget} was used up at t = {t:.6g} s of T = {T:g} s ({steps}); {advice}"
+    return f"the solver failed ({word}: {sol.result}) at t = {t:.6g} s of T = {T:g} s after {steps}"
 
 
 def run_case(sc: Scenario, *, warn: bool = True) -> CaseRun:
@@ -79,13 +118,15 @@ def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
     sol, sc = run.solution, run.scenario
     write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
     write_json(out / "metrics.json", {
-        "metrics": run.metrics, "solver_ok": run.ok, "solver_result": str(sol.result), "num_steps": int(sol.num_steps),
+        "metrics": run.metrics, "solver_ok": run.ok, "solver_result": sol.outcome, "num_steps": int(sol.num_steps),
+        "num_rejected": int(sol.num_rejected), "t_stop": float(sol.t_stop),
         **_certificate(run.cert), "scenario": scenario_to_dict(sc),
     })
     write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"
                         f"The scenario simulated by `jaxfin simulate` from {source or 'the paper defaults'}.")
-    plot_case(sol, out / "trajectory.png", title=f"jaxfin simulate: {source or 'paper case'}"
-              + ("" if run.ok else " (SOLVER FAILED)"), reference=sc.controller.reference, mu=float(sc.controller.mu))
+    status = "" if run.ok else (" (DIVERGED)" if run.diverged else " (SOLVER FAILED)")
+    plot_case(sol, out / "trajectory.png", title=f"jaxfin simulate: {source or 'paper case'}{status}",
+              reference=sc.controller.reference, mu=float(sc.controller.mu))
 
 
 # ------------------------------------------------------------------ reproduce

@@ -120,4 +120,4 @@ def simulate(scenario: Scenario) -> Solution:
     ts = opts.ts
     rtol, atol = opts.tolerances
     raw = opts.solver.solve(cl, cl.init(), ts, rtol=rtol, atol=atol, max_steps=opts.max_steps)
-    return make_solution(cl, jnp.asarray(ts), raw.ys, raw.result, raw.num_steps, raw.num_rejected)
+    return make_solution(cl, jnp.asarray(ts), raw.ys, raw.result, raw.num_steps, raw.num_rejected, raw.t_stop, raw.y_stop)

@@ -34,15 +34,15 @@ def run(args) -> int:
     runs = {name: run_case(v, warn=False) for name, v in variants(sc, params).items()}
     failed = [name for name, r in runs.items() if not r.ok]
     if failed:  # the failure first
-        print(f"jaxfin compare: the solver failed for {len(failed)} of {len(runs)} laws: "
-              + "; ".join(f"{n}: {runs[n].solution.result}" for n in failed))
+        print(f"jaxfin compare: {len(failed)} of {len(runs)} laws did not reach T: "
+              + "; ".join(f"{n}: {runs[n].failure()}" for n in failed))
     write_compare(out, runs, sc, params, title=f"jaxfin compare: {args.config}")
     rows = []
     for name, r in runs.items():
         m, nu = r.metrics, np.asarray(r.solution.nu)
         rows.append([
             name, f"{m['iae_theta']:.4f}", f"{m['peak_voltage']:.0f}", f"{m['time_saturated']:.2f}",
-            f"{np.max(np.abs(nu[:, 0])):.3g}", f"{np.max(np.abs(nu[:, 1:])):.3g}", "ok" if r.ok else str(r.solution.result),
+            f"{np.max(np.abs(nu[:, 0])):.3g}", f"{np.max(np.abs(nu[:, 1:])):.3g}", r.solution.outcome,
         ])
     print_table(rows, ["law", "IAE θ [rad·s]", "peak |u| [V]", "saturated [s]", "max|ν̂₁|", "max|ν̂₂,₃|", "solver"])
     print(f"wrote {out / 'compare.png'} and {out / 'compare.json'}")

@@ -36,7 +36,8 @@ def run(args) -> int:
         r, rec = reproduce_case(out, alpha, T=args.T)
         if not r.ok:
             status = 1
-            print(f"jaxfin reproduce: α = {alpha:+g}°: the solver failed: {r.failure()}")
+            what = "" if r.diverged else "the solver failed: "
+            print(f"jaxfin reproduce: α = {alpha:+g}°: {what}{r.failure()}")
         records.append(rec)
         m = r.metrics
         rows.append([

@@ -31,7 +31,8 @@ def run(args) -> int:
     out = out_dir(args, "simulate")
     r = run_case(sc)
     if not r.ok:  # the failure first: nothing below is a result
-        print(f"jaxfin simulate: the solver failed: {r.failure()}; the files in {out} record the failed run")
+        what = "" if r.diverged else "the solver failed: "
+        print(f"jaxfin simulate: {what}{r.failure()}; the files in {out} record the run up to there")
     write_simulate(out, r, source=args.config)
     if not r.ok:
         print(f"wrote {out}")

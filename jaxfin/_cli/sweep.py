@@ -126,6 +126,9 @@ def run(args) -> int:
         f"compilation included)" + (f"; {reused} finished chunk(s) reused" if reused else "")
         + (f"; {st.chunks_recomputed} corrupt/partial chunk(s) recomputed" if st.chunks_recomputed else "")
     )
+    if s["status_counts"]["diverged"]:
+        print(f"{s['status_counts']['diverged']} sample(s) DIVERGED (the closed loop blew up; not a solver failure): "
+              "status 'diverged' in samples.csv")
     if s["status_counts"]["solver_failed"] or s["status_counts"]["nonfinite"]:
         print("some solves FAILED: see the status column of samples.csv")
     print(f"wrote {args.out}/samples.csv, summary.json, envelope.png, histograms.png"

@@ -34,7 +34,9 @@ def plot_case(sol: Solution, path, *, title: str, n_modes_shown: int = 4, refere
     In the "paper" reading (`reference="paper"`, with `mu`) panel (a) shows y_m/μ, the angle
     the reference model's output asks for, and the θ target θ̇ + μθ = y_m, which is what θ
     actually follows (time constant 1/μ); in the "angle" reading the reference angle θ_m.
-    A failed solve's NaN panels are drawn empty, without console warnings."""
+    A failed solve's NaN panels are drawn empty, without console warnings. A run that diverged
+    (`Solution.diverged`) gets a vertical line "diverged at t = … s" in every panel, at
+    `t_stop`, over the full horizon [0, T]."""
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
         warnings.simplefilter("ignore", UserWarning)
@@ -87,5 +89,19 @@ def _plot_case(sol, path, *, title, n_modes_shown, reference, mu) -> None:
         ax.set_xlabel("time [s]")
         ax.set_title("(d) adaptive parameters")
         ax.legend(loc="best")
+        if sol.t_stop is not None and bool(np.asarray(sol.diverged)):
+            mark_divergence(axes.ravel(), float(sol.t_stop), float(t[-1]))
         fig.suptitle(title)
         write_figure(path, fig)
+
+
+DIVERGED_LABEL = "diverged at t = {:.4g} s"
+
+
+def mark_divergence(axes, t_stop: float, T: float) -> None:
+    """The divergence time of a run (`Solution.t_stop`) as a red vertical line in each panel,
+    labelled in the first; the x-axis keeps the full horizon [0, T] [s]."""
+    for i, ax in enumerate(axes):
+        ax.axvline(t_stop, color="red", lw=1.2, ls="--", label=DIVERGED_LABEL.format(t_stop) if i == 0 else None)
+        ax.set_xlim(0.0, T)
+    axes[0].legend(loc="lower right")

@@ -15,7 +15,9 @@ class DiffraxSolver(AbstractSolver):
 
     The default, `Kvaerno5` (ESDIRK, L-stable), handles both stiffnesses of the loop: modal
     frequencies up to ~3e4 rad/s and the fast adaptive feedback (ν̂₁·Σc₀b₁ up to ~1e4 1/s).
-    Gradients use diffrax's recursive checkpoint adjoint.
+    Gradients use diffrax's recursive checkpoint adjoint. The divergence bound
+    (`ClosedLoop.diverged`) is a terminating `diffrax.Event`, so a run that blows up ends with
+    `event_occurred` ("diverged") at the step that crossed it, as in jaxfin's own loop.
 
     **Fields:** `solver` (a diffrax solver), `adjoint` (a diffrax adjoint),
     `dt0` initial step [s], `rtol`/`atol` default tolerances (Kvaerno5 meets the accuracy
@@ -39,15 +41,19 @@ class DiffraxSolver(AbstractSolver):
             t1=ts[-1],
             dt0=self.dt0,
             y0=y0,
-            saveat=diffrax.SaveAt(ts=ts),
+            saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]),
             stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
             adjoint=self.adjoint,
             max_steps=max_steps,
+            event=diffrax.Event(cond_fn=lambda t, y, args, **kwargs: closed_loop.diverged(t, y)),
             throw=False,
         )
+        (_, t_stop), (ys, y_stop) = sol.ts, sol.ys
         return RawSolution(
-            ys=sol.ys,
+            ys=ys,
             result=sol.result,
             num_steps=sol.stats["num_accepted_steps"],
             num_rejected=sol.stats["num_rejected_steps"],
+            t_stop=t_stop[-1],
+            y_stop=y_stop[-1],
         )

@@ -6,6 +6,12 @@ its times, `jaxfin._online.MetricsObserver` accumulates every metric online. So 
 of steps is bounded by `max_steps` only, and the carry (and, in reverse mode, each stored
 checkpoint) does not grow with the step count.
 
+The loop ends in one of four outcomes (`diffrax.RESULTS` codes; their words are `outcome_word`):
+`successful` (t_end reached), `event_occurred` = **diverged** (an accepted state crossed the
+closed loop's divergence bound, `ClosedLoop.diverged`: the model blew up, the solver did not
+fail), `dt_min_reached` = **step size collapsed** (the proposed step fell below `H_FLOOR`·|t_end|:
+more steps would not advance t), `max_steps_reached` (the budget of attempts was used up).
+
 An observer's arrays that are written at data-dependent indices (the save grids) are
 declared as `buffers`: under `vmap` the checkpointed (reverse-mode) loop then applies the
 per-sample write as a scatter of the rows written, not a `select` over the whole array,
@@ -99,7 +105,16 @@ class _Carry(eqx.Module):
     h: Array  # proposed next step [s]
     n_acc: Array
     n_rej: Array
+    stop: Array  # RUNNING, DIVERGED or COLLAPSED
     obs: Any
+
+
+# Why the loop stopped before t_end (the carry's `stop`).
+RUNNING, DIVERGED, COLLAPSED = 0, 1, 2
+# The step-size floor, relative to |t_end|: 1e3 ulps of t_end (2.2e-12 s for T = 10 s). A
+# proposed step below it (after rejections shrank it by fac_min each) means the step size has
+# collapsed: the loop stops with `dt_min_reached` instead of burning its budget on rejections.
+H_FLOOR = 1e3 * 2.220446049250313e-16
 
 
 def integrate(
@@ -129,8 +144,15 @@ def integrate(
     `diffrax.ForwardMode`). Step-size decisions are `stop_gradient`-ed: the derivative is that
     of the discrete solution for its step sequence.
 
-    **Returns:** `(observer_state, result, n_accepted, n_rejected)`, `result` a
-    `diffrax.RESULTS` (`max_steps_reached` when `max_steps` attempts did not reach `t_end`).
+    After each accepted step the loop asks `closed_loop.diverged(t1, y1)` (a documented bound
+    on the physical signals) and stops there if so; it also stops when the proposed step falls
+    below `H_FLOOR`·|t_end| (module doc).
+
+    **Returns:** `(observer_state, result, n_accepted, n_rejected, t_stop, y_stop)`: `result` a
+    `diffrax.RESULTS` (`successful`; `event_occurred` when the closed loop diverged;
+    `dt_min_reached` when the step size collapsed; `max_steps_reached` when `max_steps`
+    attempts did not reach `t_end`); `t_stop`, `y_stop` the time and state where the loop
+    ended (t_end and y(t_end) on success; the first diverged state on divergence).
     """
     if adjoint not in ADJOINTS:
         raise ValueError(f"adjoint = {adjoint!r} is invalid: must be one of {ADJOINTS}")
@@ -144,18 +166,20 @@ def integrate(
         h=jnp.asarray(dt0, dtype=y0.dtype),
         n_acc=jnp.asarray(0),
         n_rej=jnp.asarray(0),
+        stop=jnp.asarray(RUNNING),
         obs=observer.init(closed_loop, t0, y0),
     )
+    h_floor = H_FLOOR * jnp.abs(t_end)
 
     def cond(c):
-        return (c.t < t_end) & (c.n_acc + c.n_rej < max_steps)
+        return (c.t < t_end) & (c.stop == RUNNING) & (c.n_acc + c.n_rej < max_steps)
 
     breaks = closed_loop.breakpoints()
 
     def body(c):
         # Under vmap, finished lanes keep running (masked) until the last one ends: give them
         # a harmless step, since h = 0 would put 1/h = inf into the derivatives.
-        active = c.t < t_end
+        active = (c.t < t_end) & (c.stop == RUNNING)
         # Step onto the next breakpoint of a schedule, never across it (as diffrax's jump_ts).
         t_break = jnp.min(jnp.where(breaks > c.t, breaks, jnp.inf)) if breaks.shape[0] else jnp.inf
         t1 = jnp.minimum(c.t + c.h, t_end)
@@ -180,12 +204,18 @@ def integrate(
         k3 = jnp.where(accept, k3, 0.0)
         step = Step(t0=c.t, t1=t1, y0=c.y, y1=y1, k2=k2, k3=k3, at_break=at_break & active)
         obs = observer.update(closed_loop, c.obs, step, accept)
+        # Stop on the first accepted state beyond the divergence bound (the model blew up), or
+        # when the next step would be below the floor (the step size collapsed).
+        diverged = accept & lax.stop_gradient(closed_loop.diverged(t1, y1))
+        collapsed = active & ~accept & (h_new < h_floor)
+        stop = jnp.where(diverged, DIVERGED, jnp.where(collapsed, COLLAPSED, c.stop))
         return _Carry(
             t=jnp.where(accept, t1, c.t),
             y=y1,
             h=h_new,
             n_acc=c.n_acc + accept.astype(c.n_acc.dtype),
             n_rej=c.n_rej + (~accept).astype(c.n_rej.dtype),
+            stop=jnp.where(active, stop, c.stop),
             obs=obs,
         )
 
@@ -204,9 +234,17 @@ def integrate(
         # A plain lax loop: under vmap it is ~1.7x cheaper than equinox's "lax" kind and ~2.4x
         # than the checkpointed one (benchmarks/README.md). The step budget is in `cond`.
         final = lax.while_loop(cond, body, init)
-    done = final.t >= t_end
-    result = diffrax.RESULTS.where(done, diffrax.RESULTS.successful, diffrax.RESULTS.max_steps_reached)
-    return final.obs, result, final.n_acc, final.n_rej
+    R = diffrax.RESULTS
+    result = R.where(
+        final.stop == DIVERGED,
+        R.event_occurred,
+        R.where(
+            final.stop == COLLAPSED,
+            R.dt_min_reached,
+            R.where(final.t >= t_end, R.successful, R.max_steps_reached),
+        ),
+    )
+    return final.obs, result, final.n_acc, final.n_rej, final.t, final.y
 
 
 class SaveGrid(AbstractObserver):

@@ -64,7 +64,8 @@ class RosenbrockSolver(AbstractSolver):
     def observe(self, closed_loop, y0, t0, t1, observer: AbstractObserver, *, rtol, atol, max_steps):
         """Integrate from t0 to t1, feeding every accepted step to `observer`.
 
-        **Returns:** `(observer_state, result, num_steps, num_rejected)`.
+        **Returns:** `(observer_state, result, num_steps, num_rejected, t_stop, y_stop)` (see
+        `loop.integrate`).
         """
         return integrate(
             closed_loop,
@@ -88,10 +89,10 @@ class RosenbrockSolver(AbstractSolver):
         # ts is the uniform grid of SimulationOptions.ts: Δt = (T − t0)/(n − 1).
         n = ts.shape[0]
         per_step = points_per_step(self.h_max, ts)
-        ys, result, n_acc, n_rej = self.observe(
+        ys, result, n_acc, n_rej, t_stop, y_stop = self.observe(
             closed_loop, y0, ts[0], ts[-1], SaveGrid(ts=jnp.asarray(ts), per_step=per_step), rtol=rtol, atol=atol, max_steps=max_steps
         )
-        return RawSolution(ys=ys, result=result, num_steps=n_acc, num_rejected=n_rej)
+        return RawSolution(ys=ys, result=result, num_steps=n_acc, num_rejected=n_rej, t_stop=t_stop, y_stop=y_stop)
 
 
 def points_per_step(h_max: float, ts) -> int:

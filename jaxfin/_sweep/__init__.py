@@ -11,14 +11,16 @@ leave the device.
 **Status per sample** (`Status`, its words `STATUS`, column `status`; precedence top to bottom):
 - `invalid_sample`: a drawn value is outside its parameter's valid range (e.g. E_b ≤ 0).
 - `unstable_plant`: some modal ω² ≤ 0 (p_a overwhelms the stiffness).
-- `solver_failed`: the solver returned a failure code (e.g. max_steps exhausted).
+- `diverged`: the closed loop blew up: a signal crossed the divergence bound
+  (`ClosedLoop.diverged`: |θ| > 1 rad or |u_cmd| > 1e6 V) and the solve stopped there.
+- `solver_failed`: the solver returned a failure code (max_steps exhausted, step size collapsed).
 - `nonfinite`: the solve "succeeded" but a metric or the trajectory is not finite.
 - `spr_violated`: the run is fine but the SPR certificate fails (μ ≥ μ*, or some
   c₀ᵢb₁ᵢ ≤ 0): the adaptive law's stability proof does not cover it.
 - `ok`.
 Invalid and unstable samples are not integrated as drawn: the nominal scenario is
 integrated in their place (so one diverging lane cannot stall its microbatch) and their
-metrics are NaN. The metrics of `solver_failed` / `nonfinite` samples are NaN too. The
+metrics are NaN. The metrics of `diverged` / `solver_failed` / `nonfinite` samples are NaN too. The
 summary statistics skip all of them, so no NaN reaches a percentile.
 
 **Chunks, files and resume.** Samples are processed in chunks of `chunk_size` (the unit
@@ -63,7 +65,7 @@ by `jaxfin._io`).
 from .api import DEFAULT_UNCERTAIN, load_sweep_config, sweep, write_outputs
 from .engine import DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
 from .result import PERCENTILES, RunStats, SweepResult, _metric_stats, _stats, _summary
-from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
+from .status import DIVERGED, INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
 from .store import (
     _MAGIC,
     FINAL_FILES,
@@ -78,6 +80,6 @@ from .store import (
 
 __all__ = [
     "DEFAULT_BATCH_SIZE", "DEFAULT_UNCERTAIN", "FINAL_FILES", "FORMAT", "INVALID", "NONFINITE", "OK", "PERCENTILES",
-    "RunStats", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult", "UNSTABLE", "DeviceBatches",
+    "RunStats", "DIVERGED", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult", "UNSTABLE", "DeviceBatches",
     "evaluate_params", "load_sweep_config", "sweep", "write_outputs",
 ]

@@ -22,7 +22,7 @@ from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
 from .._modal import spr_certificate
 from .._online import forward_mode, simulate_metrics
 from .._scenario import Scenario
-from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, UNSTABLE
+from .status import DIVERGED, INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, UNSTABLE
 
 # Samples vmapped per device: large enough that the per-sample cost has flattened out
 # (benchmarks/README.md), small enough that a microbatch is a few MiB.
@@ -68,7 +68,11 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
         jnp.where(
             ~cert.stable,
             UNSTABLE,
-            jnp.where(~run.ok, SOLVER_FAILED, jnp.where(~finite, NONFINITE, jnp.where(cert.ok, OK, SPR_VIOLATED))),
+            jnp.where(
+                run.diverged,
+                DIVERGED,
+                jnp.where(~run.ok, SOLVER_FAILED, jnp.where(~finite, NONFINITE, jnp.where(cert.ok, OK, SPR_VIOLATED))),
+            ),
         ),
     ).astype(jnp.int8)
     good = status <= SPR_VIOLATED

@@ -21,6 +21,7 @@ class Status(enum.IntEnum):
     NONFINITE = 3
     UNSTABLE_PLANT = 4
     INVALID_SAMPLE = 5
+    DIVERGED = 6  # the closed loop blew up (the solver's "diverged" outcome, `jaxfin._solver.base`)
 
     @property
     def word(self) -> str:
@@ -29,7 +30,8 @@ class Status(enum.IntEnum):
 
 
 # The words, indexed by code: ("ok", "spr_violated", "solver_failed", "nonfinite",
-# "unstable_plant", "invalid_sample").
+# "unstable_plant", "invalid_sample", "diverged"). "ok" and "diverged" are also the solver's
+# outcome words (`jaxfin._solver.OUTCOMES`); its other failures are "solver_failed" here.
 STATUS = tuple(s.word for s in Status)
 # Plain int aliases of the codes (for jnp.where and numpy comparisons).
-OK, SPR_VIOLATED, SOLVER_FAILED, NONFINITE, UNSTABLE, INVALID = (int(s) for s in Status)
+OK, SPR_VIOLATED, SOLVER_FAILED, NONFINITE, UNSTABLE, INVALID, DIVERGED = (int(s) for s in Status)
