@@ -25,6 +25,7 @@ from ._online import forward_mode
 from ._plot.case import plot_case
 from ._plot.compare import plot_compare
 from ._scenario import Scenario, simulate
+from ._solver.base import outcome_word
 from ._solver.loop import H_FLOOR
 
 TRAJECTORY_KEYS = ("t", "theta", "theta_dot", "u", "nu", "eta", "eta_dot", "x_m", "y_m", "y_tilde", "theta_ref")
@@ -58,25 +59,37 @@ class CaseRun:
         return outcome_message(self.solution, self.scenario)
 
 
+def divergence_record(sol, sc: Scenario) -> dict | None:
+    """Where a diverged run crossed the bound (`ClosedLoop.diverged`): `t` [s], `theta` [rad]
+    and `u_cmd` [V] of the first state beyond it, and `signal`, the one that crossed ("u_cmd"
+    or "theta"); None for a run that did not diverge. `sol`: a `Solution` or `OnlineResult`."""
+    if outcome_word(sol.result) != "diverged":
+        return None
+    cl = sc.closed_loop()
+    theta = float(cl.measure(sol.y_stop)[0])
+    u_cmd = float(cl.signals(sol.t_stop, sol.y_stop).u_cmd)
+    return {"t": float(sol.t_stop), "theta": theta, "u_cmd": u_cmd,
+            "signal": "u_cmd" if abs(theta) <= THETA_DIVERGED else "theta",
+            "bound": {"theta": THETA_DIVERGED, "u_cmd": U_DIVERGED}}
+
+
 def outcome_message(sol, sc: Scenario) -> str:
     """One run's outcome in words: where it stopped, why, and what to do; every message counts
     the accepted and the rejected steps, and only a used-up budget advises raising max_steps.
 
-    `sol`: a `Solution` or `OnlineResult` of `sc`."""
-    word, T = sol.outcome, float(sc.options.T)
+    `sol`: a `Solution`, `OnlineResult` or `RawSolution` of `sc`."""
+    word, T = outcome_word(sol.result), float(sc.options.T)
     n_acc, n_rej = int(sol.num_steps), int(sol.num_rejected)
     steps = f"{n_acc} accepted and {n_rej} rejected steps"
     t = math.nan if sol.t_stop is None else float(sol.t_stop)
     if word == "ok":
         return f"reached T = {T:g} s after {steps}"
     if word == "diverged":
-        cl = sc.closed_loop()
-        theta = float(cl.measure(sol.y_stop)[0])
-        u_cmd = float(cl.signals(sol.t_stop, sol.y_stop).u_cmd)
-        if not abs(u_cmd) <= U_DIVERGED:
-            signal = f"|u_cmd| = {abs(u_cmd):.3g} V > {U_DIVERGED:g} V"
+        d = divergence_record(sol, sc)
+        if d["signal"] == "theta":
+            signal = f"|θ| = {abs(d['theta']):.3g} rad > {THETA_DIVERGED:g} rad"
         else:
-            signal = f"|θ| = {abs(theta):.3g} rad > {THETA_DIVERGED:g} rad"
+            signal = f"|u_cmd| = {abs(d['u_cmd']):.3g} V > {U_DIVERGED:g} V"
         return (f"the closed loop diverged at t = {t:.6g} s of T = {T:g} s: {signal} (the divergence bound), after "
                 f"{steps}. The loop is unstable; this is not a solver failure")
     if word == "step_size_collapsed":
@@ -119,7 +132,7 @@ def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
     write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
     write_json(out / "metrics.json", {
         "metrics": run.metrics, "solver_ok": run.ok, "solver_result": sol.outcome, "num_steps": int(sol.num_steps),
-        "num_rejected": int(sol.num_rejected), "t_stop": float(sol.t_stop),
+        "num_rejected": int(sol.num_rejected), "t_stop": float(sol.t_stop), "divergence": divergence_record(sol, sc),
         **_certificate(run.cert), "scenario": scenario_to_dict(sc),
     })
     write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"

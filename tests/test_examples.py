@@ -1,9 +1,11 @@
 """The gallery and the README run: every example file's first-line command, every Python
-snippet of the README and every `jaxfin …` command the README quotes, each in a short form.
+snippet of the README and every `jaxfin …` command the README quotes.
 
-Everything runs in-process through `jaxfin._cli.main`, with one short horizon (`--T`) for
-all scenario commands, so that examples whose scenarios differ only in array values share one
-compiled solve. The tests that can share compiled programs are pinned to one worker each
+Everything runs in-process through `jaxfin._cli.main`. The single-run commands (simulate,
+compare, reproduce) run at their **full length** (the file's T: a gallery example that fails
+late, as noise_delay.toml once did at 1.1 s of 10, must fail here); scenarios that differ only
+in array values share one compiled solve (T is static, so a shortened form would compile its
+own). The ensemble commands are shortened in their sample and step counts only. The tests that can share compiled programs are pinned to one worker each
 (`xdist_group`, with `--dist loadgroup` in pyproject.toml): "single" (simulate, reproduce,
 compare) and "ensemble" (sweep, sensitivity, worst case, tune on the gallery's files). The
 short forms are explicit (`SHORT`, `README_SHORT`): a README edit that they no longer match
@@ -11,6 +13,7 @@ fails the test instead of running the long form.
 """
 
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -18,21 +21,24 @@ import shlex
 import stat
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 import jaxfin
+import jaxfin._plot.case
 from jaxfin._cli import main
+from jaxfin._measurement import Measurement
 from jaxfin._io import JOB_MARKER
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 README = (ROOT / "README.md").read_text()
-T_SHORT = "0.3"
-# Flags appended to each command (argparse: the last value wins), per subcommand.
+# Flags appended to each command (argparse: the last value wins), per subcommand; the
+# single-run commands run as written (full length).
 SHORT = {
-    "simulate": ["--T", T_SHORT],
-    "compare": ["--T", T_SHORT],
+    "simulate": [],
+    "compare": [],
     "reproduce": [],
     "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
@@ -55,8 +61,6 @@ def short_form(argv: list[str], out: Path) -> list[str]:
         argv[i + 1] = str(out)
     elif argv[0] not in ("modal",):
         argv += ["--out", str(out)]
-    if argv[0] == "reproduce":
-        argv += ["--T", T_SHORT]
     return argv + SHORT[argv[0]]
 
 
@@ -115,14 +119,16 @@ def check_load_round_trip(out: Path, argv: list[str]):
     if command == "simulate":
         cfg = argv[argv.index("--config") + 1] if "--config" in argv else None
         sc = jaxfin.load_scenario(cfg, note=lambda m: None) if cfg else jaxfin.Scenario.paper()
-        sc = jaxfin._cli._common.with_horizon(sc, float(T_SHORT))
-        sol = jaxfin.simulate(sc)  # compiled already by the command: cached
+        sol = jaxfin.simulate(jaxfin.forward_mode(sc))  # compiled already by the command: cached
         for k in ("t", "theta", "u", "nu", "eta"):
             assert np.array_equal(r.trajectory[k], np.asarray(getattr(sol, k))), k
         m = jaxfin.compute_metrics(sol)
         for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta"):
             assert nan_equal(r.metrics[k], getattr(m, k)), k
         assert r.metrics["settled"] == bool(m.settled) and r.solver_ok == bool(sol.ok)
+        # Every gallery scenario runs to its own T, and metrics.json says so in a word.
+        assert bool(sol.ok) and float(sol.t_stop) == sc.options.T, (cfg, sol.outcome, float(sol.t_stop))
+        assert r.solver_result == "ok" and strict_json(out / "metrics.json")["divergence"] is None
     elif command == "compare":
         data = strict_json(out / "compare.json")["laws"]
         assert r.names == list(data)
@@ -211,7 +217,7 @@ def test_readme_python_snippet_runs(i, capsys):
     # The README's first command (`jaxfin reproduce`, short form) makes jaxfin-out/reproduce,
     # which a snippet loads.
     if "jaxfin-out/reproduce" in SNIPPETS[i]:
-        run_cli(["reproduce", "--T", T_SHORT], capsys)
+        run_cli(["reproduce"], capsys)
     s = SNIPPETS[i]
     for old, new in README_SHORT:
         s = s.replace(old, new)
@@ -282,3 +288,55 @@ def test_readme_command_runs(c, tmp_path, capsys):
     if argv[0] != "modal":
         check_files(out, argv[0])
         check_load_round_trip(out, argv)
+
+
+@pytest.mark.xdist_group("single")
+def test_a_delay_the_loop_does_not_tolerate_is_reported_as_diverged(tmp_path, capsys, monkeypatch):
+    """examples/noise_delay.toml with the 100 µs delay it once had: the delayed adaptive loop is
+    unstable (scipy Radau/DOP853 at rtol 1e-9 blow up at t = 0.055 s; see the file's comment).
+    `jaxfin simulate` must say "diverged" with the time, stop early (not at the 100,000-step
+    budget), write the outcome word to metrics.json and mark the time in the figure. The
+    scenario differs from the example only in an array value: it shares the compiled solve."""
+    cfg = tmp_path / "diverging.toml"
+    text = (ROOT / "examples" / "noise_delay.toml").read_text()
+    cfg.write_text(re.sub(r"(?m)^delay = [^\n]*$", "delay = 1e-4", text))
+    figures = []
+    monkeypatch.setattr(jaxfin._plot.case, "write_figure", lambda path, fig: figures.append(fig))
+    out = tmp_path / "out"
+    rc = main(["simulate", "--config", str(cfg), "--out", str(out)])
+    text_out = capsys.readouterr().out
+    assert rc == 1
+    data = strict_json(out / "metrics.json")
+    assert data["solver_result"] == "diverged" and data["solver_ok"] is False
+    n_acc, n_rej, t_stop = data["num_steps"], data["num_rejected"], data["t_stop"]
+    assert 0.0 < t_stop < 10.0 and n_acc + n_rej < 20_000  # stopped at the divergence, cheaply
+    assert f"diverged at t = {t_stop:.6g} s" in text_out and f"{n_acc} accepted and {n_rej} rejected steps" in text_out
+    assert "solver failed" not in text_out and "max_steps" not in text_out, text_out
+    assert "> 1e+06 V" in text_out or "> 1 rad" in text_out, text_out
+    # The growing signal: u_cmd beyond 1e6 V at t_stop, from below 1e4 V on the whole saved
+    # grid before it (the grid holds inf after t_stop: never reached).
+    d = data["divergence"]
+    assert d["t"] == t_stop and d["signal"] == "u_cmd" and abs(d["u_cmd"]) > 1e6 and abs(d["theta"]) < 1.0
+    traj = np.load(out / "trajectory.npz")
+    t = traj["t"]
+    assert np.nanmax(np.abs(traj["u"][t < t_stop])) < 1e4 and np.all(~np.isfinite(traj["theta"][t > t_stop]))
+    # The figure: a vertical line at t_stop in every panel, labelled once.
+    (fig,) = figures
+    lines = [ln for ax in fig.axes for ln in ax.get_lines()
+             if np.size(ln.get_xdata()) == 2 and np.allclose(ln.get_xdata(), [t_stop, t_stop])]
+    assert len(lines) == 4 and any(ln.get_label().startswith("diverged at t = ") for ln in lines)
+    # The reference for "unstable": with the gains frozen at the run's ν̂(0.5 s), the linear
+    # loop (noise off, Γ = 0) has an eigenvalue in the right half plane with this delay and none
+    # with the example's own 20 µs (eigenvalues of the Jacobian of the closed loop, by numpy).
+    nu = traj["nu"][np.searchsorted(t, 0.5)]
+    sc = jaxfin.load_scenario(str(cfg), note=lambda m: None)
+
+    def max_re(delay):
+        m = Measurement(noise_theta=0.0, noise_theta_dot=0.0, delay=delay, delay_states=True)
+        c = dataclasses.replace(sc.controller, Gamma=np.zeros((3, 3)), nu0=nu, measurement=m)
+        cl = dataclasses.replace(sc, controller=c).closed_loop()
+        J = np.asarray(jax.jacfwd(lambda y: cl(0.0, y))(cl.init()))
+        ev = np.linalg.eigvals(J)
+        return ev[np.abs(ev) > 1e-6].real.max()
+
+    assert max_re(1e-4) > 100.0 and max_re(2e-5) < 0.0

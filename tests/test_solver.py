@@ -6,6 +6,7 @@ Short horizons (T ≤ 0.5 s, which holds the stiff initial transient where most 
 keep the file fast; the full 10-s ensemble is benchmarks/vs_scipy.py's job.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -21,6 +22,9 @@ import numpy as np
 import pytest
 
 import jaxfin
+from jaxfin._closed_loop import ClosedLoop
+from jaxfin._runs import outcome_message
+from jaxfin._solver.loop import H_FLOOR, SaveGrid, integrate
 from jaxfin._solver.rodas4 import _factor, _linearize, _linearize_blackbox
 
 from . import reference as R
@@ -121,6 +125,17 @@ def test_max_steps_is_a_result_code():
     sol = jaxfin.simulate(sc)
     assert not bool(sol.ok)
     assert sol.result == diffrax.RESULTS.max_steps_reached
+    assert sol.outcome == "max_steps_reached" and int(sol.num_steps) + int(sol.num_rejected) == 20
+    # The message names the budget, both step counts and where it stopped; here the budget was
+    # the limit (few rejections), so it advises raising it.
+    msg = outcome_message(sol, sc)
+    n_acc, n_rej = int(sol.num_steps), int(sol.num_rejected)
+    assert f"{n_acc} accepted and {n_rej} rejected steps" in msg and "max_steps = 20" in msg, msg
+    assert n_rej <= n_acc and "raise [simulation] max_steps" in msg, msg
+    assert f"t = {float(sol.t_stop):.6g} s" in msg and 0 < float(sol.t_stop) < 0.5
+    # Mostly rejections: the budget is not what limits the run, so no advice to raise it.
+    stuck = outcome_message(dataclasses.replace(sol, num_steps=jnp.asarray(3), num_rejected=jnp.asarray(17)), sc)
+    assert "3 accepted and 17 rejected steps" in stuck and "raise" not in stuck, stuck
     ok = jaxfin.simulate(jaxfin.Scenario.paper(-10.0, T=0.05, n_save=11))
     assert bool(ok.ok)
 
@@ -171,3 +186,46 @@ def test_benchmark_smoke(script, tmp_path):
         assert data["all_ok"] is True and math.isfinite(data["speedup_vs_best_scipy"])
     else:  # forward mode matches the finite differences even in the smoke form
         assert data["max_rel_err_vs_fd"] < 1e-3
+
+
+class _BrokenAfter(ClosedLoop):
+    """The paper's loop whose voltage becomes NaN for t > t_break: no step across t_break can
+    be accepted (the solution does not blow up; the vector field stops being defined)."""
+
+    t_break: float = 0.02
+
+    def inputs(self, t, theta, theta_dot, z):
+        u, dm, z_dot = super().inputs(t, theta, theta_dot, z)
+        return jnp.where(t > self.t_break, jnp.nan, u), dm, z_dot
+
+    def __call__(self, t, y):
+        eta, eta_dot, z = self.split(y)
+        theta, theta_dot = self.measure(y)
+        return self.assemble(eta, eta_dot, *self.inputs(t, theta, theta_dot, z))
+
+
+def test_collapsed_step_size_stops_the_loop_without_burning_the_budget():
+    """Every attempt past t_break is rejected. The old loop kept halving h until max_steps
+    (reported as "max_steps_reached", advising a larger budget); now it stops once the proposed
+    step is below H_FLOOR·T with "step_size_collapsed", after a few dozen rejections, at
+    t_break, and the message does not mention max_steps."""
+    sc = jaxfin.Scenario.paper(-10.0, T=0.05, n_save=11, max_steps=100_000)
+    base = sc.closed_loop()
+    cl = _BrokenAfter(plant=base.plant, controller=base.controller)
+    ts = jnp.linspace(0.0, 0.05, 11)
+    solver = jaxfin.RosenbrockSolver(adjoint="forward")
+    run = jax.jit(lambda cl: integrate(
+        cl, cl.init(), 0.0, 0.05, SaveGrid(ts=ts, per_step=11), rtol=1e-4, atol=1e-8, max_steps=100_000,
+        dt0=solver.dt0, h_max=solver.h_max, safety=solver.safety, fac_min=solver.fac_min, fac_max=solver.fac_max,
+        adjoint="forward"))
+    ys, result, n_acc, n_rej, t_stop, _ = run(cl)
+    raw = jaxfin._solver.RawSolution(ys=ys, result=result, num_steps=n_acc, num_rejected=n_rej, t_stop=t_stop)
+    assert jaxfin._solver.outcome_word(result) == "step_size_collapsed"
+    # Stopped at the break (within the last accepted step's reach), after the ~log(h/floor)/log(5)
+    # rejections it takes to shrink a step below the floor: a few dozen, not 1e5.
+    assert 0.015 < float(t_stop) <= 0.02 and int(n_rej) < 200, (float(t_stop), int(n_acc), int(n_rej))
+    assert np.all(np.isfinite(np.asarray(ys)[np.asarray(ts) <= float(t_stop)]))
+    msg = outcome_message(raw, sc)
+    assert f"{int(n_acc)} accepted and {int(n_rej)} rejected steps" in msg and "step size collapsed" in msg, msg
+    assert "larger max_steps would not help" in msg and "raise" not in msg, msg
+    assert f"{H_FLOOR * 0.05:.2g} s" in msg
