@@ -47,7 +47,7 @@ def _read_json(path: Path) -> dict:
 class SimulateOutput:
     """`jaxfin simulate`: `trajectory` {name: array} (see `jaxfin simulate --help`, SI),
     `metrics` {name: float, `settled`: bool, `peak_modal`: array}, `solver_ok`,
-    `solver_result`, `num_steps`, `mu_star`, `spr_margin`, `spr_ok`, `scenario` (dict)."""
+    `solver_result` (the outcome word: "ok", "diverged", "step_size_collapsed", "max_steps_reached"), `num_steps`, `mu_star`, `spr_margin`, `spr_ok`, `scenario` (dict)."""
 
     path: Path
     trajectory: dict[str, np.ndarray]

@@ -63,7 +63,7 @@ def divergence_record(sol, sc: Scenario) -> dict | None:
     """Where a diverged run crossed the bound (`ClosedLoop.diverged`): `t` [s], `theta` [rad]
     and `u_cmd` [V] of the first state beyond it, and `signal`, the one that crossed ("u_cmd"
     or "theta"); None for a run that did not diverge. `sol`: a `Solution` or `OnlineResult`."""
-    if outcome_word(sol.result) != "diverged":
+    if outcome_word(sol.result) != "diverged" or sol.y_stop is None:
         return None
     cl = sc.closed_loop()
     theta = float(cl.measure(sol.y_stop)[0])
@@ -132,7 +132,7 @@ def write_simulate(out: Path, run: CaseRun, *, source: str | None) -> None:
     write_npz(out / "trajectory.npz", {k: np.asarray(getattr(sol, k)) for k in TRAJECTORY_KEYS})
     write_json(out / "metrics.json", {
         "metrics": run.metrics, "solver_ok": run.ok, "solver_result": sol.outcome, "num_steps": int(sol.num_steps),
-        "num_rejected": int(sol.num_rejected), "t_stop": float(sol.t_stop), "divergence": divergence_record(sol, sc),
+        "num_rejected": int(sol.num_rejected), "t_stop": None if sol.t_stop is None else float(sol.t_stop), "divergence": divergence_record(sol, sc),
         **_certificate(run.cert), "scenario": scenario_to_dict(sc),
     })
     write_scenario_toml(out / "scenario.toml", sc, header=f"jaxfin simulate --config {out / 'scenario.toml'}\n"
