@@ -1,9 +1,12 @@
-"""Closed-loop performance metrics, computed on the save grid of a `Solution`.
+"""Closed-loop performance metrics: their definitions (`Metrics`) and an offline reference.
 
-All metrics are jittable, vmappable and (almost everywhere) differentiable; integrals use the
-trapezoidal rule on the save grid, so choose `n_save` fine enough for the quantity wanted.
-This is the offline reference; sweeps and tuning compute the same `Metrics` online, inside
-the time loop (`jaxfin._online`, tested against this on a fine grid).
+Every metric a command reports (`simulate`, `reproduce`, `compare`, sweeps, sensitivity,
+worst-case, tuning) comes from the continuous solution: `jaxfin.simulate_metrics`
+(`jaxfin._online`) accumulates them inside the time loop from each step's dense output.
+`compute_metrics(solution)` evaluates the same definitions on a save grid (trapezoidal
+integrals, maxima over the saved instants): it is **the test reference only**, exact for
+the quantities a grid resolves (θ(T), u(T)) and converging to the online values as the grid
+is refined (`tests/test_online.py`); its peaks under-report a spike between saved instants.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ class Metrics(eqx.Module):
     - `rise_time`: the first time θ reaches 90 % of θ_cmd minus the first time it reaches
       10 % (each linearly interpolated) [s]; **NaN when 90 % is never reached** within T.
     - `overshoot`: max(θ − θ_cmd)/|θ_cmd| ·100, floored at 0 [%].
-    - `theta_6s_deg`, `theta_final_deg`: θ at 6 s (interpolated) and at T [deg].
+    - `theta_6s_deg`, `theta_final_deg`: θ at 6 s and at T [deg]; **θ(6 s) is NaN when
+      T < 6 s** (not reached, like the settling time).
     - `peak_voltage`: max |u| [V]; `final_voltage`: u(T) [V].
     - `ise_theta`, `iae_theta`: ∫(θ − θ_cmd(t))² dt [rad²·s], ∫|θ − θ_cmd(t)| dt [rad·s]
       (against the command at each instant; settling, rise and overshoot refer to the final
@@ -62,7 +66,7 @@ class Metrics(eqx.Module):
 
 SCALAR_METRICS = tuple(f for f in Metrics.__dataclass_fields__ if f != "peak_modal")
 # Metrics that are NaN by definition when their event is not reached within T (not a failure).
-NOT_REACHED_NAN = ("settling_time", "rise_time")
+NOT_REACHED_NAN = ("settling_time", "rise_time", "theta_6s_deg")
 
 
 def _trapz(f, t):
@@ -102,6 +106,8 @@ def time_saturated(sol: Solution):
 
 
 def compute_metrics(sol: Solution) -> Metrics:
+    """The `Metrics` of `sol` evaluated on its save grid: the offline **test reference** of
+    `simulate_metrics` (module doc), not what the commands report."""
     t, th, cmd = sol.t, sol.theta, sol.theta_cmd
     # The tracking error is against the command θ_cmd(t); settling, rise and overshoot refer
     # to its final value θ_cmd,f (the same for a constant command).
@@ -115,7 +121,7 @@ def compute_metrics(sol: Solution) -> Metrics:
         settled=jnp.abs(th[-1] - cmd) <= band,
         rise_time=rise,
         overshoot=jnp.maximum(jnp.max(frac) - 1.0, 0.0) * 100.0,
-        theta_6s_deg=jnp.rad2deg(jnp.interp(jnp.minimum(6.0, t[-1]), t, th)),
+        theta_6s_deg=jnp.where(t[-1] >= 6.0, jnp.rad2deg(jnp.interp(6.0, t, th)), jnp.nan),
         theta_final_deg=jnp.rad2deg(th[-1]),
         peak_voltage=jnp.max(jnp.abs(sol.u)),
         final_voltage=sol.u[-1],

@@ -14,7 +14,7 @@ Per accepted step [t₀, t₁] (`MetricsObserver.update`), with s ∈ [0, 1] the
 - the settling time is the last exit from the band |θ − θ_cmd,f| ≤ 0.02|θ_cmd,f|, the
   rise-time crossings the first times θ reaches 10 % / 90 % of θ_cmd,f, each located inside
   its step by bisection of the cubic θ(s) between the bracketing nodes;
-- θ(6 s) is read from the step that contains t = 6 s; the coarse θ, u grid from the steps
+- θ(6 s) is read from the step that contains t = 6 s (NaN when T < 6 s: not reached); the coarse θ, u grid from the steps
   that contain its times (θ exactly, u by the quartic through the 5 node values).
 """
 
@@ -30,10 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._closed_loop import ClosedLoop
-from ._metrics import Metrics, compute_metrics
-from ._scenario import Scenario, simulate
+from ._closed_loop import ClosedLoop, Solution, make_solution
+from ._metrics import Metrics
+from ._scenario import Scenario
 from ._solver import AbstractObserver
+from ._solver.loop import SaveGrid
 from ._solver.rodas4 import _msum
 from ._solver.rosenbrock import points_per_step
 
@@ -163,7 +164,7 @@ class MetricsObserver(AbstractObserver):
             t_exit=t0,
             t_rise10=jnp.where(nd.frac >= 0.1, t0, nan),
             t_rise90=jnp.where(nd.frac >= 0.9, t0, nan),
-            theta_6s=theta0,
+            theta_6s=jnp.where(t0 >= T_THETA_6S, theta0, nan),  # NaN until t = 6 s is reached
             theta_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(theta0),
             u_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(nd.u),
         )
@@ -212,7 +213,7 @@ class MetricsObserver(AbstractObserver):
         # θ(6 s), when this step contains it.
         s6 = jnp.clip((T_THETA_6S - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
         has6 = (step.t0 < T_THETA_6S) & (T_THETA_6S <= step.t1)
-        theta_6s = jnp.where(has6, theta(s6), jnp.where(self.t_end < T_THETA_6S, theta(1.0), st.theta_6s))
+        theta_6s = jnp.where(has6, theta(s6), st.theta_6s)
 
         new = MetricsState(
             first=start_next,
@@ -311,45 +312,79 @@ def forward_mode(scenario: Scenario) -> Scenario:
     return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
 
 
-@eqx.filter_jit
-def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> OnlineResult:
-    """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
-
-    Pure, jittable and vmappable like `simulate`; differentiable in the solver's adjoint mode
-    (`RosenbrockSolver(adjoint="forward")` for `jax.jvp`/`jacfwd`). Solvers without observers
-    (`DiffraxSolver`) fall back to `compute_metrics(simulate(scenario))` on the save grid.
-    `plant`: the scenario's `modal()`, when the caller has it already (one eigensolve per sample).
-    """
-    opts = scenario.options
-    solver = opts.solver
-    T = float(opts.T)
-    ts_c = np.linspace(0.0, T, n_traj)
+def _metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> MetricsObserver:
+    solver = scenario.options.solver
     if not solver.supports_observers:
-        sol = simulate(scenario)
-        return OnlineResult(
-            metrics=compute_metrics(sol),
-            t=jnp.asarray(ts_c),
-            theta=jnp.interp(ts_c, sol.t, sol.theta),
-            u=jnp.interp(ts_c, sol.t, sol.u),
-            result=sol.result,
-            num_steps=sol.num_steps,
-            num_rejected=sol.num_rejected,
-        )
-    cl = scenario.closed_loop(plant)
-    per_step = points_per_step(solver.h_max, ts_c)
-    obs = MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c), per_step=per_step)
-    rtol, atol = opts.tolerances
-    y0 = cl.init()
-    st, result, n_acc, n_rej = solver.observe(cl, y0, 0.0, T, obs, rtol=rtol, atol=atol, max_steps=opts.max_steps)
-    done = result == diffrax.RESULTS.successful
-    m = obs.metrics(st, st.theta_c[-1], done)
+        raise TypeError(f"simulate_metrics: the solver {type(solver).__name__} cannot feed observers (no `observe`); "
+                        "use RosenbrockSolver or DiffraxSolver")
+    T = float(scenario.options.T)
+    ts_c = np.linspace(0.0, T, n_traj)
+    return MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c),
+                           per_step=points_per_step(solver.h_max, ts_c))
 
+
+def _online_result(obs: MetricsObserver, st: MetricsState, result, n_acc, n_rej) -> OnlineResult:
+    done = result == diffrax.RESULTS.successful
     return OnlineResult(
-        metrics=m,
-        t=jnp.asarray(ts_c),
+        metrics=obs.metrics(st, st.theta_c[-1], done),
+        t=obs.ts,
         theta=jnp.where(done, st.theta_c, jnp.nan),
         u=jnp.where(done, st.u_c, jnp.nan),
         result=result,
         num_steps=n_acc,
         num_rejected=n_rej,
     )
+
+
+@eqx.filter_jit
+def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> OnlineResult:
+    """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
+
+    Pure, jittable and vmappable like `simulate`; differentiable in the solver's adjoint mode
+    (`RosenbrockSolver(adjoint="forward")` for `jax.jvp`/`jacfwd`). Every solver runs it from
+    its continuous solution: `RosenbrockSolver` from RODAS4's dense output, `DiffraxSolver`
+    from the diffrax solver's own interpolant (`DiffraxSolver.observe`); never a save grid.
+    `n_traj` (static): points of the coarse θ, u grid on [0, T], read from the dense output
+    (2: just the ends, the cheapest). `plant`: the scenario's `modal()`, when the caller has
+    it already (one eigensolve per sample).
+    """
+    opts = scenario.options
+    cl = scenario.closed_loop(plant)
+    obs = _metrics_observer(scenario, cl, n_traj)
+    rtol, atol = opts.tolerances
+    st, result, n_acc, n_rej = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
+                                                   max_steps=opts.max_steps)
+    return _online_result(obs, st, result, n_acc, n_rej)
+
+
+class _Both(AbstractObserver):
+    """A save grid and the online metrics, fed the same steps."""
+
+    grid: SaveGrid
+    online: MetricsObserver
+
+    def init(self, cl, t0, y0):
+        return (self.grid.init(cl, t0, y0), self.online.init(cl, t0, y0))
+
+    def buffers(self, state):
+        return (self.grid.buffers(state[0]), self.online.buffers(state[1]))
+
+    def update(self, cl, state, step, accept):
+        return (self.grid.update(cl, state[0], step, accept), self.online.update(cl, state[1], step, accept))
+
+
+@eqx.filter_jit
+def simulate_with_metrics(scenario: Scenario) -> tuple[Solution, OnlineResult]:
+    """`simulate(scenario)` (the trajectory on the save grid) and `simulate_metrics(scenario,
+    2)` (the metrics of the continuous solution) from ONE solve: both observers watch the same
+    steps. What `jaxfin simulate`, `reproduce` and `compare` run."""
+    opts = scenario.options
+    cl = scenario.closed_loop()
+    ts = opts.ts
+    obs = _Both(grid=SaveGrid(ts=jnp.asarray(ts), per_step=points_per_step(opts.solver.h_max, ts)),
+                online=_metrics_observer(scenario, cl, 2))
+    rtol, atol = opts.tolerances
+    (ys, st), result, n_acc, n_rej = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
+                                                         max_steps=opts.max_steps)
+    sol = make_solution(cl, jnp.asarray(ts), ys, result, n_acc, n_rej)
+    return sol, _online_result(obs.online, st, result, n_acc, n_rej)

@@ -19,12 +19,12 @@ import numpy as np
 from ._closed_loop import Solution
 from ._io import scenario_to_dict, write_json, write_npz, write_scenario_toml
 from ._io.scenario_file import _check_keys, _check_type
-from ._metrics import compute_metrics, metrics_to_dict
+from ._metrics import metrics_to_dict
 from ._modal import SPRCertificate, warn_if_unsafe
-from ._online import forward_mode
+from ._online import forward_mode, simulate_with_metrics
 from ._plot.case import plot_case
 from ._plot.compare import plot_compare
-from ._scenario import Scenario, simulate
+from ._scenario import Scenario
 
 TRAJECTORY_KEYS = ("t", "theta", "theta_dot", "u", "nu", "eta", "eta_dot", "x_m", "y_m", "y_tilde", "theta_ref")
 
@@ -34,7 +34,8 @@ class CaseRun:
     """One scenario, solved.
 
     **Fields:** `scenario`; `solution` (a `jaxfin.Solution` on the save grid); `metrics`
-    (`metrics_to_dict`: plain floats, NaN for a time never reached); `cert` (the SPR
+    (`metrics_to_dict` of the online metrics, from the continuous solution: plain floats, NaN
+    for a time never reached, θ(6 s) when T < 6 s included); `cert` (the SPR
     certificate of the scenario's plant and μ); `wall_s` [s] the solve's wall time.
     """
 
@@ -54,16 +55,18 @@ class CaseRun:
 
 
 def run_case(sc: Scenario, *, warn: bool = True) -> CaseRun:
-    """Solve `sc` without derivatives (the plain forward loop) and take its metrics; warn
-    (once) when the SPR certificate fails or the plant is unstable."""
+    """Solve `sc` without derivatives (the plain forward loop): the trajectory on the save grid
+    and, from the same steps, the metrics of the continuous solution (`simulate_with_metrics`:
+    a peak between two saved instants is not missed). Warn (once) when the SPR certificate
+    fails or the plant is unstable."""
     cert = sc.spr()
     if warn:
         warn_if_unsafe(cert)
     t0 = time.perf_counter()
-    sol = simulate(forward_mode(sc))
+    sol, online = simulate_with_metrics(forward_mode(sc))
     sol.theta.block_until_ready()
     wall = time.perf_counter() - t0
-    return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(compute_metrics(sol)), cert=cert, wall_s=wall)
+    return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(online.metrics), cert=cert, wall_s=wall)
 
 
 def _certificate(cert: SPRCertificate) -> dict:
