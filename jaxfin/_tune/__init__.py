@@ -7,9 +7,11 @@ The loss, for a batch of scenarios s_1..s_N (same distributions as the sweep):
 
 - E_i: ∫(θ − θ_cmd)² dt (objective `"command"`) or ∫(θ − θ_ref)² dt (objective
   `"reference"`, the tracking error of the reference angle trajectory; the natural target of
-  the `"angle"` reading, docs/model.md §6), on the save grid (trapezoid) up to the horizon T.
-- U_i: ∫u² dt (`voltage = "ise_u"`) or a smooth peak voltage, the p-norm
-  max|u|·(mean (|u|/max|u|)^p)^(1/p) (`voltage = "peak"`; → max|u| as p → ∞).
+  the `"angle"` reading, docs/model.md §6), up to the horizon T.
+- U_i: ∫u² dt (`voltage = "ise_u"`) or the peak voltage max_t |u(t)| (`voltage = "peak"`).
+  Every term is a property of the continuous solution, accumulated inside the time loop
+  (`jaxfin.simulate_metrics`: Lobatto quadrature on each step, the maximum over each step's
+  nodes), never of a save grid: a spike between two saved instants counts in full.
 - E_0, U_0: the ensemble means at the initial parameters, so the weights are dimensionless.
 - P: the SPR penalty (eqs 24-28, docs/model.md §5). With g_i = μ/(μ*_i(1 − margin)) − 1 it is
   τ·softplus(smoothmax_i(g_i)/τ) where smoothmax is τ·logsumexp(·/τ) ≥ max: a smooth hinge
@@ -75,7 +77,6 @@ from .loss import (
     mu_star_of as mu_star_of,
     reduce_over_mesh as reduce_over_mesh,
     sample_terms as sample_terms,
-    smooth_peak as smooth_peak,
     spr_penalty as spr_penalty,
     value_and_jacfwd as value_and_jacfwd,
 )

@@ -29,7 +29,8 @@ class TuneConfig(eqx.Module):
     - `objective`: `"command"` (∫(θ−θ_cmd)²) or `"reference"` (∫(θ−θ_ref)²); None picks
       `"command"` for the `"paper"` reading and `"reference"` for `"angle"`.
     - `w_e`, `w_u`: weights of the tracking and voltage terms (each normalized by its
-      initial ensemble mean). `voltage`: `"ise_u"` or `"peak"`; `peak_p`: p of the p-norm.
+      initial ensemble mean). `voltage`: `"ise_u"` (∫u² dt) or `"peak"` (max |u| of the
+      continuous solution, from the online observer).
     - `spr_margin`: relative margin m: μ < μ*·(1 − m). `w_spr`, `spr_tau`: penalty weight and
       smoothing (in units of the relative violation g).
     - `tune_mu`, `gamma` (`"diagonal"`/`"scalar"`/`"fixed"`), `tune_nu0`, `tune_gamma_p`;
@@ -50,7 +51,6 @@ class TuneConfig(eqx.Module):
     w_e: float = eqx.field(default=1.0, static=True)
     w_u: float = eqx.field(default=0.1, static=True)
     voltage: str = eqx.field(default="ise_u", static=True)
-    peak_p: float = eqx.field(default=8.0, static=True)
     spr_margin: float = eqx.field(default=0.02, static=True)
     w_spr: float = eqx.field(default=10.0, static=True)
     spr_tau: float = eqx.field(default=0.01, static=True)
@@ -87,8 +87,6 @@ class TuneConfig(eqx.Module):
                 raise ValueError(f"tune.{name} = {getattr(self, name)!r}: must be a finite number > 0")
         if not (0.0 <= self.spr_margin < 1.0):
             raise ValueError(f"tune.spr_margin = {self.spr_margin!r}: must be in [0, 1)")
-        if not self.peak_p >= 1.0:
-            raise ValueError(f"tune.peak_p = {self.peak_p!r}: must be ≥ 1")
         for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("n_calib", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:

@@ -21,29 +21,25 @@ from .ensemble import batch_size
 from .params import apply_gains, params_to_gains
 
 
-def smooth_peak(u, p: float):
-    """max|u|·(mean (|u|/max|u|)^p)^(1/p): a smooth peak (p-norm; ≤ max|u|, → it as p → ∞)."""
-    a = jnp.abs(u)
-    m = jax.lax.stop_gradient(jnp.maximum(jnp.max(a), 1e-300))
-    return m * jnp.mean((a / m) ** p) ** (1.0 / p)
-
-
 class SampleTerms(NamedTuple):
     E: jax.Array  # tracking term [rad²·s]
-    U: jax.Array  # voltage term [V²·s] or [V]
+    U: jax.Array  # voltage term: ∫u² dt [V²·s] or max|u| [V]
     ok: jax.Array  # solve succeeded and terms finite
 
 
-def sample_terms(params, consts, cfg, sc: Scenario, plant=None) -> tuple[SampleTerms, Metrics, Any]:
+def sample_terms(params, consts, cfg, sc: Scenario, plant=None, n_traj: int = 2) -> tuple[SampleTerms, Metrics, Any]:
     """Simulate one (unbatched) sample at the given raw parameters, metrics online
     (`simulate_metrics`; `plant` = `sc.modal()` when the caller has it: the gains do not
-    change the plant). The smooth peak is taken over the run's θ/u grid of `n_save` points."""
+    change the plant). Every term comes from the continuous solution: E and ∫u² by the
+    observer's quadrature, the peak |u| (`voltage = "peak"`) as the observer's maximum over
+    every step's nodes (exact up to the dense output; its derivative is that of |u| at the
+    maximizing instant). `n_traj` (static): points of the coarse θ, u grid returned in the
+    `OnlineResult` (the loss never uses it; the figure's nominal runs ask for `n_save`)."""
     gains = params_to_gains(params, consts, cfg, sc.controller.mu)
-    n_grid = sc.options.n_save if cfg.voltage == "peak" else 2
-    run = simulate_metrics(forward_mode(apply_gains(sc, gains)), n_grid, plant=plant)
+    run = simulate_metrics(forward_mode(apply_gains(sc, gains)), n_traj, plant=plant)
     m = run.metrics
     E = m.ise_theta if _objective(cfg, sc) == "command" else m.ise_ref
-    U = m.ise_u if cfg.voltage == "ise_u" else smooth_peak(run.u, cfg.peak_p)
+    U = m.ise_u if cfg.voltage == "ise_u" else m.peak_voltage
     ok = run.ok & jnp.isfinite(E) & jnp.isfinite(U)
     return SampleTerms(E=E, U=U, ok=ok), m, run
 

@@ -43,7 +43,8 @@ class TuneTiming:
 @dataclass(frozen=True)
 class TuneTrajectories:
     """The nominal scenario (no sampled parameter) at the initial and at the tuned gains, on
-    the tuning save grid: panels (b) and (c) of `tuning.png`. Not written to `tune.json`.
+    the tuning save grid (`n_save` points, read from the dense output by the online observer):
+    panels (b) and (c) of `tuning.png`. Not written to `tune.json`.
 
     **Fields:** `t` (n_save,) [s]; `theta_before`, `theta_after` (n_save,) [rad];
     `u_before`, `u_after` (n_save,) [V]; `theta_cmd` [rad] (the command).

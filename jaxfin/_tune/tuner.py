@@ -96,7 +96,8 @@ class Tuner:
 
             def one(sc):
                 plant = sc.modal()  # one eigensolve per sample
-                terms, m, run = sample_terms(params, consts, cfg, sc, plant)  # one solve per sample
+                # One solve per sample; θ, u on the tuning save grid (the figure's nominal runs).
+                terms, m, run = sample_terms(params, consts, cfg, sc, plant, self.base.options.n_save)
                 J = _weighted(terms, consts, cfg)
                 ms, cert = mu_star_of(sc, plant)
                 return J, terms, m, ms, cert, run.t, run.theta, run.u

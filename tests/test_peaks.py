@@ -1,0 +1,117 @@
+"""Reported metrics are properties of the continuous solution, never of a save grid.
+
+The tuned "angle" case of `examples/tune_angle.toml` (μ = 0.386 1/s, Γ = 3.8e7·I) has a
+voltage spike of ≈ 1670 V at t ≈ 0.07 ms, far between the saved instants of any practical
+grid (a 1-ms grid sees a few hundred volts). Its peak |u| must come out within 1e-3 relative
+of an independent dense reference — scipy's Radau at rtol 1e-11 on the same vector field,
+its dense output maximized by a bounded scalar search — in `jaxfin simulate`'s
+metrics.json, in the tuner's `voltage = "peak"` term and its report, and in the sweep.
+θ(6 s) is not reached when T < 6 s: NaN in Python, null in files.
+
+One short horizon (T = 5 ms: the spike and the first swing) keeps the compilations small.
+"""
+
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import minimize_scalar
+
+import jaxfin
+from jaxfin._cli import main
+from jaxfin._tune import Constants, TuneConfig
+from jaxfin._tune.config import with_tuning_options
+from jaxfin._tune.loss import sample_terms
+from jaxfin._tune.params import params_for_gains
+
+T = 0.005  # [s]
+N_SAVE = 6  # a 1-ms save grid: the old maximum over it is far too low
+MU, GAMMA = 0.386, 3.8e7
+CONFIG = f"""
+[beam]
+n_elements = 2
+
+[controller]
+reference = "angle"
+mu = {MU}
+Gamma = {GAMMA}
+
+[simulation]
+T = {T}
+n_save = {N_SAVE}
+rtol = 1e-6
+atol = 1e-8
+max_steps = 200000
+"""
+
+
+def _scenario(tmp_path):
+    path = tmp_path / "tuned_angle.toml"
+    path.write_text(CONFIG)
+    return path, jaxfin.load_scenario(path)
+
+
+def _dense_peak(sc) -> float:
+    """max_t |u(t)| on [0, T] from scipy's Radau (rtol 1e-11) dense output: the largest of
+    20001 samples, refined by a bounded search around it."""
+    cl = sc.closed_loop()
+    f = jax.jit(lambda t, y: cl(t, y))
+    jac = jax.jit(jax.jacfwd(lambda y, t: cl(t, y)))
+    u_of = jax.jit(jax.vmap(lambda t, y: cl.signals(t, y).u, in_axes=(0, 1)))
+    sol = solve_ivp(lambda t, y: np.asarray(f(t, y)), (0.0, T), np.asarray(cl.init()), method="Radau", rtol=1e-11,
+                    atol=1e-13, jac=lambda t, y: np.asarray(jac(y, t)), dense_output=True)
+    assert sol.success, sol.message
+    absu = lambda ts: np.abs(np.asarray(u_of(jnp.asarray(ts), jnp.asarray(sol.sol(ts)))))
+    ts = np.linspace(0.0, T, 20001)
+    vals = absu(ts)
+    k = int(np.argmax(vals))
+    dt = ts[1]
+    r = minimize_scalar(lambda t: -float(absu(np.array([t]))[0]), bounds=(max(ts[k] - dt, 0.0), min(ts[k] + dt, T)), method="bounded",
+                        options={"xatol": 1e-12})
+    return max(-r.fun, vals[k])
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    path, sc = _scenario(tmp_path_factory.mktemp("peak"))
+    return path, sc, _dense_peak(sc)
+
+
+def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tmp_path):
+    path, sc, ref = case
+    # The spike is between the saved instants: a grid maximum cannot see it (the old report).
+    sol = jaxfin.simulate(sc)
+    grid_peak = float(jnp.max(jnp.abs(sol.u)))
+    assert ref > 1600.0 and grid_peak < 0.9 * ref, (ref, grid_peak)
+
+    # jaxfin simulate: metrics.json.
+    out = tmp_path / "sim"
+    assert main(["simulate", "--config", str(path), "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert m["peak_voltage"] == pytest.approx(ref, rel=1e-3)
+    assert m["theta_6s_deg"] is None  # T < 6 s: not reached (null), not θ(T)
+
+    # The tuner (examples/tune_angle.toml's settings: explicit Tsit5, voltage = "peak"):
+    # its loss term U and the peak of its report are the continuous peak.
+    cfg = TuneConfig(voltage="peak", gamma="scalar", solver="Tsit5", T=T, n_save=N_SAVE, objective="reference")
+    base = with_tuning_options(sc, cfg)
+    f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+    consts = Constants(f64(1.0), f64(1.0), f64(1.0), f64(sc.controller.nu0), f64(sc.controller.Gamma), f64(sc.controller.Gamma_p))
+    params, consts = params_for_gains(cfg, consts, {"mu": f64(MU), "Gamma": f64(GAMMA * np.eye(3))})
+    terms, metrics, run = sample_terms(params, consts, cfg, base)
+    assert bool(terms.ok)
+    assert float(terms.U) == pytest.approx(ref, rel=1e-3)
+    assert float(metrics.peak_voltage) == pytest.approx(ref, rel=1e-3)
+    assert math.isnan(float(metrics.theta_6s_deg))
+
+    # The sweep (one nominal sample, the default Rosenbrock solver): samples.csv.
+    sweep_cfg = tmp_path / "sweep.toml"
+    sweep_cfg.write_text(CONFIG + '\n[uncertain]\nzeta = { dist = "uniform", rel_low = -1e-9, rel_high = 1e-9 }')
+    r = jaxfin.sweep(str(sweep_cfg), n_samples=1, out=tmp_path / "sw", batch_size=1, progress=False)
+    assert float(r.metrics["peak_voltage"][0]) == pytest.approx(ref, rel=1e-3)
+    assert math.isnan(float(r.metrics["theta_6s_deg"][0]))
