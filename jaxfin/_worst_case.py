@@ -35,6 +35,7 @@ from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import worst_case_figure
 from ._modal import spr_certificate
 from ._solver import DiffraxSolver
+from ._online import T_THETA_6S
 from ._sensitivity import FinValues, check_metrics, fin_gradients, load_study, run_key
 from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, evaluate_params
 from ._validate import check_int, check_range
@@ -208,6 +209,9 @@ def worst_case(
     """
     scenario, spec = load_study(config, uncertain)
     (metric,) = check_metrics((metric,))
+    if metric == "theta_6s_deg" and scenario.options.T < T_THETA_6S:
+        raise ValueError(f"metric 'theta_6s_deg' is not reached: the horizon T = {scenario.options.T:g} s is shorter "
+                         f"than {T_THETA_6S:g} s (θ(6 s) is NaN); use a horizon T ≥ {T_THETA_6S:g} s or another metric")
     direction = direction or ("min" if metric in SMALLER_IS_WORSE else "max")
     if direction not in ("max", "min"):
         raise ValueError(f"direction = {direction!r} is invalid: must be 'max' or 'min'")

@@ -24,6 +24,7 @@ import pytest
 import jaxfin
 from jaxfin._cli import main
 from jaxfin._io import JOB_MARKER
+from jaxfin._online import simulate_with_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
@@ -116,12 +117,14 @@ def check_load_round_trip(out: Path, argv: list[str]):
         cfg = argv[argv.index("--config") + 1] if "--config" in argv else None
         sc = jaxfin.load_scenario(cfg, note=lambda m: None) if cfg else jaxfin.Scenario.paper()
         sc = jaxfin._cli._common.with_horizon(sc, float(T_SHORT))
-        sol = jaxfin.simulate(sc)  # compiled already by the command: cached
+        # The command's one solve: the save grid and the online metrics (compiled already: cached).
+        sol, online = simulate_with_metrics(jaxfin.forward_mode(sc))
         for k in ("t", "theta", "u", "nu", "eta"):
             assert np.array_equal(r.trajectory[k], np.asarray(getattr(sol, k))), k
-        m = jaxfin.compute_metrics(sol)
-        for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta"):
+        m = online.metrics
+        for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta", "theta_6s_deg"):
             assert nan_equal(r.metrics[k], getattr(m, k)), k
+        assert math.isnan(r.metrics["theta_6s_deg"])  # T < 6 s: not reached (null in metrics.json)
         assert r.metrics["settled"] == bool(m.settled) and r.solver_ok == bool(sol.ok)
     elif command == "compare":
         data = strict_json(out / "compare.json")["laws"]

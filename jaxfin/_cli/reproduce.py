@@ -40,7 +40,7 @@ def run(args) -> int:
         records.append(rec)
         m = r.metrics
         rows.append([
-            f"{alpha:+g}", f"{m['theta_6s_deg']:.3f}", f"{m['theta_final_deg']:.3f}", fmt_s(m["settling_time"], 2),
+            f"{alpha:+g}", f"{m['theta_6s_deg']:.3f}" if math.isfinite(m["theta_6s_deg"]) else "not reached", f"{m['theta_final_deg']:.3f}", fmt_s(m["settling_time"], 2),
             f"{m['peak_voltage']:.0f}", f"{m['final_voltage']:.0f}", PAPER_REPORTED["voltage"].get(f"{alpha:+g}", "-"),
             f"{float(r.cert.mu_star):.4f}", f"{float(r.cert.margin):+.4f}",
         ])
