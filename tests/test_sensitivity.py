@@ -194,8 +194,8 @@ def test_fin_gradients_vs_finite_differences(small):
     metrics = ("peak_voltage", "ise_theta", "mu_star")
     g = fin_gradients(metrics, lambda fn: run_points(fn, sc, pts, batch_size=1))
     # The reference: central differences of the same metrics (computed online, Lobatto
-    # quadrature on each step) from a tight-tolerance solve. (Kvaerno5 would fall back to the
-    # trapezoidal rule on the save grid, whose error is ~4 % of ise_theta's weak ζ-dependence.)
+    # quadrature on each step) from a tight-tolerance solve (the structured solver: the
+    # reference needs no second compilation).
     tight = dataclasses.replace(sc, options=dataclasses.replace(sc.options, rtol=1e-9, atol=1e-13, max_steps=200_000))
     f = jax.jit(jax.vmap(lambda p: FinValues(metrics)(tight, p)["values"]))
     for name in ("zeta", "p_a"):
