@@ -150,8 +150,9 @@ def check_load_round_trip(out: Path, argv: list[str]):
     elif command == "reproduce":
         data = strict_json(out / "summary.json")["cases"]
         assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
-        # T < 6 s: θ(6 s) is not reached, null in the file (it was θ(T)).
-        assert all(c["theta_at_6s_deg"] is None and c["metrics"]["theta_6s_deg"] is None for c in data)
+        # θ(6 s) is null exactly when T < 6 s: not reached (it was θ(T)).
+        T = float(argv[argv.index("--T") + 1]) if "--T" in argv else 10.0
+        assert all((c["theta_at_6s_deg"] is None) == (c["metrics"]["theta_6s_deg"] is None) == (T < 6.0) for c in data)
 
 
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case")
