@@ -14,7 +14,6 @@ One short horizon (T = 5 ms: the spike and the first swing) keeps the compilatio
 import json
 import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
