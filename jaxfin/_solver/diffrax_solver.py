@@ -98,7 +98,12 @@ class DiffraxSolver(AbstractSolver):
         """
         term = diffrax.ODETerm(lambda t, y, args: closed_loop(t, y))
         ctrl = diffrax.PIDController(rtol=rtol, atol=atol, dtmax=self.h_max)
+        reverse = isinstance(self.adjoint, diffrax.RecursiveCheckpointAdjoint)
         solver = _with_root_tolerances(self.solver, ctrl)
+        if isinstance(solver, diffrax.AbstractRungeKutta) and solver.scan_kind is None:
+            # The stages' loop kind, as diffrax's adjoints choose it: a checkpointed stage loop
+            # is a custom_vjp, which forward mode cannot differentiate.
+            solver = eqx.tree_at(lambda v: v.scan_kind, solver, "bounded" if reverse else "lax", is_leaf=lambda x: x is None)
         dtype = y0.dtype
         t0 = jnp.asarray(t0, dtype=dtype)
         t1 = jnp.asarray(t1, dtype=dtype)
@@ -145,7 +150,7 @@ class DiffraxSolver(AbstractSolver):
                 obs=obs,
             )
 
-        if isinstance(self.adjoint, diffrax.RecursiveCheckpointAdjoint):
+        if reverse:
             final = eqxi.while_loop(cond, body, init, max_steps=max_steps, buffers=lambda c: observer.buffers(c.obs),
                                     kind="checkpointed", checkpoints=self.adjoint.checkpoints)
         else:
