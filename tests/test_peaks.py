@@ -83,14 +83,12 @@ def case(tmp_path_factory):
 
 def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tmp_path):
     path, sc, ref = case
-    # The spike is between the saved instants: a grid maximum cannot see it (the old report).
-    sol = jaxfin.simulate(sc)
-    grid_peak = float(jnp.max(jnp.abs(sol.u)))
-    assert ref > 1600.0 and grid_peak < 0.9 * ref, (ref, grid_peak)
-
-    # jaxfin simulate: metrics.json.
+    # jaxfin simulate: metrics.json. The spike is between the saved instants: the maximum
+    # over the saved trajectory (what the old metrics.json reported) cannot see it.
     out = tmp_path / "sim"
     assert main(["simulate", "--config", str(path), "--out", str(out)]) == 0
+    grid_peak = float(np.max(np.abs(np.load(out / "trajectory.npz")["u"])))
+    assert ref > 1600.0 and grid_peak < 0.9 * ref, (ref, grid_peak)
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     assert m["peak_voltage"] == pytest.approx(ref, rel=1e-3)
     assert m["theta_6s_deg"] is None  # T < 6 s: not reached (null), not θ(T)
