@@ -57,7 +57,7 @@ def _step_compiles_once(setup):
         params, opt, info = tuner.step(params, opt, consts, batch)
         jax.block_until_ready(info.loss)
     assert tuner.trace_count == 1
-    assert tuner.forward_trace_count == 1  # validation chunks and the nominal reuse it too
+    assert tuner.forward_trace_count == 1  # the validation chunks reuse it too
 
 
 def _gradient_matches_central_differences(setup):

@@ -91,7 +91,7 @@ class DiffraxSolver(AbstractSolver):
     def observe(self, closed_loop, y0, t0, t1, observer: AbstractObserver, *, rtol, atol, max_steps):
         """Integrate from t0 to t1 with `solver` and a `PIDController(rtol, atol, dtmax=h_max)`, feeding
         every accepted step (a `DenseStep`) to `observer`. Step by step as `diffeqsolve`'s
-        loop; `RecursiveCheckpointAdjoint` runs it checkpointed (reverse mode), any other
+        loop, with the step-size decisions `stop_gradient`-ed; `RecursiveCheckpointAdjoint` runs it checkpointed (reverse mode), any other
         adjoint as a plain `lax.while_loop` (forward mode, `jax.jvp`).
 
         **Returns:** `(observer_state, result, num_steps, num_rejected)`.
@@ -108,7 +108,7 @@ class DiffraxSolver(AbstractSolver):
         t0 = jnp.asarray(t0, dtype=dtype)
         t1 = jnp.asarray(t1, dtype=dtype)
         order = solver.error_order(term)
-        t_next = jnp.minimum(t0 + self.dt0, t1)
+        t_next = lax.stop_gradient(jnp.minimum(t0 + self.dt0, t1))
         _, ctrl_state = ctrl.init(term, t0, t1, y0, self.dt0, None, solver.func, order)
         # A step that would end within ~100 ulp of t1 ends on t1 (diffrax's `_clip_to_end`).
         t1_floor = t1
@@ -130,6 +130,12 @@ class DiffraxSolver(AbstractSolver):
             )
             t_prev = jnp.minimum(t_prev, t1)
             t_next = jnp.where(t_next > t1_floor, jnp.where(keep, t1, t_prev + 0.5 * (t1 - t_prev)), t_next)
+            # Step-size decisions are not differentiated (as jaxfin's RODAS4 loop): the
+            # derivative is that of the discrete solution for its step sequence. Through the
+            # controller it would add du/dt·∂t_node/∂p at every node, which at a sharp peak
+            # (a steep u between the nodes) swamps the derivative of the peak itself.
+            t_prev, t_next = lax.stop_gradient(t_prev), lax.stop_gradient(t_next)
+            ctrl_state = lax.stop_gradient(ctrl_state)
             # A rejected (possibly non-finite) attempt must not poison the derivatives.
             y1 = jnp.where(keep, y1, c.y)
             dense_info = jax.tree.map(lambda d: jnp.where(keep, d, jnp.zeros_like(d)), dense_info)

@@ -11,7 +11,6 @@ import numpy as np
 
 from .._progress import Progress
 from .config import CALIB_OFFSET, TuneConfig, _objective
-from .ensemble import stack_scenarios
 from .params import gains_to_user, params_for_gains
 from .result import TuneTiming, TuneTrajectories, TuningRun
 from .tuner import EnsembleEval, Tuner
@@ -94,7 +93,6 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
         reps.append(time.perf_counter() - t0)
     t_forward = float(np.median(reps))
 
-    nominal = stack_scenarios([tuner.base] * chunk)
     gains0 = tuner.gains(params0, consts)
     scenario_gains = {
         "mu": tuner.base.controller.mu,
@@ -105,7 +103,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
     log(f"ensemble: {tuner.sample_source}; mu_max = {float(consts.mu_max):.6g} 1/s; evaluating validation before tuning")
     val_scn = tuner.evaluate(*params_for_gains(cfg, consts, scenario_gains), val, chunk)
     val0 = tuner.evaluate(params0, consts, val, chunk)
-    nom0 = tuner.evaluate(params0, consts, nominal, chunk)
+    nom0 = tuner.nominal_run(params0, consts)  # the figure's trajectories, on the save grid
 
     losses, penalties, failed, times, gains_hist = [], [], [], [], []
     params, best = params0, None
@@ -140,7 +138,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
         final_loss = best[0]
     gains1 = tuner.gains(params, consts)
     val1 = tuner.evaluate(params, consts, val, chunk)
-    nom1 = tuner.evaluate(params, consts, nominal, chunk)
+    nom1 = tuner.nominal_run(params, consts)
     # What the SPR cap costs: the tuned Γ with μ doubled past the cap (a forward probe).
     probe_gains = dict(gains1, mu=2.0 * consts.mu_max)
     probe = tuner.evaluate(*params_for_gains(cfg, consts, probe_gains), val, chunk) if cfg.tune_mu else None
@@ -181,11 +179,11 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
             step_traces=tuner.trace_count,
         ),
         trajectories=TuneTrajectories(
-            t=np.asarray(nom0.t[0]),
-            theta_before=np.asarray(nom0.theta[0]),
-            u_before=np.asarray(nom0.u[0]),
-            theta_after=np.asarray(nom1.theta[0]),
-            u_after=np.asarray(nom1.u[0]),
+            t=np.asarray(nom0.t),
+            theta_before=np.asarray(nom0.theta),
+            u_before=np.asarray(nom0.u),
+            theta_after=np.asarray(nom1.theta),
+            u_after=np.asarray(nom1.u),
             theta_cmd=float(tuner.base.controller.theta_cmd),
         ),
     )

@@ -16,6 +16,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import _distributed as _dist
 from .._distributions import parse_uncertain
 from .._metrics import Metrics
+from .._online import OnlineResult, forward_mode, simulate_metrics
 from .._scenario import Scenario
 from .config import DEFAULT_UNCERTAIN, VAL_OFFSET, TuneConfig, with_tuning_options
 from .ensemble import batch_size, index_batch, sample_ensemble
@@ -32,7 +33,7 @@ from .loss import (
     sample_terms,
     spr_penalty,
 )
-from .params import Constants, _logit, params_to_gains
+from .params import Constants, _logit, apply_gains, params_to_gains
 
 
 class EnsembleEval(NamedTuple):
@@ -96,8 +97,7 @@ class Tuner:
 
             def one(sc):
                 plant = sc.modal()  # one eigensolve per sample
-                # One solve per sample; θ, u on the tuning save grid (the figure's nominal runs).
-                terms, m, run = sample_terms(params, consts, cfg, sc, plant, self.base.options.n_save)
+                terms, m, run = sample_terms(params, consts, cfg, sc, plant)  # one solve per sample
                 J = _weighted(terms, consts, cfg)
                 ms, cert = mu_star_of(sc, plant)
                 return J, terms, m, ms, cert, run.t, run.theta, run.u
@@ -251,6 +251,14 @@ class Tuner:
     def _local_devices(self) -> list:
         """This process's devices of the mesh, in mesh order."""
         return [d for d in self.mesh.devices.reshape(-1) if d.process_index == jax.process_index()]
+
+    def nominal_run(self, params, consts) -> OnlineResult:
+        """The nominal scenario (no sampled parameter) at the given parameters, with θ and u on
+        the tuning save grid (`n_save` points, read from the dense output): the figure's
+        trajectories. One compilation serves every call (the gains are array leaves)."""
+        local = lambda t: jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), t)  # off the mesh: this process
+        sc = apply_gains(self.base, self.gains(local(params), local(consts)))
+        return simulate_metrics(forward_mode(sc), self.base.options.n_save)
 
     def gains(self, params, consts) -> dict:
         return params_to_gains(params, consts, self.cfg, self.base.controller.mu)
