@@ -40,7 +40,7 @@ def _setup():
     sc = eqx.tree_at(
         lambda s: (s.beam, s.options), sc, (Beam(n_elements=2), SimulationOptions(rtol=1e-10, atol=1e-12, max_steps=50_000))
     )
-    cfg = TuneConfig(T=1.0, n_save=101, solver="Tsit5", n_samples=2, n_val=2, steps=3, learning_rate=0.2)
+    cfg = TuneConfig(T=1.0, n_save=101, solver="rosenbrock", n_samples=2, n_val=2, steps=3, learning_rate=0.2)
     tuner = Tuner(sc, cfg, UNCERTAIN)
     result = run_tuning(tuner, progress=False)
     return tuner, result
