@@ -1,8 +1,8 @@
 """Tuning of μ and Γ (jaxfin._tune): gradients vs finite differences, no recompilation
 between steps, the SPR map and penalty, masking of failed samples, config errors, outputs.
 
-Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, explicit
-Tsit5 at tight tolerances) is compiled once and shared by the checks that need a solve.
+Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, jaxfin's
+RODAS4 at tight tolerances: its forward-mode derivatives are those the examples use) is compiled once and shared by the checks that need a solve.
 Those checks run inside one test function, so that `pytest -n 2` (xdist distributes tests,
 not fixtures) never compiles the tuner twice; each check is a separate helper.
 """
