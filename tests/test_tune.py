@@ -213,3 +213,68 @@ def test_failed_samples_are_masked():
     np.testing.assert_allclose(np.asarray(m["b"]), [2.0, 3.0])
     # All samples failed: zeros, not NaN.
     assert float(masked_mean({"a": jnp.array([jnp.nan])}, jnp.array([False]))["a"]) == 0.0
+
+
+def test_config_errors(tmp_path):
+    with pytest.raises(ValueError, match="did you mean 'steps'"):
+        tune_config_from_dict({"stpes": 3})
+    with pytest.raises(TypeError, match="tune.steps"):
+        tune_config_from_dict({"steps": 2.5})
+    with pytest.raises(ValueError, match="tune.objective"):
+        TuneConfig(objective="speed")
+    with pytest.raises(ValueError, match="tune.optimizer"):
+        TuneConfig(optimizer="newton")
+    with pytest.raises(ValueError, match="tune.solver"):
+        TuneConfig(solver="NotASolver")
+    with pytest.raises(ValueError, match="spr_margin"):
+        TuneConfig(spr_margin=1.5)
+    with pytest.raises(ValueError, match="tunes nothing"):
+        TuneConfig(tune_mu=False, gamma="fixed")
+    with pytest.raises(ValueError, match="remove one of them"):
+        Tuner(Scenario.paper(), TuneConfig(), {"mu": {"dist": "uniform", "low": 0.1, "high": 0.2}})
+    assert tune_config_from_dict({"steps": 5}, steps=7, seed=None).steps == 7
+
+
+def test_cli_bad_config_exits_2(tmp_path, capsys):
+    from jaxfin._cli import tune as tune_cli
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[tune]\nlearning_rte = 0.1\n")
+    import argparse
+
+    p = argparse.ArgumentParser()
+    tune_cli.add_parser(p.add_subparsers())
+    args = p.parse_args(["tune", "--config", str(cfg), "--steps", "3", "--n-samples", "2", "--seed", "1", "--out", str(tmp_path)])
+    assert (args.steps, args.n_samples, args.seed) == (3, 2, 1)
+    with pytest.raises(ValueError, match="did you mean 'learning_rate'"):
+        tune_cli.run(args)
+
+
+def test_ensembles_are_deterministic_and_disjoint():
+    sc = eqx.tree_at(lambda s: s.beam, Scenario.paper(), Beam(n_elements=2))
+    fresh = Tuner(sc, TuneConfig(n_samples=3, n_val=3, resample=True), UNCERTAIN)
+    fixed = Tuner(sc, TuneConfig(n_samples=3, n_val=3), UNCERTAIN)
+    z = lambda b: np.asarray(b.beam.zeta).reshape(3, -1)[:, 0]
+    np.testing.assert_array_equal(z(fresh.train_batch(1)), z(fresh.train_batch(1)))
+    assert not np.allclose(z(fresh.train_batch(0)), z(fresh.train_batch(1)))
+    np.testing.assert_array_equal(z(fixed.train_batch(0)), z(fixed.train_batch(5)))
+    np.testing.assert_array_equal(z(fixed.train_batch(0)), z(fresh.train_batch(0)))  # the sweep's first samples
+    assert not set(z(fixed.val_batch()).tolist()) & set(z(fixed.train_batch(0)).tolist())
+    # Same distributions as the sweep: the draws are those of jaxfin._distributions.
+    from jaxfin._distributions import parse_uncertain, sample_parameters
+
+    spec = parse_uncertain(UNCERTAIN, sc)
+    ref = sample_parameters(spec, jax.random.key(0), jnp.arange(3))
+    np.testing.assert_allclose(z(fixed.train_batch(0)), np.asarray(ref["zeta"]))
+
+
+def test_params_for_gains_round_trip_with_nu0_and_gamma_p():
+    from jaxfin._tune import params_for_gains
+
+    cfg = TuneConfig(gamma="scalar", tune_nu0=True, tune_gamma_p=True)
+    c = Constants(*(jnp.asarray(x, dtype=jnp.float64) for x in (0.4, 1.0, 1.0)), jnp.array([-10.0, 0.0, 0.0]), jnp.eye(3), jnp.zeros((3, 3)))
+    gains = {"mu": jnp.asarray(0.7), "Gamma": 3e6 * jnp.eye(3), "nu0": jnp.array([-12.0, 1.0, 2.0]), "Gamma_p": 5e3 * jnp.eye(3)}
+    p, c2 = params_for_gains(cfg, c, gains)
+    back = params_to_gains(p, c2, cfg, None)
+    for k in gains:
+        np.testing.assert_allclose(np.asarray(back[k]), np.asarray(gains[k]), rtol=1e-12)
