@@ -30,6 +30,7 @@ import jaxfin._plot.case
 from jaxfin._cli import main
 from jaxfin._measurement import Measurement
 from jaxfin._io import JOB_MARKER
+from jaxfin._online import simulate_with_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
@@ -125,12 +126,14 @@ def check_load_round_trip(out: Path, argv: list[str]):
     if command == "simulate":
         cfg = argv[argv.index("--config") + 1] if "--config" in argv else None
         sc = jaxfin.load_scenario(cfg, note=lambda m: None) if cfg else jaxfin.Scenario.paper()
-        sol = jaxfin.simulate(jaxfin.forward_mode(sc))  # compiled already by the command: cached
+        # The command's one solve: the save grid and the online metrics (compiled already: cached).
+        sol, online = simulate_with_metrics(jaxfin.forward_mode(sc))
         for k in ("t", "theta", "u", "nu", "eta"):
             assert np.array_equal(r.trajectory[k], np.asarray(getattr(sol, k))), k
-        m = jaxfin.compute_metrics(sol)
-        for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta"):
+        m = online.metrics
+        for k in ("settling_time", "rise_time", "peak_voltage", "ise_theta", "theta_6s_deg"):
             assert nan_equal(r.metrics[k], getattr(m, k)), k
+        assert math.isnan(r.metrics["theta_6s_deg"]) == (sc.options.T < 6.0)  # not reached: null in metrics.json
         assert r.metrics["settled"] == bool(m.settled) and r.solver_ok == bool(sol.ok)
         # Every gallery scenario runs to its own T, and metrics.json says so in a word.
         assert bool(sol.ok) and float(sol.t_stop) == sc.options.T, (cfg, sol.outcome, float(sol.t_stop))
@@ -159,6 +162,9 @@ def check_load_round_trip(out: Path, argv: list[str]):
     elif command == "reproduce":
         data = strict_json(out / "summary.json")["cases"]
         assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
+        # θ(6 s) is null exactly when T < 6 s: not reached (it was θ(T)).
+        T = float(argv[argv.index("--T") + 1]) if "--T" in argv else 10.0
+        assert all((c["theta_at_6s_deg"] is None) == (c["metrics"]["theta_6s_deg"] is None) == (T < 6.0) for c in data)
 
 
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case")

@@ -1,8 +1,8 @@
 """Tuning of μ and Γ (jaxfin._tune): gradients vs finite differences, no recompilation
 between steps, the SPR map and penalty, masking of failed samples, config errors, outputs.
 
-Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, explicit
-Tsit5 at tight tolerances) is compiled once and shared by the checks that need a solve.
+Kept fast (< 90 s on 2 cores): one tuner (n_elements = 2, T = 1 s, 2 samples, jaxfin's
+RODAS4 at tight tolerances: its forward-mode derivatives are those the examples use) is compiled once and shared by the checks that need a solve.
 Those checks run inside one test function, so that `pytest -n 2` (xdist distributes tests,
 not fixtures) never compiles the tuner twice; each check is a separate helper.
 """
@@ -26,7 +26,6 @@ from jaxfin._tune import (
     masked_mean,
     params_to_gains,
     run_tuning,
-    smooth_peak,
     spr_penalty,
     tune_config_from_dict,
 )
@@ -41,7 +40,7 @@ def _setup():
     sc = eqx.tree_at(
         lambda s: (s.beam, s.options), sc, (Beam(n_elements=2), SimulationOptions(rtol=1e-10, atol=1e-12, max_steps=50_000))
     )
-    cfg = TuneConfig(T=1.0, n_save=101, solver="Tsit5", n_samples=2, n_val=2, steps=3, learning_rate=0.2)
+    cfg = TuneConfig(T=1.0, n_save=101, solver="rosenbrock", n_samples=2, n_val=2, steps=3, learning_rate=0.2)
     tuner = Tuner(sc, cfg, UNCERTAIN)
     result = run_tuning(tuner, progress=False)
     return tuner, result
@@ -58,7 +57,7 @@ def _step_compiles_once(setup):
         params, opt, info = tuner.step(params, opt, consts, batch)
         jax.block_until_ready(info.loss)
     assert tuner.trace_count == 1
-    assert tuner.forward_trace_count == 1  # validation chunks and the nominal reuse it too
+    assert tuner.forward_trace_count == 1  # the validation chunks reuse it too
 
 
 def _gradient_matches_central_differences(setup):
@@ -147,10 +146,34 @@ def _outputs(setup, tmp_path):
     assert "gradient/forward" in report(r)
 
 
-def test_tuning_end_to_end(tmp_path):
+def _figure_draws_real_trajectories(setup, tmp_path, monkeypatch):
+    """tuning.png's nominal θ(t), u(t) are lines of n_save points (the tuning save grid, from
+    the dense output), read back from the `Figure`; they used to be 2 points."""
+    import jaxfin._plot.tune as plot_tune
+
+    _, r = setup
+    figs = []
+    monkeypatch.setattr(plot_tune, "write_figure", lambda path, fig: figs.append(fig))
+    plot_tune.plot_tuning(r, tmp_path / "tuning.png")
+    ax_theta, ax_u = figs[0].axes[1], figs[0].axes[2]
+    tr = r.trajectories
+    n = 101  # TuneConfig(T=1.0, n_save=101)
+    np.testing.assert_allclose(tr.t, np.linspace(0.0, 1.0, n), rtol=0, atol=1e-15)
+    for ax, curves in ((ax_theta, (np.rad2deg(tr.theta_before), np.rad2deg(tr.theta_after))), (ax_u, (tr.u_before, tr.u_after))):
+        for line, y in zip(ax.get_lines()[:2], curves):
+            x_d, y_d = (np.asarray(v, dtype=float) for v in line.get_data())
+            assert x_d.size == n and np.all(np.isfinite(y_d))
+            np.testing.assert_array_equal(y_d, y)
+            # Not a straight line: far from the chord between its end points.
+            chord = y_d[0] + (y_d[-1] - y_d[0]) * (x_d - x_d[0]) / (x_d[-1] - x_d[0])
+            assert np.max(np.abs(y_d - chord)) > 0.05 * np.ptp(y_d)
+
+
+def test_tuning_end_to_end(tmp_path, monkeypatch):
     setup = _setup()
     _tuning_reduces_validation_loss_and_stays_spr(setup)
     _outputs(setup, tmp_path)
+    _figure_draws_real_trajectories(setup, tmp_path, monkeypatch)
     _gradient_matches_central_differences(setup)
     _step_compiles_once(setup)
 
@@ -190,14 +213,6 @@ def test_failed_samples_are_masked():
     np.testing.assert_allclose(np.asarray(m["b"]), [2.0, 3.0])
     # All samples failed: zeros, not NaN.
     assert float(masked_mean({"a": jnp.array([jnp.nan])}, jnp.array([False]))["a"]) == 0.0
-
-
-def test_smooth_peak():
-    u = jnp.sin(jnp.linspace(0, 3, 301)) * 1500.0
-    peak = float(jnp.max(jnp.abs(u)))
-    assert float(smooth_peak(u, 8.0)) < peak
-    assert abs(float(smooth_peak(u, 400.0)) - peak) / peak < 0.02
-    assert bool(jnp.isfinite(jax.grad(lambda x: smooth_peak(x, 8.0))(u)).all())
 
 
 def test_config_errors(tmp_path):
