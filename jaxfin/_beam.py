@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._params import check_fields, field
+from ._validate import is_tracer
 
 _Scalar = Float[Array, ""]
 
@@ -68,6 +69,8 @@ class Beam(eqx.Module):
     - `d31`: piezoelectric strain constant [m/V].
     - `J_f`: fin mass moment of inertia about its hinge axis [kg·m²].
     - `zeta`: modal damping ratio ζ_i, scalar or one per mode (eq 19) [-].
+    - `field_max`: the piezo's drive-field limit E_max on |u|/h_p [V/m] (inf: none). Not used
+      by the dynamics: a design limit, checked by `jaxfin codesign` (docs/model.md §1).
     - `n_elements`: number of equal Euler–Bernoulli elements (static).
     """
 
@@ -82,10 +85,13 @@ class Beam(eqx.Module):
     d31: _Scalar = field("beam.d31")
     J_f: _Scalar = field("beam.J_f")
     zeta: Float[Array, "..."] = field("beam.zeta")
+    field_max: _Scalar = field("beam.field_max")
     n_elements: int = field("beam.n_elements", static=True)
 
     def __check_init__(self):
         check_fields(self, "beam")  # the declared ranges (_params)
+        if not is_tracer(self.field_max) and not (float(self.field_max) > 0):  # also rejects NaN
+            raise ValueError(f"beam.field_max = {float(self.field_max):.6g} is invalid: must be in (0, inf] V/m (inf: no limit)")
         if self.zeta.ndim > 1 or (self.zeta.ndim == 1 and self.zeta.shape[0] not in (1, 2 * self.n_elements)):
             raise ValueError(
                 f"beam.zeta has shape {self.zeta.shape}: must be a scalar or have one value per mode "

@@ -3,8 +3,9 @@
 Each `Param` gives a parameter's Python field path in a `Scenario` (what the core's error
 messages name), its TOML table and key (what a scenario file says), its unit, default, valid
 range or choices, and its roles: `uncertain` (it can be drawn in a sweep's `[uncertain]`
-table; the number is its fixed random-stream index, append-only) and `tunable` (the tuner
-can adapt it). Everything else is derived from this table:
+table; the number is its fixed random-stream index, append-only), `tunable` (the tuner
+can adapt it) and `designable` (a structural or gain parameter that `jaxfin codesign` may
+move, named in a `[design]` table). Everything else is derived from this table:
 
 - the range and choice checks of the modules' `__check_init__` (`check_fields`) and their
   defaults (`field`);
@@ -12,7 +13,7 @@ can adapt it). Everything else is derived from this table:
 - the TOML schema, reader and writer (`jaxfin._io.scenario_file`), which also rewrites a core
   message's field path into the file's table and key (`toml_name`);
 - the sweep's parameter list and its mapping into a scenario (`jaxfin._distributions`);
-- the tuner's parameter list (`TUNABLE`).
+- the tuner's parameter list (`TUNABLE`) and the co-design's (`DESIGNABLE`).
 
 Adding a parameter means one `Param` here and the physics that uses it. Units are SI
 except where the TOML key says `_deg` (`scale` converts the file's value to the field's).
@@ -43,6 +44,8 @@ class Param(NamedTuple):
     - `choices`: the valid strings of a "str" parameter.
     - `uncertain`: its random-stream index when it can be uncertain in a sweep, else None.
     - `tunable`: the tuner can adapt it.
+    - `designable`: a `[design]` table may optimize it (`jaxfin codesign`; a scalar: a
+      matrix gain Γ is designed as Γ·I).
     - `scale`: field value = `scale` × file value (π/180 for the `_deg` keys).
     """
 
@@ -61,6 +64,7 @@ class Param(NamedTuple):
     uncertain: int | None = None
     tunable: bool = False
     scale: float = 1.0
+    designable: bool = False
 
     @property
     def name(self) -> str:
@@ -87,15 +91,17 @@ PARAMS: tuple[Param, ...] = (
     _P("beam.rho_p", "beam.rho_p", "kg/m³", 7500.0, "piezo density", low=0.0, uncertain=7),
     _P("beam.E_b", "beam.E_b", "Pa", 70e9, "substrate Young's modulus", low=0.0, uncertain=4),
     _P("beam.E_p", "beam.E_p", "Pa", 63e9, "piezo Young's modulus", low=0.0, uncertain=5),
-    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11),
-    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10),
-    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8),
-    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9),
+    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11, designable=True),
+    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10, designable=True),
+    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8, designable=True),
+    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9, designable=True),
     _P("beam.d31", "beam.d31", "m/V", 1.8e-10, "piezoelectric strain constant", low=0.0, uncertain=12),
     _P("beam.J_f", "beam.J_f", "kg·m²", 2.0e-4, "fin inertia about the hinge (inferred, docs/model.md §1)",
-       low=0.0, low_open=False, uncertain=13),
+       low=0.0, low_open=False, uncertain=13, designable=True),
     _P("beam.zeta", "beam.zeta", "-", 0.005, "modal damping ratio, scalar or one per mode (eq 19)",
        kind="number|list", low=0.0, high=1.0, uncertain=0),
+    _P("beam.field_max", "beam.field_max", "V/m", math.inf,
+       "piezo drive-field limit on peak(abs u)/h_p (inf: none; co-design, docs/model.md §1)", low=0.0, allow_inf=True),
     _P("beam.n_elements", "beam.n_elements", "-", 5, "number of finite elements (static)", kind="int", low=1, high=200),
     # [aero] (docs/model.md §3)
     _P("alpha_deg", "aero.alpha_deg", "deg", -10.0, "angle of attack α (the paper's case: −10°)", uncertain=3),
@@ -105,10 +111,10 @@ PARAMS: tuple[Param, ...] = (
     _P("aero_poly.m_coeffs", "aero.m_coeffs", "N·m/deg^k", None, "m_a0(α) polynomial, increasing powers", kind="list"),
     _P("maneuver", "aero.alpha_schedule_deg", "s, deg", None, "α(t) piecewise linear [[t_s, alpha_deg], ...]", kind="pairs"),
     # [controller] (docs/model.md §6; the options beyond the paper are off by default)
-    _P("controller.mu", "controller.mu", "1/s", 0.5, "output weight μ of eq (26)", low=0.0, uncertain=14, tunable=True),
-    _P("controller.Gamma", "controller.Gamma", "-", 5e6, "adaptation gain Γ, scalar or 3×3", kind="number|list", tunable=True),
+    _P("controller.mu", "controller.mu", "1/s", 0.5, "output weight μ of eq (26)", low=0.0, uncertain=14, tunable=True, designable=True),
+    _P("controller.Gamma", "controller.Gamma", "-", 5e6, "adaptation gain Γ, scalar or 3×3", kind="number|list", tunable=True, designable=True),
     _P("controller.Gamma_p", "controller.Gamma_p", "-", 0.0, "proportional gain Γ_p ≥ 0, scalar or 3×3",
-       kind="number|list", low=0.0, low_open=False, tunable=True),
+       kind="number|list", low=0.0, low_open=False, tunable=True, designable=True),
     _P("controller.nu0", "controller.nu0", "-", (-10.0, 0.0, 0.0), "ν̂(0)", kind="list", tunable=True),
     _P("controller.deadzone", "controller.deadzone", "rad/s", 0.0, "dead-zone δ of eq (41) (0: off)", low=0.0, low_open=False),
     _P("controller.deadzone_width", "controller.deadzone_width", "rad/s", 0.0, "dead-zone smoothing width (0: hard)",
@@ -161,6 +167,8 @@ UNCERTAIN: dict[str, Param] = {
 }
 # The tuner's gains by name (`mu`, `Gamma`, `Gamma_p`, `nu0`).
 TUNABLE: dict[str, Param] = {p.name: p for p in PARAMS if p.tunable}
+# The co-design's variables by their TOML key (`beam.h_p`, `controller.mu`, ...).
+DESIGNABLE: dict[str, Param] = {p.toml: p for p in PARAMS if p.designable}
 # The declarations of each module's fields, by the module's path (what `check_fields` walks).
 _BY_OWNER: dict[str, tuple[Param, ...]] = {}
 for _p in PARAMS:
