@@ -185,15 +185,20 @@ def _load_tune(p: Path) -> TuneOutput:
 
 @dataclass
 class StudyOutput:
-    """A sensitivity or worst-case study as written (`sensitivity.json` / `worst_case.json`,
-    nulls read as NaN). **Fields:** `kind` ("sensitivity" or "worst-case"), `data` (the JSON)."""
+    """A sensitivity, worst-case or co-design study as written (`sensitivity.json` /
+    `worst_case.json` / `codesign.json`, nulls read as NaN). **Fields:** `kind`
+    ("sensitivity", "worst-case" or "codesign"), `data` (the JSON)."""
 
     kind: str
     data: dict
 
     def to_pandas(self):
-        """Sensitivity: one row per (metric, parameter); worst case: one row per parameter."""
+        """Sensitivity: one row per (metric, parameter); worst case: one row per parameter;
+        co-design: one row per step (objective, max violation, constraints, design)."""
         pd = _pandas()
+        if self.kind == "codesign":
+            return pd.DataFrame([{"objective": e["objective"], "max_violation": e["max_violation"], **e["constraints"],
+                                  **e["design"]} for e in self.data["history"]])
         if self.kind == "sensitivity":
             rows = [{"metric": m, "param": k, **{f: _num(v.get(f)) for f in ("S1", "ST", "dgsm")}}
                     for m, per in self.data["indices"].items() for k, v in per.items()]
@@ -233,15 +238,16 @@ _LOADERS = {
     "sweep": _load_sweep,
     "sensitivity": lambda p: _load_study(p, "sensitivity", "sensitivity.json"),
     "worst-case": lambda p: _load_study(p, "worst-case", "worst_case.json"),
+    "codesign": lambda p: _load_study(p, "codesign", "codesign.json"),
 }
 # Directories without a marker: the file that identifies each kind.
-_SIGNATURES = (("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
+_SIGNATURES = (("codesign.json", "codesign"), ("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
                ("metrics.json", "simulate"), ("summary.json", "reproduce"))
 
 
 def load(path: str | os.PathLike):
     """Read a jaxfin output directory (reproduce, simulate, compare, sweep, tune,
-    sensitivity or worst-case).
+    sensitivity, worst-case or codesign).
 
     **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
     `jaxfin.SweepResult` or `StudyOutput`; each has `.to_pandas()` (pandas optional).

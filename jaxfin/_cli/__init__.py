@@ -16,7 +16,7 @@ import sys
 from .._distributed import ProcessLostError
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
-COMMANDS = ("reproduce", "simulate", "modal", "tune", "sweep", "compare", "sensitivity", "worst_case")
+COMMANDS = ("reproduce", "simulate", "modal", "tune", "codesign", "sweep", "compare", "sensitivity", "worst_case")
 
 
 class _OneLineParser(argparse.ArgumentParser):

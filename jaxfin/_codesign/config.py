@@ -1,0 +1,230 @@
+"""The `[design]` and `[codesign]` tables: `DesignVar`, `CodesignConfig`, their parsers and
+the documented default setup on the paper's case (package doc)."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import numpy as np
+
+from .._metrics import SCALAR_METRICS
+from .._params import BY_TOML, DESIGNABLE, get
+from .._scenario import Scenario
+from .._validate import did_you_mean
+
+# The objective: a scalar metric of a run (`jaxfin.Metrics`, computed online) or a
+# structural quantity of the design (`mass` [kg], `omega1` [rad/s], `mu_star` [1/s]).
+STRUCTURAL = ("mass", "omega1", "mu_star")
+OBJECTIVES = tuple(k for k in SCALAR_METRICS if k != "settled") + STRUCTURAL
+DIRECTIONS = ("minimize", "maximize")
+STATISTICS = ("mean", "quantile")
+SCALES = ("auto", "linear", "log")
+OPTIMIZERS = ("adam", "sgd", "adabelief", "nadam")
+
+
+class DesignVar(eqx.Module):
+    """One design variable of the `[design]` table.
+
+    **Fields:** `key` (the registry's TOML key, e.g. `"beam.h_p"`), `path` (its field path in
+    a `Scenario`), `unit`, `low`, `high` (the box, in the field's unit), `scale`
+    (`"linear"`: x = low + (high − low)·z, `"log"`: x = low·(high/low)^z, z ∈ [0, 1]) and
+    `init` (the starting value: the scenario's, or the table's `init`).
+    """
+
+    key: str = eqx.field(static=True)
+    path: str = eqx.field(static=True)
+    unit: str = eqx.field(static=True)
+    low: float = eqx.field(static=True)
+    high: float = eqx.field(static=True)
+    scale: str = eqx.field(static=True)
+    init: float = eqx.field(static=True)
+
+    @property
+    def name(self) -> str:
+        return self.key.split(".")[-1]
+
+    def to_unit(self, x: float) -> float:
+        """The box coordinate z ∈ [0, 1] of a value x (concrete)."""
+        if self.scale == "log":
+            return math.log(x / self.low) / math.log(self.high / self.low)
+        return (x - self.low) / (self.high - self.low)
+
+
+def _resolve_key(key: str, entry) -> str:
+    """`h_p` or `beam.h_p` → `beam.h_p`; unknown or non-designable keys are one-line errors
+    naming the key, its value and the designable keys."""
+    short = [k for k in BY_TOML if k.split(".")[-1] == key]
+    full = key if key in BY_TOML else (short[0] if len(short) == 1 else None)
+    valid = ", ".join(DESIGNABLE)
+    if full is None:
+        names = list(DESIGNABLE) + [k.split(".")[-1] for k in DESIGNABLE]
+        raise ValueError(f"unknown key {key!r} in [design] (= {entry!r}){did_you_mean(key, names)}; designable keys: {valid}")
+    if full not in DESIGNABLE:
+        raise ValueError(f"[design] {key} = {entry!r}: {full!r} is not designable (a material, aerodynamic or option "
+                         f"parameter); designable keys: {valid}")
+    return full
+
+
+def _number(where: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise ValueError(f"{where} = {v!r}: must be a finite number")
+    return float(v)
+
+
+def parse_design(table: dict, base: Scenario) -> tuple[DesignVar, ...]:
+    """Validate a `[design]` table `{key: {low, high[, scale][, init]}}` against the registry
+    (before anything is traced). **Raises:** `ValueError` naming the key, value and what is
+    valid: an unknown or non-designable key, low ≥ high, bounds outside the registry's range,
+    a start outside the box, a log scale with low ≤ 0."""
+    if not isinstance(table, dict) or not table:
+        raise ValueError("[design] is empty: name at least one designable key, e.g. h_p = { low = 1e-4, high = 1e-3 }")
+    out, seen = [], set()
+    for key, entry in table.items():
+        full = _resolve_key(key, entry)
+        if full in seen:
+            raise ValueError(f"[design] names {full!r} twice")
+        seen.add(full)
+        p = DESIGNABLE[full]
+        if not isinstance(entry, dict):
+            raise ValueError(f"[design] {key} = {entry!r}: must be a table {{ low = ..., high = ... }}")
+        extra = set(entry) - {"low", "high", "scale", "init"}
+        if extra or "low" not in entry or "high" not in entry:
+            raise ValueError(f"[design] {key} = {entry!r}: needs low and high (and optionally scale, init); "
+                             f"unknown keys: {sorted(extra)}" if extra else f"[design] {key} = {entry!r}: needs low and high")
+        low, high = _number(f"design.{key}.low", entry["low"]), _number(f"design.{key}.high", entry["high"])
+        if not low < high:
+            raise ValueError(f"design.{key}: low = {low!r} must be < high = {high!r}")
+        lo_ok = p.low is None or (low > p.low if p.low_open else low >= p.low)
+        hi_ok = p.high is None or (high < p.high if p.high_open else high <= p.high)
+        if not (lo_ok and hi_ok):
+            raise ValueError(f"design.{key} = [{low!r}, {high!r}] is outside the valid range of {full}: {p.range_text()} {p.unit}")
+        scale = entry.get("scale", "auto")
+        if scale not in SCALES:
+            raise ValueError(f"design.{key}.scale = {scale!r}: must be one of {', '.join(map(repr, SCALES))}")
+        if scale == "auto":
+            scale = "log" if low > 0 and high / low >= 10.0 else "linear"
+        if scale == "log" and not low > 0:
+            raise ValueError(f"design.{key}.scale = 'log' needs low > 0, got low = {low!r}")
+        if "init" in entry:
+            init = _number(f"design.{key}.init", entry["init"])
+        else:
+            v = np.asarray(get(base, p.path), dtype=float)
+            if v.ndim == 2:  # a matrix gain: designed as a multiple of I
+                if not np.allclose(v, v[0, 0] * np.eye(v.shape[0])):
+                    raise ValueError(f"design.{key}: the scenario's {full} = {v.tolist()} is not a multiple of the identity; "
+                                     "give design.{key}.init (the gain is designed as a scalar times I)")
+                v = v[0, 0]
+            init = float(v)
+        if not low <= init <= high:
+            raise ValueError(f"design.{key}: the start {init!r} {p.unit} is outside [low, high] = [{low!r}, {high!r}]")
+        out.append(DesignVar(key=full, path=p.path, unit=p.unit, low=low, high=high, scale=scale, init=init))
+    return tuple(out)
+
+
+class CodesignConfig(eqx.Module):
+    """The `[codesign]` table (all static: it fixes the compiled step).
+
+    **Fields:**
+    - `objective`: a scalar run metric (`OBJECTIVES`: `jaxfin.Metrics`' fields, online) or
+      `mass` [kg], `omega1` [rad/s], `mu_star` [1/s]; `direction`: `"minimize"`/`"maximize"`;
+      `statistic`: `"mean"` over the ensemble or `"quantile"` (`quantile` q ∈ (0, 1), the
+      linear-interpolation quantile of numpy).
+    - Constraints (each on every sample): `spr_margin_min` m [1/s]: μ ≤ μ*_i − m (always on);
+      `u_max` [V]: peak |u| ≤ u_max; `field_max` [V/m]: peak |u| / h_p ≤ field_max (None: the
+      scenario's `beam.field_max`; inf: off); `mass_max` [kg]: b·L·(ρ_b h_b + ρ_p h_p) ≤
+      mass_max; `omega1_min` [rad/s]: first natural frequency (aero-stiffened) ≥ omega1_min.
+    - Augmented Lagrangian: `rho` (penalty on the normalized constraints), `rho_growth`
+      (factor applied when the worst violation did not halve since the last dual update,
+      capped at `rho_max`), `dual_every` (steps between multiplier updates).
+    - `optimizer` (optax), `learning_rate` (in box coordinates z ∈ [0, 1]), `steps`.
+    - `n_samples` (training), `n_val` (validation), `seed`.
+    - `T` [s], `n_traj` (points of the coarse θ, u grid of the figure): None: `[simulation]`'s T.
+    """
+
+    objective: str = eqx.field(default="ise_theta", static=True)
+    direction: str = eqx.field(default="minimize", static=True)
+    statistic: str = eqx.field(default="mean", static=True)
+    quantile: float = eqx.field(default=0.9, static=True)
+    spr_margin_min: float = eqx.field(default=0.0, static=True)
+    u_max: float | None = eqx.field(default=None, static=True)
+    field_max: float | None = eqx.field(default=None, static=True)
+    mass_max: float | None = eqx.field(default=None, static=True)
+    omega1_min: float | None = eqx.field(default=None, static=True)
+    rho: float = eqx.field(default=10.0, static=True)
+    rho_growth: float = eqx.field(default=2.0, static=True)
+    rho_max: float = eqx.field(default=1e4, static=True)
+    dual_every: int = eqx.field(default=5, static=True)
+    optimizer: str = eqx.field(default="adam", static=True)
+    learning_rate: float = eqx.field(default=0.05, static=True)
+    steps: int = eqx.field(default=30, static=True)
+    n_samples: int = eqx.field(default=2, static=True)
+    n_val: int = eqx.field(default=4, static=True)
+    seed: int = eqx.field(default=0, static=True)
+    T: float | None = eqx.field(default=None, static=True)
+    n_traj: int = eqx.field(default=101, static=True)
+
+    def __check_init__(self):
+        for name, options in (("objective", OBJECTIVES), ("direction", DIRECTIONS), ("statistic", STATISTICS),
+                              ("optimizer", OPTIMIZERS)):
+            v = getattr(self, name)
+            if v not in options:
+                raise ValueError(f"codesign.{name} = {v!r}{did_you_mean(str(v), options)}: must be one of {', '.join(map(repr, options))}")
+        if not 0.0 < self.quantile < 1.0:
+            raise ValueError(f"codesign.quantile = {self.quantile!r}: must be in (0, 1)")
+        if not (self.spr_margin_min >= 0 and math.isfinite(self.spr_margin_min)):
+            raise ValueError(f"codesign.spr_margin_min = {self.spr_margin_min!r}: must be a finite number ≥ 0 [1/s]")
+        for name, unit in (("u_max", "V"), ("field_max", "V/m"), ("mass_max", "kg"), ("omega1_min", "rad/s")):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"codesign.{name} = {v!r}: must be > 0 [{unit}] (leave it out: no limit)")
+        for name in ("rho", "learning_rate", "rho_max"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"codesign.{name} = {v!r}: must be a finite number > 0")
+        if not (self.rho_growth >= 1 and math.isfinite(self.rho_growth)):
+            raise ValueError(f"codesign.rho_growth = {self.rho_growth!r}: must be a finite number ≥ 1")
+        for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("seed", 0), ("dual_every", 1), ("n_traj", 2)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"codesign.{name} = {v!r}: must be an integer ≥ {low}")
+        if self.T is not None and not (self.T > 0 and math.isfinite(self.T)):
+            raise ValueError(f"codesign.T = {self.T!r}: must be finite and > 0 [s]")
+
+
+_KEYS = tuple(CodesignConfig.__dataclass_fields__)
+_INT_KEYS = ("dual_every", "steps", "n_samples", "n_val", "seed", "n_traj")
+_STR_KEYS = ("objective", "direction", "statistic", "optimizer")
+
+
+def codesign_config_from_dict(table: dict, **overrides) -> CodesignConfig:
+    """Validate a `[codesign]` table (unknown keys and wrong types are errors naming the key)."""
+    data = dict(table)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    for key, value in data.items():
+        if key not in _KEYS:
+            raise ValueError(f"unknown key {key!r} in [codesign]{did_you_mean(key, _KEYS)}; valid keys: {', '.join(sorted(_KEYS))}")
+        if key in _INT_KEYS:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif key in _STR_KEYS:
+            ok = isinstance(value, str)
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if ok:
+                data[key] = float(value)
+        if not ok:
+            raise TypeError(f"codesign.{key} = {value!r} has type {type(value).__name__}: wrong type")
+    return CodesignConfig(**data)
+
+
+# The default setup of `jaxfin codesign` without --config (README "Co-design"): the paper's
+# case at a 3° command, whose design needs ≈ 3.9 kV/mm on its 0.127-mm layer, under a 2 kV/mm
+# limit; the piezo and substrate thicknesses and μ are moved together.
+DEFAULT_DESIGN = {
+    "h_p": {"low": 1.0e-4, "high": 1.0e-3},
+    "h_b": {"low": 3.0e-4, "high": 8.0e-4},
+    "mu": {"low": 0.05, "high": 2.0},
+}
+DEFAULT_CODESIGN = {"objective": "ise_theta", "field_max": 2.0e6, "spr_margin_min": 0.0, "T": 3.0, "steps": 30,
+                    "n_samples": 2, "n_val": 4}
+DEFAULT_THETA_CMD_DEG = 3.0

@@ -1,0 +1,200 @@
+"""`Codesigner`: the compiled step (forward-mode derivatives of every sample, the augmented
+Lagrangian, a projected optax update) and the forward ensemble evaluation (package doc).
+
+The two programs are module-level `eqx.filter_jit` functions of a static `Spec` and array
+arguments (design, bounds, limits, multipliers, ensemble), so every `Codesigner` with the
+same structure (design keys and scales, objective, constraint names, optimizer, ensemble
+size, mesh, horizon) shares one compilation of each: a new box, new limits, a new start or
+a new ensemble never recompile."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._distributions import parse_uncertain
+from .._scenario import Scenario, SimulationOptions
+from .._tune.config import DEFAULT_UNCERTAIN, VAL_OFFSET
+from .._tune.ensemble import sample_ensemble
+from .config import CodesignConfig, DesignVar
+from .problem import (
+    Box,
+    Constraint,
+    Limits,
+    Spec,
+    Terms,
+    augmented_lagrangian,
+    box_of,
+    constraints_of,
+    limits_of,
+    sample_quantities,
+    spec_of,
+)
+
+# Traces of the step and of the forward evaluation (a Python side effect runs only while
+# tracing): a test asserts that nothing recompiles between steps or between runs.
+TRACES = {"step": 0, "forward": 0}
+
+
+def value_and_jacfwd(f, z):
+    """(f(z), ∂f/∂z as (d, n_q), aux) for a vector f with aux, in forward mode: one `jax.jvp`
+    per design variable, batched with `vmap` (the primal is shared), as the tuner does."""
+
+    def jvp(v):
+        return jax.jvp(f, (z,), (v,), has_aux=True)
+
+    return jax.vmap(jvp, out_axes=(None, 0, None))(jnp.eye(z.shape[0], dtype=z.dtype))
+
+
+class Evaluation(NamedTuple):
+    """Per-sample results of an ensemble at one design (leading axis: samples)."""
+
+    Q: jax.Array  # (n, len(Q_NAMES)) see problem.Q_NAMES
+    ok: jax.Array  # (n,) solve succeeded, values finite
+    certifiable: jax.Array  # (n,) stable and every c0i·b1i > 0
+    theta: jax.Array  # (n, n_traj) [rad]
+    u: jax.Array  # (n, n_traj) [V]
+
+
+class StepInfo(NamedTuple):
+    terms: Terms  # at the design before the update
+    grad: jax.Array  # (d,) ∂L/∂z
+    Q: jax.Array  # (n, n_q) per-sample quantities (failed samples: 0)
+    dQ: jax.Array  # (n, n_q, d) their derivatives w.r.t. z (failed samples: 0)
+    ok: jax.Array  # (n,)
+    n_failed: jax.Array  # () training samples dropped by the mask
+    n_uncertifiable: jax.Array  # ()
+
+
+@eqx.filter_jit
+def _step(z, opt_state, lam, rho, f0, batch, box: Box, lim: Limits, spec: Spec, optimizer):
+    TRACES["step"] += 1
+
+    def one(sc):
+        q, dq, aux = value_and_jacfwd(lambda zz: sample_quantities(zz, sc, spec, box), z)  # (n_q,), (d, n_q)
+        return q, dq.T, aux
+
+    Q, dQ, (ok, cert, _, _) = eqx.filter_vmap(one)(batch)
+    ok = ok & jnp.all(jnp.isfinite(dQ), axis=(1, 2))
+    Q = jnp.where(ok[:, None], Q, 0.0)  # `where` on the values: a failed sample's NaN cannot leak
+    dQ = jnp.where(ok[:, None, None], dQ, 0.0)
+    lagrangian = lambda QQ: augmented_lagrangian(QQ, ok, lam, rho, f0, spec, lim)
+    terms = lagrangian(Q)
+    dL_dQ = jax.grad(lambda QQ: lagrangian(QQ).lagrangian)(Q)
+    grad = jnp.einsum("nq,nqd->d", dL_dQ, dQ)  # chain rule through the ensemble statistics
+    updates, opt_state = optimizer.update(grad, opt_state, z)
+    z_new = jnp.clip(optax.apply_updates(z, updates), 0.0, 1.0)  # projection onto the box
+    info = StepInfo(terms=terms, grad=grad, Q=Q, dQ=dQ, ok=ok, n_failed=jnp.sum(~ok), n_uncertifiable=jnp.sum(~cert))
+    return z_new, opt_state, info
+
+
+@eqx.filter_jit
+def _forward(z, batch, box: Box, spec: Spec) -> Evaluation:
+    TRACES["forward"] += 1
+    Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
+    return Evaluation(Q=Q, ok=ok, certifiable=cert, theta=theta, u=u)
+
+
+@functools.lru_cache(maxsize=None)
+def make_optimizer(name: str) -> optax.GradientTransformation:
+    """The optax optimizer `name` with its learning rate in the state
+    (`inject_hyperparams`): one object per name, so the compiled step is shared."""
+    return optax.inject_hyperparams(getattr(optax, name))(learning_rate=1.0)
+
+
+def init_optimizer(name: str, learning_rate: float, z):
+    state = make_optimizer(name).init(z)
+    state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype=jnp.float64)
+    return state
+
+
+class Codesigner:
+    """The problem of one base scenario, `[design]` and `[codesign]`: its ensembles,
+    constraints and the calls into the compiled step and evaluation (module doc).
+
+    **Raises:** `ValueError` before tracing for a scenario solver without online metrics
+    and for an `[uncertain]` key that `[design]` also names.
+    """
+
+    def __init__(self, base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None = None):
+        if not base.options.solver.supports_observers:
+            raise ValueError("simulation.solver = 'kvaerno5' has no online metrics: jaxfin codesign needs the "
+                             "'rosenbrock' solver (peak |u| over the dense output, forward-mode derivatives)")
+        o = base.options
+        T = float(cfg.T) if cfg.T is not None else o.T
+        opts = SimulationOptions(T=T, n_save=o.n_save, rtol=o.rtol, atol=o.atol, max_steps=o.max_steps, solver=o.solver)
+        self.cfg, self.dvars = cfg, dvars
+        self.base = eqx.tree_at(lambda s: s.options, base, opts)
+        design_names = {v.name for v in dvars}
+        if uncertain is None:
+            table = {k: v for k, v in DEFAULT_UNCERTAIN.items() if k not in design_names}
+            self.sample_source = "default [uncertain] of jaxfin._tune (without the designed keys)"
+        else:
+            clash = sorted(design_names & set(uncertain))
+            if clash:
+                raise ValueError(f"[uncertain] samples {', '.join(clash)}, which [design] optimizes: remove one of them")
+            table, self.sample_source = uncertain, "[uncertain] of the config"
+        self.spec_table = parse_uncertain(table, self.base, source="[uncertain]")
+        self.optimizer = make_optimizer(cfg.optimizer)
+        self.box = box_of(dvars)
+        self.constraints: tuple[Constraint, ...] = ()
+        self.spec = spec_of(dvars, cfg)
+
+    # -- ensembles (the sweep's sample stream: training from index 0, validation far away)
+    def samples(self, start: int, n: int) -> Scenario:
+        """`n` valid samples of the stream from index `start` on (invalid draws skipped)."""
+        got, kept, k = [], 0, start
+        while kept < n:
+            want = 2 * (n - kept) + 4
+            b, idx = sample_ensemble(self.base, self.spec_table, self.cfg.seed, range(k, k + want))
+            got.append(b)
+            kept += idx.size
+            k += want
+            if k - start > 100 * n + 100:
+                raise ValueError("the [uncertain] distributions give almost no valid samples")
+        dyn = [eqx.partition(b, eqx.is_array) for b in got]
+        cat = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *[d for d, _ in dyn])
+        return eqx.combine(cat, dyn[0][1])
+
+    def train_batch(self) -> Scenario:
+        return self.samples(0, self.cfg.n_samples)
+
+    def val_batch(self) -> Scenario:
+        return self.samples(VAL_OFFSET, self.cfg.n_val)
+
+    def z0(self) -> jax.Array:
+        return jnp.asarray([v.to_unit(v.init) for v in self.dvars], dtype=jnp.float64)
+
+    def set_constraints(self, mu_star_ref: float) -> None:
+        """Fix the constraints: their names and senses enter the compiled step, their
+        limits and scales are arrays (`Limits`)."""
+        self.constraints = constraints_of(self.cfg, self.base, mu_star_ref)
+        self.spec = spec_of(self.dvars, self.cfg, self.constraints)
+        self.limits = limits_of(self.constraints)
+
+    def init_optimizer(self, z):
+        return init_optimizer(self.cfg.optimizer, self.cfg.learning_rate, z)
+
+    def step(self, z, opt_state, lam, rho, f0, batch):
+        f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+        return _step(f64(z), opt_state, f64(lam), f64(rho), f64(f0), batch, self.box, self.limits, self.spec, self.optimizer)
+
+    def forward(self, z, batch) -> Evaluation:
+        return _forward(jnp.asarray(z, dtype=jnp.float64), batch, self.box, self.spec.without_constraints())
+
+    def evaluate(self, z, batch, chunk: int) -> Evaluation:
+        """Forward evaluation in chunks of `chunk` samples (the padded last chunk repeats
+        its final sample), so any ensemble size reuses one compilation."""
+        dyn, static = eqx.partition(batch, eqx.is_array)
+        n = int(jnp.shape(batch.alpha_deg)[0])
+        outs = []
+        for start in range(0, n, chunk):
+            idx = jnp.asarray(np.minimum(np.arange(start, start + chunk), n - 1))
+            outs.append(self.forward(z, eqx.combine(jax.tree.map(lambda x: x[idx], dyn), static)))
+        return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs)

@@ -1,0 +1,165 @@
+"""Co-design (jaxfin._codesign): the gradient of the augmented Lagrangian, of the objective
+and of each constraint against central differences; the constraint handling drives a
+violated SPR constraint to its known boundary (μ* from scipy's eigensolution of the
+reference FE model); bad [design] / [codesign] input is refused before tracing.
+
+Kept cheap: every check that solves uses the structure of examples/codesign_field.toml
+(n_elements = 2, T = 3 s, 2 samples, the same design keys, scales and constraints), so the
+step and the forward evaluation compile once for this file and for the example's run in
+tests/test_examples.py (same xdist group); bounds, limits, starts and multipliers are
+array arguments and never recompile. The solving checks share one test function, so that
+xdist cannot split them over two workers.
+"""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfin._cli import main
+from jaxfin._codesign import (
+    TRACES,
+    Codesigner,
+    augmented_lagrangian,
+    codesign_config_from_dict,
+    constraint_value,
+    masked_quantile,
+    objective_value,
+    parse_design,
+    run_codesign,
+)
+from jaxfin._io import load_scenario
+
+from . import reference as ref
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "codesign_field.toml"
+
+
+def _example(design=None, **overrides):
+    sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    table = dict(extras["codesign"], **overrides)
+    cfg = codesign_config_from_dict(table)
+    dvars = parse_design(extras["design"] if design is None else design, sc)
+    return Codesigner(sc, dvars, cfg, extras["uncertain"])
+
+
+def _gradients_match_central_differences():
+    d = _example()
+    train = d.train_batch()
+    z = d.z0() + jnp.asarray([0.05, 0.1, -0.05])  # an interior point
+    d.set_constraints(0.45)
+    lam, rho, f0 = np.asarray([0.3, 0.2]), 7.0, 2e-3
+    _, _, info = d.step(z, d.init_optimizer(z), lam, rho, f0, train)
+    assert bool(jnp.all(info.ok))
+    ok = info.ok
+
+    def functions(Q):
+        t = augmented_lagrangian(Q, ok, jnp.asarray(lam), rho, f0, d.spec, d.limits)
+        return jnp.concatenate([t.lagrangian[None], objective_value(Q, ok, d.spec)[None],
+                                jnp.stack([constraint_value(Q, ok, n, s) for n, s in d.spec.constraints])])
+
+    # Analytic: reverse mode over the statistics, contracted with the step's forward-mode Jacobian.
+    J = jnp.einsum("fnq,nqd->fd", jax.jacrev(functions)(info.Q), info.dQ)
+    np.testing.assert_allclose(np.asarray(J[0]), np.asarray(info.grad), rtol=1e-12)
+    h = 1e-4
+    for k in range(z.size):
+        e = jnp.zeros_like(z).at[k].set(h)
+        fp = functions(jnp.asarray(d.forward(z + e, train).Q))
+        fm = functions(jnp.asarray(d.forward(z - e, train).Q))
+        fd = np.asarray((fp - fm) / (2 * h))
+        # Each function: 1e-4 relative (the constraints' worst sample does not switch here).
+        np.testing.assert_allclose(np.asarray(J[:, k]), fd, rtol=1e-4, atol=0.0, err_msg=f"variable {k}")
+
+
+def _violated_spr_is_driven_to_its_boundary():
+    """Design μ only (h_p, h_b pinned by 1e-4-wide boxes), start at μ = 1 > μ* (infeasible),
+    minimize ISE θ (which falls with μ here) under μ ≤ μ*_i − m: the answer is
+    μ = min_i μ*_i − m, with μ*_i = min 2ζω from scipy's eigensolution of the reference FE
+    model of each training sample (tests/reference.py)."""
+    design = {
+        "h_p": {"low": 1.26995e-4, "high": 1.27005e-4, "scale": "log"},
+        "h_b": {"low": 4.9998e-4, "high": 5.0002e-4},
+        "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
+    }
+    margin = 0.05
+    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=40, learning_rate=0.03)
+    train = d.train_batch()
+    mu_star = []
+    for i in range(d.cfg.n_samples):
+        zeta, alpha = float(train.beam.zeta[i]), float(train.alpha_deg[i])
+        m_a0, p_a = ref.aero_default(alpha)
+        mu_star.append(ref.modal(ref.params(n_elements=2, zeta=zeta), m_a0, p_a)["mu_star"])
+    expected = min(mu_star) - margin
+    run = run_codesign(d, progress=False)
+    h = run.history
+    assert h[0]["constraints"]["spr_margin"] < 0  # the start violates it
+    mu = run.design["controller.mu"]
+    assert run.feasible_train and run.constraints_train["spr_margin"]["satisfied"]
+    np.testing.assert_allclose(mu, expected, rtol=5e-3)
+    assert run.objective["final"] < run.objective["initial"] or mu < 1.0
+    assert "spr_margin" in run.limiting
+
+
+def test_codesign_gradients_and_constraint_handling():
+    traces = TRACES["step"]
+    _gradients_match_central_differences()
+    _violated_spr_is_driven_to_its_boundary()
+    # One compilation of the step for both problems (new boxes, limits, starts, multipliers).
+    assert TRACES["step"] - traces <= 1
+
+
+def test_masked_quantile_matches_numpy():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=9)
+    ok = np.ones(9, dtype=bool)
+    ok[[2, 5]] = False
+    for q in (0.1, 0.5, 0.9, 0.95):
+        np.testing.assert_allclose(float(masked_quantile(jnp.asarray(v), jnp.asarray(ok), q)), np.quantile(v[ok], q), rtol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "design, fragment",
+    [
+        ({"h_q": {"low": 1e-4, "high": 1e-3}}, "unknown key 'h_q' in [design]"),
+        ({"E_b": {"low": 1e9, "high": 1e11}}, "'beam.E_b' is not designable"),
+        ({"beam.E_b": {"low": 1e9, "high": 1e11}}, "'beam.E_b' is not designable"),
+        ({"h_p": {"low": 1e-3, "high": 1e-4}}, "design.h_p: low = 0.001 must be < high = 0.0001"),
+        ({"h_p": {"low": -1e-4, "high": 1e-3}}, "outside the valid range of beam.h_p: (0.0, inf) m"),
+        ({"zeta": {"low": 0.001, "high": 0.01}}, "'beam.zeta' is not designable"),
+        ({"h_p": {"low": 2e-4, "high": 1e-3}}, "design.h_p: the start 0.000127 m is outside [low, high]"),
+        ({"h_p": {"low": 1e-4, "high": 1e-3, "scale": "cubic"}}, "design.h_p.scale = 'cubic'"),
+        ({"h_p": {"low": 1e-4}}, "needs low and high"),
+        ({}, "[design] is empty"),
+    ],
+)
+def test_bad_design_is_refused_before_tracing(design, fragment):
+    sc, _ = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    traces = dict(TRACES)
+    with pytest.raises(ValueError) as e:
+        parse_design(design, sc)
+    assert fragment in str(e.value) and "\n" not in str(e.value)
+    assert TRACES == traces
+
+
+def test_bad_codesign_table_and_cli_one_line(tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"unknown key 'objectiv' in \[codesign\]"):
+        codesign_config_from_dict({"objectiv": "ise_theta"})
+    with pytest.raises(ValueError, match="codesign.objective = 'ise_thta'"):
+        codesign_config_from_dict({"objective": "ise_thta"})
+    with pytest.raises(ValueError, match=r"codesign.field_max = -1.0: must be > 0 \[V/m\]"):
+        codesign_config_from_dict({"field_max": -1.0})
+    with pytest.raises(TypeError, match="codesign.steps = 2.5"):
+        codesign_config_from_dict({"steps": 2.5})
+    sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    dvars = parse_design({"mu": {"low": 0.05, "high": 2.0}}, sc)
+    with pytest.raises(ValueError, match="samples mu, which \\[design\\] optimizes"):
+        Codesigner(sc, dvars, codesign_config_from_dict({}), {"mu": {"dist": "uniform", "low": 0.1, "high": 0.2}})
+    bad = tmp_path / "bad.toml"
+    bad.write_text(EXAMPLE.read_text().replace("h_b = { low = 3.0e-4", "E_b = { low = 3.0e-4"))
+    traces = dict(TRACES)
+    rc = main(["codesign", "--config", str(bad), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and "'beam.E_b' is not designable" in err, err
+    assert TRACES == traces
