@@ -102,6 +102,7 @@ def _violated_spr_is_driven_to_its_boundary():
     assert "spr_margin" in run.limiting
 
 
+@pytest.mark.xdist_group("ensemble")  # with the example's run in tests/test_examples.py: one compilation
 def test_codesign_gradients_and_constraint_handling():
     traces = TRACES["step"]
     _gradients_match_central_differences()

@@ -37,6 +37,7 @@ SHORT = {
     "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
+    "codesign": [],  # at full length: the example is small, and shares its compilation with tests/test_codesign.py
     "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
     "worst-case": ["--starts", "2", "--steps", "2"],
 }
@@ -138,6 +139,10 @@ def check_load_round_trip(out: Path, argv: list[str]):
         data = strict_json(out / "tune.json")
         assert nan_equal(r.loss_per_step, [null_to_nan(v) for v in data["loss_per_step"]])
         assert r.tuned["mu"] == data["tuned"]["mu"]
+    elif command == "codesign":
+        data = strict_json(out / "codesign.json")
+        assert r.kind == "codesign" and r.data["design"] == data["design"] and r.data["feasible"] is True
+        assert len(r.to_pandas()) == len(data["history"])
     elif command in ("sensitivity", "worst-case"):
         name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
         data = strict_json(out / name)
@@ -149,7 +154,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
         assert nan_equal(r.columns["theta_final_deg"], [c["metrics"]["theta_final_deg"] for c in data])
 
 
-ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case")
+ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case", "codesign")
 
 
 def group_of(argv) -> str:

@@ -39,9 +39,8 @@ with respect to the per-sample quantities and contracted with the sample Jacobia
 max over samples, the min over modes in μ* and the max over nodes in peak |u| use their
 exact subgradients (the arg-max's derivative; JAX splits it equally at exact ties).
 `eigh`'s derivative is exact for distinct eigenvalues; a beam clamped at one end with a
-tip inertia has simple eigenvalues (a Sturm–Liouville problem), so ω_i never cross in
-this model; the first-mode quantities μ*, ω_1 only need ω_1's derivative, which is defined
-even at a repeated eigenvalue.
+tip inertia has simple eigenvalues (a Sturm–Liouville problem): over the designable ranges
+the smallest relative gap of ω_i² is 0.40 (docs/codesign.md), so modes do not cross here.
 
 **Failures.** A sample whose solve fails or whose values/derivatives are not finite is
 masked out of the step (`where` on values and tangents) and counted per step; at the end,

@@ -137,7 +137,9 @@ class CodesignConfig(eqx.Module):
     - Augmented Lagrangian: `rho` (penalty on the normalized constraints), `rho_growth`
       (factor applied when the worst violation did not halve since the last dual update,
       capped at `rho_max`), `dual_every` (steps between multiplier updates).
-    - `optimizer` (optax), `learning_rate` (in box coordinates z ∈ [0, 1]), `steps`.
+    - `optimizer` (optax), `learning_rate` (in box coordinates z ∈ [0, 1]), decayed along a
+      cosine to `lr_final`·`learning_rate` at the last step (an array in the optimizer's
+      state: no recompilation), `steps`.
     - `n_samples` (training), `n_val` (validation), `seed`.
     - `T` [s], `n_traj` (points of the coarse θ, u grid of the figure): None: `[simulation]`'s T.
     """
@@ -157,6 +159,7 @@ class CodesignConfig(eqx.Module):
     dual_every: int = eqx.field(default=5, static=True)
     optimizer: str = eqx.field(default="adam", static=True)
     learning_rate: float = eqx.field(default=0.05, static=True)
+    lr_final: float = eqx.field(default=0.1, static=True)
     steps: int = eqx.field(default=30, static=True)
     n_samples: int = eqx.field(default=2, static=True)
     n_val: int = eqx.field(default=4, static=True)
@@ -182,6 +185,8 @@ class CodesignConfig(eqx.Module):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"codesign.{name} = {v!r}: must be a finite number > 0")
+        if not 0.0 < self.lr_final <= 1.0:
+            raise ValueError(f"codesign.lr_final = {self.lr_final!r}: must be in (0, 1] (a fraction of learning_rate)")
         if not (self.rho_growth >= 1 and math.isfinite(self.rho_growth)):
             raise ValueError(f"codesign.rho_growth = {self.rho_growth!r}: must be a finite number ≥ 1")
         for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("seed", 0), ("dual_every", 1), ("n_traj", 2)):
@@ -218,13 +223,13 @@ def codesign_config_from_dict(table: dict, **overrides) -> CodesignConfig:
 
 
 # The default setup of `jaxfin codesign` without --config (README "Co-design"): the paper's
-# case at a 3° command, whose design needs ≈ 3.9 kV/mm on its 0.127-mm layer, under a 2 kV/mm
-# limit; the piezo and substrate thicknesses and μ are moved together.
+# case at a 3° command, whose design needs ≈ 3.1 kV/mm statically (α = −10°) on its 0.127-mm
+# layer, under a 2 kV/mm limit; the piezo and substrate thicknesses and μ move together.
 DEFAULT_DESIGN = {
     "h_p": {"low": 1.0e-4, "high": 1.0e-3},
     "h_b": {"low": 3.0e-4, "high": 8.0e-4},
     "mu": {"low": 0.05, "high": 2.0},
 }
-DEFAULT_CODESIGN = {"objective": "ise_theta", "field_max": 2.0e6, "spr_margin_min": 0.0, "T": 3.0, "steps": 30,
+DEFAULT_CODESIGN = {"objective": "ise_theta", "field_max": 2.0e6, "spr_margin_min": 0.0, "T": 8.0, "steps": 40,
                     "n_samples": 2, "n_val": 4}
 DEFAULT_THETA_CMD_DEG = 3.0

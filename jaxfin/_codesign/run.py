@@ -94,6 +94,10 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     bar = _Bar(cfg.steps, progress) if progress is not False else None
     sign = 1.0 if cfg.direction == "minimize" else -1.0
     for k in range(cfg.steps):
+        # Cosine decay of the learning rate to lr_final·learning_rate at the last step.
+        frac = k / max(cfg.steps - 1, 1)
+        lr = cfg.learning_rate * (cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, dtype=jnp.float64)
         t0 = time.perf_counter()
         z_new, opt_state, info = designer.step(z, opt_state, lam, rho, f0, train)
         jax.block_until_ready(z_new)
@@ -116,6 +120,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
             "lagrangian": float(info.terms.lagrangian),
             "multipliers": lam.tolist(),
             "rho": rho,
+            "learning_rate": lr,
             "n_failed": n_failed,
         })
         if n_failed == 0 and math.isfinite(F):

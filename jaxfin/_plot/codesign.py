@@ -43,11 +43,12 @@ def plot_codesign(run, path) -> None:
         for key, box in run.design_vars.items():
             x = np.asarray([e["design"][key] for e in h])
             z = np.log(x / box["low"]) / math.log(box["high"] / box["low"]) if box["scale"] == "log" else (x - box["low"]) / (box["high"] - box["low"])
-            ax[2].plot(steps, z, "o-", ms=3, label=f"{key}: {run.initial[key]:.3g} → {run.design[key]:.3g} {box['unit']}")
+            log = " (log)" if box["scale"] == "log" else ""
+            ax[2].plot(steps, z, "o-", ms=3, label=f"{key}{log}: {run.initial[key]:.3g} → {run.design[key]:.3g} {box['unit']}")
         ax[2].set_ylim(-0.05, 1.05)
-        ax[2].set_title(f"(c) design in its box ({'log' if any(b['scale'] == 'log' for b in run.design_vars.values()) else 'linear'} where marked)")
+        ax[2].set_title("(c) design in its box (box coordinate z)")
         ax[2].set_xlabel("step")
-        ax[2].set_ylabel("(x − low)/(high − low)")
+        ax[2].set_ylabel("z ∈ [0, 1]")
         ax[2].legend()
         for a in ax[:3]:
             a.xaxis.set_major_locator(MaxNLocator(integer=True))
