@@ -84,7 +84,7 @@ def _violated_spr_is_driven_to_its_boundary():
         "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
     }
     margin = 0.05
-    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=40, learning_rate=0.03)
+    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=40, learning_rate=0.03, backoff=0.0)
     train = d.train_batch()
     mu_star = []
     for i in range(d.cfg.n_samples):

@@ -25,7 +25,9 @@ g_j = ±(c_j − limit)/scale ≤ 0 (scale: the limit; for SPR the initial mean 
 
     L(z; λ, ρ) = ±F/|F_0| + Σ_j [ (ρ/2)·max(0, g_j + λ_j/ρ)² − λ_j²/(2ρ) ]
 
-One optax step (Adam by default) on L per iteration, projected back onto the box; every
+with g_j shifted by the `backoff` slack (the training set must keep 5 % of each limit, so
+that unseen samples have room). One optax step (Adam by default, cosine-decayed learning
+rate) on L per iteration, projected back onto the box; every
 `dual_every` steps λ_j ← max(0, λ_j + ρ g_j), and ρ ← min(ρ·rho_growth, rho_max) when the
 worst violation did not halve since the last multiplier update. The returned design is the
 best training-feasible iterate (else the least violating one); it is then re-evaluated on

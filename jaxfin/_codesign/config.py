@@ -134,6 +134,10 @@ class CodesignConfig(eqx.Module):
       `u_max` [V]: peak |u| ≤ u_max; `field_max` [V/m]: peak |u| / h_p ≤ field_max (None: the
       scenario's `beam.field_max`; inf: off); `mass_max` [kg]: b·L·(ρ_b h_b + ρ_p h_p) ≤
       mass_max; `omega1_min` [rad/s]: first natural frequency (aero-stiffened) ≥ omega1_min.
+    - `backoff`: the training set must meet every constraint with this normalized slack,
+      g_j ≤ −backoff (5 % of a limit; for SPR 5 % of μ*), so that the worst of a few
+      training samples leaves room for the unseen validation ones; validation is checked
+      against the limits themselves.
     - Augmented Lagrangian: `rho` (penalty on the normalized constraints), `rho_growth`
       (factor applied when the worst violation did not halve since the last dual update,
       capped at `rho_max`), `dual_every` (steps between multiplier updates).
@@ -153,10 +157,11 @@ class CodesignConfig(eqx.Module):
     field_max: float | None = eqx.field(default=None, static=True)
     mass_max: float | None = eqx.field(default=None, static=True)
     omega1_min: float | None = eqx.field(default=None, static=True)
+    backoff: float = eqx.field(default=0.05, static=True)
     rho: float = eqx.field(default=10.0, static=True)
     rho_growth: float = eqx.field(default=2.0, static=True)
-    rho_max: float = eqx.field(default=1e4, static=True)
-    dual_every: int = eqx.field(default=5, static=True)
+    rho_max: float = eqx.field(default=1e3, static=True)
+    dual_every: int = eqx.field(default=10, static=True)
     optimizer: str = eqx.field(default="adam", static=True)
     learning_rate: float = eqx.field(default=0.05, static=True)
     lr_final: float = eqx.field(default=0.1, static=True)
@@ -187,6 +192,8 @@ class CodesignConfig(eqx.Module):
                 raise ValueError(f"codesign.{name} = {v!r}: must be a finite number > 0")
         if not 0.0 < self.lr_final <= 1.0:
             raise ValueError(f"codesign.lr_final = {self.lr_final!r}: must be in (0, 1] (a fraction of learning_rate)")
+        if not 0.0 <= self.backoff < 1.0:
+            raise ValueError(f"codesign.backoff = {self.backoff!r}: must be in [0, 1) (a fraction of each limit)")
         if not (self.rho_growth >= 1 and math.isfinite(self.rho_growth)):
             raise ValueError(f"codesign.rho_growth = {self.rho_growth!r}: must be a finite number ≥ 1")
         for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("seed", 0), ("dual_every", 1), ("n_traj", 2)):

@@ -176,7 +176,7 @@ class Codesigner:
         limits and scales are arrays (`Limits`)."""
         self.constraints = constraints_of(self.cfg, self.base, mu_star_ref)
         self.spec = spec_of(self.dvars, self.cfg, self.constraints)
-        self.limits = limits_of(self.constraints)
+        self.limits = limits_of(self.constraints, self.cfg.backoff)
 
     def init_optimizer(self, z):
         return init_optimizer(self.cfg.optimizer, self.cfg.learning_rate, z)

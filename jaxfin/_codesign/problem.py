@@ -91,11 +91,13 @@ def box_of(dvars: tuple[DesignVar, ...]) -> Box:
 class Limits(NamedTuple):
     limit: jax.Array  # (n_c,) each in its constraint's unit
     scale: jax.Array  # (n_c,) normalizer of g
+    backoff: jax.Array  # () slack the training set must leave: the step enforces g + backoff ≤ 0
 
 
-def limits_of(cons: tuple[Constraint, ...]) -> Limits:
+def limits_of(cons: tuple[Constraint, ...], backoff: float = 0.0) -> Limits:
     return Limits(limit=jnp.asarray([c.limit for c in cons], jnp.float64).reshape(-1),
-                  scale=jnp.asarray([c.scale for c in cons], jnp.float64).reshape(-1))
+                  scale=jnp.asarray([c.scale for c in cons], jnp.float64).reshape(-1),
+                  backoff=jnp.asarray(backoff, jnp.float64))
 
 
 def to_design(z, spec: Spec, box: Box):
@@ -201,17 +203,18 @@ def normalized(value, limit, scale, sense: str):
 class Terms(NamedTuple):
     objective: jax.Array  # () ensemble objective, user units
     values: jax.Array  # (n_c,) constraint values, their units
-    g: jax.Array  # (n_c,) normalized violations (≤ 0: holds)
+    g: jax.Array  # (n_c,) normalized violations plus the back-off (≤ 0: holds with the slack)
     lagrangian: jax.Array  # () augmented Lagrangian
 
 
 def augmented_lagrangian(Q, ok, lam, rho, f0, spec: Spec, lim: Limits) -> Terms:
     """L = σ·F/|F_0| + Σ_j [ (ρ/2)·max(0, g_j + λ_j/ρ)² − λ_j²/(2ρ) ] (Powell–Hestenes–
-    Rockafellar form for inequalities g_j ≤ 0; σ = ±1 by `direction`, F_0 the initial
-    objective, so both parts are dimensionless)."""
+    Rockafellar form for inequalities g_j ≤ 0, here g_j = normalized violation + back-off;
+    σ = ±1 by `direction`, F_0 the initial objective, so both parts are dimensionless)."""
     F = objective_value(Q, ok, spec)
     sign = 1.0 if spec.direction == "minimize" else -1.0
     vals = jnp.stack([constraint_value(Q, ok, n, s) for n, s in spec.constraints])  # SPR is always there
     g = jnp.stack([normalized(vals[j], lim.limit[j], lim.scale[j], s) for j, (_, s) in enumerate(spec.constraints)])
+    g = g + lim.backoff  # the training set keeps a slack of `backoff` (CodesignConfig)
     pen = jnp.sum(0.5 * rho * jnp.maximum(0.0, g + lam / rho) ** 2 - lam**2 / (2.0 * rho))
     return Terms(objective=F, values=vals, g=g, lagrangian=sign * F / f0 + pen)

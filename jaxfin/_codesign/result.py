@@ -46,11 +46,13 @@ class CodesignRun:
       (validation, at the start) alike.
     - `feasible`: every constraint holds on every validation sample, every sample solved and
       is SPR-certifiable; `feasible_train` the same on the training set; `limiting`: the
-      constraints active (within 1 %) or violated at the returned design.
+      constraints active on the training set (within 2 % of the back-off boundary) or
+      violated on the validation set.
     - `failures`: per-set counts (and indices) of failed and uncertifiable samples.
     - `history`: one entry per step, at the design before that step's update: `design`,
-      `objective`, `constraints` {name: value}, `max_violation` (normalized), `lagrangian`,
-      `multipliers`, `rho`, `n_failed`. `timing`: {step_s, first_step_incl_compile_s,
+      `objective`, `constraints` {name: value}, `max_violation` (normalized, back-off
+      included: > 0 means the training set does not keep the slack), `lagrangian`,
+      `multipliers`, `rho`, `learning_rate`, `n_failed`. `timing`: {step_s, first_step_incl_compile_s,
       total_s, step_traces}. `trajectories`: for the figure only.
     """
 

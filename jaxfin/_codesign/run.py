@@ -25,7 +25,7 @@ from .optimizer import TRACES, Codesigner, Evaluation
 from .problem import Q_NAMES, constraint_value, normalized, objective_value, to_design
 from .result import CodesignRun, CodesignTrajectories
 
-ACTIVE_TOL = 0.01  # a constraint within 1 % of its limit (normalized) is reported as limiting
+ACTIVE_TOL = 0.02  # a constraint within 2 % (normalized) of its training boundary is reported as limiting
 
 
 def _report(ev: Evaluation, designer: Codesigner) -> tuple[float, dict, bool, dict]:
@@ -126,12 +126,12 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         if n_failed == 0 and math.isfinite(F):
             candidates.append((viol, sign * F, k, z))
         # Multipliers (PHR): λ ← max(0, λ + ρ g) every `dual_every` steps; ρ grows when the
-        # worst violation did not halve since the last update.
+        # worst violation did not halve since the last update that saw one.
         if (k + 1) % cfg.dual_every == 0 and n_c:
             lam = np.maximum(0.0, lam + rho * g)
-            if viol > 0.5 * last_viol:
+            if viol > 0.0 and viol > 0.5 * last_viol:
                 rho = min(rho * cfg.rho_growth, cfg.rho_max)
-            last_viol = viol
+            last_viol = viol if viol > 0.0 else math.inf
         z = z_new
         if bar is not None:
             bar.update(F, viol)
@@ -141,7 +141,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     evz = designer.evaluate(z, train, chunk)
     Fz, cz, feas_z, fz = _report(evz, designer)
     if fz["n_failed"] == 0:
-        vz = max([0.0] + [max(c["normalized"], 0.0) for c in cz.values()])
+        vz = max([0.0] + [max(c["normalized"] + cfg.backoff, 0.0) for c in cz.values()])
         candidates.append((vz, sign * Fz, cfg.steps, z))
     if not candidates:
         raise ValueError("every iterate had a failed training sample: no design to report (see the history)")
@@ -155,7 +155,9 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     F_tr, cons_tr, feas_tr, fail_tr = _report(ev_train, designer)
     F_v0, cons_v0, _, _ = _report(ev_val0, designer)
     F_v, cons_v, feas_v, fail_v = _report(ev_val, designer)
-    limiting = [n for n, c in cons_v.items() if c["normalized"] > -ACTIVE_TOL]
+    # Limiting: active on the training set (within ACTIVE_TOL of its back-off boundary) or
+    # violated on the validation set.
+    limiting = [n for n in cons_v if cons_tr[n]["normalized"] + cfg.backoff > -ACTIVE_TOL or not cons_v[n]["satisfied"]]
 
     nominal = stack_scenarios([designer.base] * chunk)
     nom0 = designer.evaluate(z0, nominal, chunk)

@@ -37,6 +37,8 @@ def plot_codesign(run, path) -> None:
             g = [_normalized(e["constraints"][name], c) for e in h]
             ax[1].plot(steps, g, "o-", ms=3, label=f"{name} ({c['sense']} {c['limit']:.3g} {c['unit']})")
         ax[1].axhline(0.0, color="k", lw=0.8)
+        if run.config.get("backoff", 0.0) > 0:
+            ax[1].axhline(-run.config["backoff"], color="k", lw=0.8, ls=":", label=f"training back-off −{run.config['backoff']:g}")
         ax[1].set_title("(b) constraints g (≤ 0: holds), worst sample")
         ax[1].set_xlabel("step")
         ax[1].legend()
