@@ -1,7 +1,8 @@
 """Co-design (jaxfin._codesign): the gradient of the augmented Lagrangian, of the objective
 and of each constraint against central differences; the constraint handling drives a
 violated SPR constraint to its known boundary (μ* from scipy's eigensolution of the
-reference FE model); bad [design] / [codesign] input is refused before tracing.
+reference FE model); the static voltage of the field constraint against the cantilever
+formula; bad [design] / [codesign] input is refused before tracing.
 
 Kept cheap: every check that solves uses the structure of examples/codesign_field.toml
 (n_elements = 2, T = 3 s, 2 samples, the same design keys, scales and constraints), so the
@@ -13,11 +14,13 @@ xdist cannot split them over two workers.
 
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxfin import Beam, Scenario
 from jaxfin._cli import main
 from jaxfin._codesign import (
     TRACES,
@@ -30,6 +33,7 @@ from jaxfin._codesign import (
     parse_design,
     run_codesign,
 )
+from jaxfin._codesign.problem import static_voltage
 from jaxfin._io import load_scenario
 
 from . import reference as ref
@@ -84,7 +88,7 @@ def _violated_spr_is_driven_to_its_boundary():
         "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
     }
     margin = 0.05
-    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=40, learning_rate=0.03, backoff=0.0)
+    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=80, learning_rate=0.05, backoff=0.0, dual_every=2)
     train = d.train_batch()
     mu_star = []
     for i in range(d.cfg.n_samples):
@@ -96,7 +100,8 @@ def _violated_spr_is_driven_to_its_boundary():
     h = run.history
     assert h[0]["constraints"]["spr_margin"] < 0  # the start violates it
     mu = run.design["controller.mu"]
-    assert run.feasible_train and run.constraints_train["spr_margin"]["satisfied"]
+    tail = [(e["design"]["controller.mu"], e["constraints"]["spr_margin"], e["multipliers"]) for e in h[-6:]]
+    assert run.feasible_train and run.constraints_train["spr_margin"]["satisfied"], (expected, tail)
     np.testing.assert_allclose(mu, expected, rtol=5e-3)
     assert run.objective["final"] < run.objective["initial"] or mu < 1.0
     assert "spr_margin" in run.limiting
@@ -164,3 +169,18 @@ def test_bad_codesign_table_and_cli_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.count("\n") == 0 and "'beam.E_b' is not designable" in err, err
     assert TRACES == traces
+
+
+@pytest.mark.parametrize("alpha, h_p, h_b", [(-10.0, 0.127e-3, 0.5e-3), (10.0, 0.4e-3, 0.35e-3)])
+def test_static_voltage_matches_the_cantilever_formula(alpha, h_p, h_b):
+    """The voltage that holds θ_cmd at rest, against Euler–Bernoulli: a tip moment M = −c·u
+    and a tip force m_a0/L + (p_a/L²)·w give w = M L²/(2EI) + F L³/(3EI) (Hermite cubics
+    are exact for tip loads), θ = w/L."""
+    sc = Scenario.paper(alpha_deg=alpha, theta_cmd_deg=3.0)
+    sc = eqx.tree_at(lambda s: s.beam, sc, Beam(n_elements=3, h_p=h_p, h_b=h_b))
+    sp = ref.section_properties(ref.params(h_p=h_p, h_b=h_b))
+    EI, c, L = sp["EI"], sp["c"], ref.PAPER["L"]
+    m_a0, p_a = ref.aero_default(alpha)
+    th = np.radians(3.0)
+    M = (th * L * (1.0 - p_a * L / (3.0 * EI)) - m_a0 * L**2 / (3.0 * EI)) * 2.0 * EI / L**2
+    np.testing.assert_allclose(float(static_voltage(sc)), -M / c, rtol=1e-9)

@@ -17,9 +17,10 @@ from .._params import get
 from .._scenario import Scenario
 from .config import CodesignConfig, DesignVar
 
-# The per-sample quantities, columns of Q: the objective's value, peak |u| [V], μ* [1/s],
-# μ [1/s], ω_1 [rad/s], mass [kg], h_p [m].
-Q_NAMES = ("objective", "peak_voltage", "mu_star", "mu", "omega1", "mass", "h_p")
+# The per-sample quantities, columns of Q: the objective's value, peak |u| over the run [V],
+# μ* [1/s], μ [1/s], ω_1 [rad/s], mass [kg], h_p [m], the static voltage that holds the final
+# command [V] (`static_voltage`).
+Q_NAMES = ("objective", "peak_voltage", "mu_star", "mu", "omega1", "mass", "h_p", "u_static")
 _Q = {n: i for i, n in enumerate(Q_NAMES)}
 
 
@@ -45,7 +46,8 @@ def constraints_of(cfg: CodesignConfig, base: Scenario, mu_star_ref: float) -> t
         out.append(Constraint("peak_voltage", "V", "<=", cfg.u_max, cfg.u_max, "max over samples of peak |u|"))
     field_max = cfg.field_max if cfg.field_max is not None else float(base.beam.field_max)
     if np.isfinite(field_max):
-        out.append(Constraint("field", "V/m", "<=", field_max, field_max, "max over samples of peak |u| / h_p"))
+        out.append(Constraint("field", "V/m", "<=", field_max, field_max,
+                              "max over samples of max(peak |u| over the run, |static voltage of the command|) / h_p"))
     if cfg.mass_max is not None:
         out.append(Constraint("mass", "kg", "<=", cfg.mass_max, cfg.mass_max, "b·L·(ρ_b h_b + ρ_p h_p)"))
     if cfg.omega1_min is not None:
@@ -127,6 +129,18 @@ def mass_of(sc: Scenario):
     return b.b * b.L * (b.rho_b * b.h_b + b.rho_p * b.h_p)
 
 
+def static_voltage(sc: Scenario):
+    """The voltage that holds the final command θ_cmd,f at rest [V]: with K_m q = B0 u +
+    e*·m_a0/L (eqs 12, 16) and θ = q_tip/L, u = (θ_cmd,f·L − x_a,tip·m_a0/L) / x_u,tip where
+    K_m x_u = B0 and K_m x_a = e*. Whatever the controller does, holding the command needs it
+    (the run's horizon may end before the steady state)."""
+    fe = sc.beam.assemble()
+    e = jnp.zeros(fe.M.shape[0]).at[fe.tip].set(1.0)
+    K_m = fe.K - (sc.aero.p_a / fe.L**2) * jnp.outer(e, e)
+    x = jnp.linalg.solve(K_m, jnp.stack([fe.B0, e], axis=1))
+    return (sc.controller.final_command * fe.L - x[fe.tip, 1] * sc.aero.m_a0 / fe.L) / x[fe.tip, 0]
+
+
 def sample_quantities(z, sc: Scenario, spec: Spec, box: Box):
     """One sample at the design z: the quantities Q (`Q_NAMES`), whether its solve
     succeeded with finite values, whether it is SPR-certifiable at all (stable, every
@@ -149,7 +163,7 @@ def sample_quantities(z, sc: Scenario, spec: Spec, box: Box):
         obj = mu_star
     else:
         obj = getattr(m, spec.objective)
-    q = jnp.stack([obj, m.peak_voltage, mu_star, s.controller.mu, omega1, mass, s.beam.h_p])
+    q = jnp.stack([obj, m.peak_voltage, mu_star, s.controller.mu, omega1, mass, s.beam.h_p, static_voltage(s)])
     ok = run.ok & jnp.all(jnp.isfinite(q))
     certifiable = plant.stable & jnp.all(plant.c0 * plant.b1 > 0)
     return q, (ok, certifiable, run.theta, run.u)
@@ -188,8 +202,8 @@ def constraint_value(Q, ok, name: str, sense: str):
     col = lambda n: jnp.where(ok, Q[:, _Q[n]], 1.0)
     if name == "spr_margin":
         v = col("mu_star") - col("mu")
-    elif name == "field":
-        v = col("peak_voltage") / col("h_p")
+    elif name == "field":  # over the run and at the steady state the command needs
+        v = jnp.maximum(col("peak_voltage"), jnp.abs(col("u_static"))) / col("h_p")
     else:
         v = col(name)
     return _worst(v, ok, sense)
