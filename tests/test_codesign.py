@@ -79,7 +79,7 @@ def _gradients_match_central_differences():
 
 def _violated_spr_is_driven_to_its_boundary():
     """Design μ only (h_p, h_b pinned by 1e-4-wide boxes), start at μ = 1 > μ* (infeasible),
-    minimize ISE θ (which falls with μ here) under μ ≤ μ*_i − m: the answer is
+    minimize ISE θ (which falls with μ below ≈ 0.36 1/s) under μ ≤ μ*_i − m: the answer is
     μ = min_i μ*_i − m, with μ*_i = min 2ζω from scipy's eigensolution of the reference FE
     model of each training sample (tests/reference.py)."""
     design = {
@@ -87,7 +87,7 @@ def _violated_spr_is_driven_to_its_boundary():
         "h_b": {"low": 4.9998e-4, "high": 5.0002e-4},
         "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
     }
-    margin = 0.05
+    margin = 0.15  # puts the boundary below the unconstrained minimizer of ISE θ in μ (≈ 0.36 1/s)
     d = _example(design, spr_margin_min=margin, field_max=1e12, steps=80, learning_rate=0.05, backoff=0.0, dual_every=2)
     train = d.train_batch()
     mu_star = []

@@ -12,8 +12,9 @@ the tuner does):
     subject to              c_j(x) = worst_i c_j(x, s_i)  within its limit, for each j:
       spr_margin  min_i (μ*_i − μ) ≥ m           μ*_i = min_k 2ζ_kω_k (eq 28), always on
       peak_voltage max_i peak|u|_i ≤ u_max        [V]
-      field        max_i peak|u|_i / h_p,i ≤ E_max [V/m] (E_max: [codesign] field_max, else
-                   the registry's beam.field_max; inf: off)
+      field        max_i max(peak|u|_i, |u_s,i|) / h_p,i ≤ E_max [V/m], u_s the static
+                   voltage that holds the command (`problem.static_voltage`; E_max:
+                   [codesign] field_max, else the registry's beam.field_max; inf: off)
       mass         b·L·(ρ_b h_b + ρ_p h_p) ≤ mass_max [kg];  omega1  min_i ω_1,i ≥ omega1_min
 
 f is any scalar metric of a run (`jaxfin.Metrics`, from `simulate_metrics`: the online
