@@ -16,7 +16,8 @@ class CodesignTrajectories:
     each step's Lobatto nodes): panels (d)-(f) of `codesign.png`. Not written to JSON.
 
     **Fields:** `t` (n_traj,) [s]; `theta_initial`, `theta_final` [rad]; `u_initial`,
-    `u_final` [V]; `h_p_initial`, `h_p_final` [m]; `theta_cmd` [rad]; `field_max` [V/m] (inf: none).
+    `u_final` [V]; `h_p_initial`, `h_p_final` [m]; `u_static_initial`, `u_static_final` [V]
+    (the static voltage that holds the command); `theta_cmd` [rad]; `field_max` [V/m] (inf: none).
     """
 
     t: np.ndarray
@@ -26,6 +27,8 @@ class CodesignTrajectories:
     u_final: np.ndarray
     h_p_initial: float
     h_p_final: float
+    u_static_initial: float
+    u_static_final: float
     theta_cmd: float
     field_max: float
 

@@ -171,6 +171,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         t=ts, theta_initial=np.asarray(nom0.theta[0]), theta_final=np.asarray(nom1.theta[0]),
         u_initial=np.asarray(nom0.u[0]), u_final=np.asarray(nom1.u[0]),
         h_p_initial=float(nom0.Q[0, ih]), h_p_final=float(nom1.Q[0, ih]),
+        u_static_initial=float(nom0.Q[0, Q_NAMES.index("u_static")]), u_static_final=float(nom1.Q[0, Q_NAMES.index("u_static")]),
         theta_cmd=float(designer.base.controller.theta_cmd),
         field_max=field_c[0].limit if field_c else math.inf,
     )

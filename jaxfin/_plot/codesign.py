@@ -18,7 +18,8 @@ from .style import STYLE
 def plot_codesign(run, path) -> None:
     """`run`: a `jaxfin._codesign.CodesignRun`. (a) objective per step, (b) normalized
     constraints g_j per step (≤ 0: holds), (c) design trajectory in box coordinates,
-    (d) nominal fin angle, (e) nominal voltage, (f) nominal field |u|/h_p against its limit."""
+    (d) nominal fin angle, (e) nominal voltage, (f) nominal field |u|/h_p, the field that
+    holds the command at rest (dotted) and the limit."""
     h = run.history
     steps = np.arange(len(h))
     tr = run.trajectories
@@ -66,6 +67,8 @@ def plot_codesign(run, path) -> None:
         ax[4].set_ylabel("u [V]")
         ax[5].plot(t, np.abs(tr.u_initial) / tr.h_p_initial / 1e6, color="0.4", lw=1.4, label=f"initial (h_p = {tr.h_p_initial * 1e3:.3g} mm)")
         ax[5].plot(t, np.abs(tr.u_final) / tr.h_p_final / 1e6, color="C3", lw=1.6, label=f"optimized (h_p = {tr.h_p_final * 1e3:.3g} mm)")
+        for u_s, hp, color in ((tr.u_static_initial, tr.h_p_initial, "0.4"), (tr.u_static_final, tr.h_p_final, "C3")):
+            ax[5].axhline(abs(u_s) / hp / 1e6, color=color, lw=0.9, ls=":", label=f"static hold of the command {abs(u_s) / hp / 1e6:.3g}")
         if math.isfinite(tr.field_max):
             ax[5].axhline(tr.field_max / 1e6, color="k", lw=0.8, ls="--", label=f"limit {tr.field_max / 1e6:.3g} kV/mm")
         ax[5].set_title("(f) nominal field |u|/h_p")
