@@ -88,7 +88,8 @@ def _violated_spr_is_driven_to_its_boundary():
         "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
     }
     margin = 0.15  # puts the boundary below the unconstrained minimizer of ISE θ in μ (≈ 0.36 1/s)
-    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=80, learning_rate=0.05, backoff=0.0, dual_every=2)
+    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=80, learning_rate=0.05, backoff=0.0, dual_every=5,
+                 rho_growth=1.0)
     train = d.train_batch()
     mu_star = []
     for i in range(d.cfg.n_samples):

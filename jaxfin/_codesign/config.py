@@ -237,6 +237,6 @@ DEFAULT_DESIGN = {
     "h_b": {"low": 3.0e-4, "high": 8.0e-4},
     "mu": {"low": 0.05, "high": 2.0},
 }
-DEFAULT_CODESIGN = {"objective": "ise_theta", "field_max": 2.0e6, "spr_margin_min": 0.0, "T": 8.0, "steps": 40,
-                    "n_samples": 2, "n_val": 4}
+DEFAULT_CODESIGN = {"objective": "ise_theta", "field_max": 2.0e6, "spr_margin_min": 0.03, "T": 8.0, "steps": 150,
+                    "n_samples": 4, "n_val": 8}
 DEFAULT_THETA_CMD_DEG = 3.0
