@@ -12,7 +12,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._params import check_fields, field
-from ._validate import is_tracer
 
 _Scalar = Float[Array, ""]
 
@@ -85,12 +84,14 @@ class Beam(eqx.Module):
     d31: _Scalar = field("beam.d31")
     J_f: _Scalar = field("beam.J_f")
     zeta: Float[Array, "..."] = field("beam.zeta")
-    field_max: _Scalar = field("beam.field_max")
+    # Static (a float, not an array leaf): it does not enter the dynamics, so the sweeps'
+    # configuration hash over the array leaves stays what it was.
+    field_max: float = field("beam.field_max", static=True)
     n_elements: int = field("beam.n_elements", static=True)
 
     def __check_init__(self):
         check_fields(self, "beam")  # the declared ranges (_params)
-        if not is_tracer(self.field_max) and not (float(self.field_max) > 0):  # also rejects NaN
+        if not (float(self.field_max) > 0):  # also rejects NaN
             raise ValueError(f"beam.field_max = {float(self.field_max):.6g} is invalid: must be in (0, inf] V/m (inf: no limit)")
         if self.zeta.ndim > 1 or (self.zeta.ndim == 1 and self.zeta.shape[0] not in (1, 2 * self.n_elements)):
             raise ValueError(

@@ -295,7 +295,7 @@ def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
 def scenario_to_dict(sc: Scenario) -> dict:
     """The scenario as a TOML-shaped dict (round-trips through `scenario_from_dict`): every
     registry key in its file unit, but the [measurement] table only with a measurement model,
-    rtol/atol only when set, and the schedules only when present."""
+    rtol/atol only when set, `beam.field_max` only when finite, and the schedules only when present."""
     c = sc.controller
     out: dict[str, dict] = {}
     for p in PARAMS:
@@ -307,6 +307,8 @@ def scenario_to_dict(sc: Scenario) -> dict:
         v = get(sc, p.path)
         if p.path in ("options.rtol", "options.atol") and v is None:
             continue
+        if p.path == "beam.field_max" and math.isinf(v):
+            continue  # no design limit: left out, so the forms (and sweep hashes) of older scenarios stay as they were
         if p.path == "options.solver":
             v = solver_name(v)
         elif p.path == "controller.amp_tau" and not c.amp_lag:
