@@ -44,7 +44,8 @@ from jaxfin._sweep import DEFAULT_BATCH_SIZE
 from tests import reference as R
 from vs_scipy import scipy_run, timed_sweep
 
-LADDER = (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8)
+LADDER = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8)
+JAXFIN_LADDER = (1e-4, 3e-4, 1e-3, 3e-3)  # jaxfin's default rtol first
 THETA0 = np.array([0.5, math.log(5e6), math.log(5e6), math.log(5e6)])  # the paper's μ, log Γ_ii
 
 
@@ -179,7 +180,7 @@ def main(argv=None):
     sc = C.nominal(T=T)
     B = DEFAULT_BATCH_SIZE
 
-    # jaxfin sweep: compile apart, then the marginal cost between N1 and N2.
+    # jaxfin sweep at its default tolerances: compile apart, then the marginal cost N1 -> N2.
     compile_s, _ = timed_sweep(sc, 1, B, n_traj)
     t1, _ = timed_sweep(sc, n1, B, n_traj)
     t2, r = timed_sweep(sc, n2, B, n_traj)
@@ -196,6 +197,26 @@ def main(argv=None):
     rows = [dict(side=f"jaxfin sweep (batch {B}, marginal {n1}->{n2})", rtol=1e-4, per_sample_ms=per_jax * 1e3,
                  max_theta_err_deg=float(e_th.max()), max_u_err_V=float(e_u.max()),
                  accuracy_ok=C.accuracy_ok(e_th, e_u, umax) and bool(np.all(r.status <= 1)))]
+    # jaxfin at matched accuracy: its loosest rtol (atol = 1e-4·rtol, as the defaults) meeting
+    # the standard on the same samples, then the same marginal timing.
+    jax_ladder = []
+    for rtol in JAXFIN_LADDER:
+        rr = r if rtol == 1e-4 else timed_sweep(C.nominal(T=T, rtol=rtol, atol=1e-4 * rtol), n, B, n_traj)[1]
+        j_th, j_u, _ = C.errors(rr.theta[:n], rr.u[:n], th_ref, u_ref)
+        ok = C.accuracy_ok(j_th, j_u, umax) and bool(np.all(rr.status <= 1))
+        jax_ladder.append(dict(rtol=rtol, ok=ok, max_theta_err_deg=float(j_th.max()), max_u_err_V=float(j_u.max()),
+                               steps_mean=float(np.mean(rr.num_steps))))
+        if not ok:
+            break
+    good = [x for x in jax_ladder if x["ok"]]
+    if good and good[-1]["rtol"] != 1e-4:
+        x = good[-1]
+        sc_r = C.nominal(T=T, rtol=x["rtol"], atol=1e-4 * x["rtol"])
+        m1, _ = timed_sweep(sc_r, n1, B, n_traj)
+        m2, _ = timed_sweep(sc_r, n2, B, n_traj)
+        rows.append(dict(side=f"jaxfin sweep at matched accuracy (marginal {n1}->{n2})", rtol=x["rtol"],
+                         per_sample_ms=(m2 - m1) / (n2 - n1) * 1e3, max_theta_err_deg=x["max_theta_err_deg"],
+                         max_u_err_V=x["max_u_err_V"], accuracy_ok=True))
 
     # Peers at their loosest tolerance meeting the standard, 1 and 2 threads.
     model = Model(len(modal_data(p, 0)) // 5)
@@ -221,8 +242,9 @@ def main(argv=None):
         rows.append(dict(side=f"scipy {method} (loop, first {min(n, 6)})", rtol=rtol, per_sample_ms=statistics.median(times) * 1e3,
                          max_theta_err_deg=float(es_th.max()), max_u_err_V=float(es_u.max()),
                          accuracy_ok=C.accuracy_ok(es_th, es_u, umax[:6])))
+    best_jax = min(x["per_sample_ms"] for x in rows if x["side"].startswith("jaxfin"))
     for x in rows:
-        x["ratio_vs_jaxfin"] = x["per_sample_ms"] / rows[0]["per_sample_ms"]
+        x["ratio_vs_jaxfin"] = x["per_sample_ms"] / best_jax
     best_ros = min(x["per_sample_ms"] for x in rows if x["side"].startswith("casadi rosenbrock"))
 
     # Gradient of the ensemble mean ISE: jaxfin (tuner's forward mode) vs CasADi nfwd = 4.
@@ -278,11 +300,13 @@ def main(argv=None):
           f"reference (scipy Radau 1e-10, {n} samples) {ref_s:.1f} s")
     print(f"ensemble ISE: jaxfin {float(v_j):.8g}, casadi {v_c:.8g}, tight reference {v_ref:.8g}")
     print(f"gradient: jaxfin {np.asarray(g_j)}, casadi {g_c}, central FD {fd}")
-    print(f"jaxfin sweep vs best casadi rosenbrock: {best_ros / (per_jax * 1e3):.2f}x; "
+    print(f"jaxfin sweep (best row) vs best casadi rosenbrock: {best_ros / best_jax:.2f}x "
+          f"(default rtol: {best_ros / (per_jax * 1e3):.2f}x); "
           f"gradient vs casadi nfwd=4: {(tcg / n) / (tg / n):.2f}x")
     out = dict(n=n, n1=n1, n2=n2, T=T, n_traj=n_traj, batch_size=B, compile_sweep_s=compile_s, reference_s=ref_s,
                sweep_n1_s=t1, sweep_n2_s=t2, marginal_ms_per_sample=per_jax * 1e3, rows=rows, ladders=ladders,
-               speedup_vs_best_rosenbrock=best_ros / (per_jax * 1e3), gradient=grad_rows,
+               speedup_vs_best_rosenbrock=best_ros / best_jax, speedup_default_rtol=best_ros / (per_jax * 1e3),
+               jaxfin_ladder=jax_ladder, gradient=grad_rows,
                ise=dict(jaxfin=float(v_j), casadi=v_c, reference=v_ref),
                grad=dict(jaxfin=np.asarray(g_j).tolist(), casadi=g_c.tolist(), fd=fd.tolist(), fd_eps=eps),
                casadi=ca.__version__)
