@@ -55,8 +55,8 @@ def short_form(argv: list[str], out: Path) -> list[str]:
         argv[i + 1] = str(out)
     elif argv[0] not in ("modal",):
         argv += ["--out", str(out)]
-    if argv[0] == "reproduce":
-        argv += ["--T", T_SHORT]
+    if argv[0] == "reproduce" or (argv[0] == "modal" and "--loop" in argv and "--nu" not in argv):
+        argv += ["--T", T_SHORT]  # modal: the horizon of --loop's run
     return argv + SHORT[argv[0]]
 
 
@@ -97,6 +97,12 @@ def check_files(out: Path, command: str):
         assert stat.S_IMODE(p.stat().st_mode) == 0o644, (p.name, oct(p.stat().st_mode))
         if p.suffix == ".json":
             strict_json(p)
+    if (out / "trajectory.csv").exists():  # simulate --csv: the NPZ's arrays, one column each
+        rows = list(csv.DictReader((out / "trajectory.csv").open()))
+        npz = np.load(out / "trajectory.npz")
+        assert nan_equal([float(r["theta"]) for r in rows], npz["theta"])
+        assert nan_equal([float(r["nu1"]) for r in rows], npz["nu"][:, 0])
+        assert nan_equal([float(r[f"eta_dot{npz['eta'].shape[1]}"]) for r in rows], npz["eta_dot"][:, -1])
     assert strict_json(out / JOB_MARKER)["command"] == command
 
 
@@ -188,7 +194,8 @@ README_SHORT = [
     ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
     ("jaxfin.Scenario.paper(alpha_deg=-10.0)", "jaxfin.Scenario.paper(alpha_deg=-10.0, T=0.3, n_save=4)"),
     # the sensitivity snippet: the study's machinery on 4 base points, without the gradients
-    ('n_base=256, out="sens-paper")', 'n_base=4, out="sens-paper", gradients=False, metrics=("peak_voltage", "mu_star"), batch_size=2)'),
+    ('n_base=256, out="jaxfin-out/sensitivity_paper")',
+     'n_base=4, out="jaxfin-out/sensitivity_paper", gradients=False, metrics=("peak_voltage", "mu_star"), batch_size=2)'),
 ]
 
 
@@ -282,3 +289,5 @@ def test_readme_command_runs(c, tmp_path, capsys):
     if argv[0] != "modal":
         check_files(out, argv[0])
         check_load_round_trip(out, argv)
+    elif "--out" in argv:  # modal --bode/--shapes/--mat: its files (no jaxfin.load kind)
+        check_files(out, "modal")

@@ -28,24 +28,33 @@ def add_horizon(p: argparse.ArgumentParser) -> None:
 
 
 def with_horizon(sc, T: float | None):
-    """The scenario with its horizon replaced (`--T`), validated like [simulation] T."""
+    """The scenario with its horizon replaced (`--T`), validated like [simulation] T. A
+    measurement model's noise sequence is redrawn for the new horizon (the same seed: the
+    same noise up to the shorter of the two horizons), as the file reader draws it for T."""
     if T is None:
         return sc
     import dataclasses
 
+    from .._measurement import Measurement
     from .._validate import check_range
 
     check_range("--T", T, low=0.0)
-    return dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
+    sc = dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
+    m = sc.controller.measurement
+    if m is not None and m.horizon != float(T):
+        m = Measurement(noise_theta=m.noise_theta, noise_theta_dot=m.noise_theta_dot, delay=m.delay, seed=m.seed,
+                        dt=m.dt, horizon=float(T), delay_states=m.delay_states)
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
+    return sc
 
 
 def print_table(rows: list[list[str]], header: list[str]) -> None:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     line = "  ".join(h.ljust(w) for h, w in zip(header, widths))
-    print(line)
+    print(line.rstrip())
     print("  ".join("-" * w for w in widths))
     for r in rows:
-        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)).rstrip())
 
 
 def out_dir(args, command: str | None = None) -> Path:
@@ -87,3 +96,72 @@ def start_distributed(args) -> None:
 
     initialize(auto=args.distributed, coordinator_address=args.coordinator_address,
                num_processes=args.num_processes, process_id=args.process_id)
+
+
+# Without --config, the sweep-like commands (sweep, sensitivity, worst-case) study this.
+DEFAULT_STUDY = ("the paper's scenario and the default ensemble jaxfin._sweep.DEFAULT_UNCERTAIN (zeta uniform "
+                 "0.003..0.008, p_a and m_a0 normal ±10 %, E_b truncated normal ±5 %), as in examples/sweep_paper.toml")
+
+
+def load_study(config: str | None):
+    """(scenario, spec) of a sweep file, or of the default study (`DEFAULT_STUDY`) without one;
+    validated before any tracing."""
+    from .._sweep import DEFAULT_UNCERTAIN, load_sweep_config
+
+    if config:
+        return load_sweep_config(config)
+    from .._distributions import parse_uncertain
+    from .._scenario import Scenario
+
+    scenario = Scenario.paper()
+    return scenario, parse_uncertain(DEFAULT_UNCERTAIN, scenario, source="the default ensemble")
+
+
+# Spellings of --solver before the names became the [simulation] solver names.
+_OLD_SOLVER_NAMES = {"diffrax": "kvaerno5", "default": None}
+
+
+def _solver_name(text: str) -> str:
+    from .._io.scenario_file import SOLVERS
+
+    if text in SOLVERS:
+        return text
+    if text in _OLD_SOLVER_NAMES:
+        new = _OLD_SOLVER_NAMES[text]
+        hint = f"it is now spelled {new!r}" if new else "leave --solver out for the scenario's own solver"
+        raise argparse.ArgumentTypeError(f"{text!r} is no longer accepted: {hint} (the [simulation] solver names)")
+    raise argparse.ArgumentTypeError(f"{text!r} is invalid: must be one of {', '.join(SOLVERS)}")
+
+
+def add_solver(p: argparse.ArgumentParser, *, extra: str = "") -> None:
+    """`--solver NAME`: the [simulation] solver names (`jaxfin._io.scenario_file.SOLVERS`)."""
+    from .._io.scenario_file import SOLVERS
+
+    p.add_argument("--solver", type=_solver_name, default=None, metavar="{" + ",".join(SOLVERS) + "}",
+                   help="override the scenario's [simulation] solver: rosenbrock (the structured RODAS4, "
+                   "RosenbrockSolver, much faster under vmap) or kvaerno5 (diffrax Kvaerno5)" + extra)
+
+
+def with_solver(sc, name: str | None):
+    """The scenario with its time integrator replaced (`--solver`)."""
+    if name is None:
+        return sc
+    import equinox as eqx
+
+    from .._io.scenario_file import solver_from_name
+
+    return eqx.tree_at(lambda s: s.options.solver, sc, solver_from_name(name))
+
+
+def read_scenario_part(config: str | None):
+    """The scenario part of any jaxfin file (the paper's case without one); the skipped tables
+    are named by a `jaxfin.IgnoredTablesWarning` (one `warning:` line on stderr)."""
+    import warnings
+
+    from .._io import read_scenario
+    from .._scenario import Scenario
+    from .._validate import IgnoredTablesWarning
+
+    if not config:
+        return Scenario.paper()
+    return read_scenario(config, note=lambda msg: warnings.warn(msg, IgnoredTablesWarning, stacklevel=2))
