@@ -51,7 +51,9 @@ def case_figure(sol: Solution, *, title: str, n_modes_shown: int = 4, reference:
     actually follows (time constant 1/μ); in the "angle" reading the reference angle θ_m.
     With `modal` (the scenario's `ModalModel`) panel (c) shows each mode's share of the fin
     angle, c₀ᵢηᵢ [deg]; without it ηᵢ in mass-normalized units [√kg·m]. A failed solve's NaN
-    panels are drawn empty, without console warnings."""
+    panels are drawn empty, without console warnings. A run that diverged
+    (`Solution.diverged`) gets a vertical line "diverged at t = … s" in every panel, at
+    `t_stop`, over the full horizon [0, T]."""
     with mpl.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
         warnings.simplefilter("ignore", UserWarning)
@@ -63,6 +65,8 @@ def case_figure(sol: Solution, *, title: str, n_modes_shown: int = 4, reference:
         _gains_panel(axes[1, 1], sol, reference)
         for ax in axes[1]:
             ax.set_xlabel("time [s]")
+        if sol.t_stop is not None and bool(np.asarray(sol.diverged)):
+            mark_divergence(axes.ravel(), float(sol.t_stop), float(np.asarray(sol.t)[-1]))
         fig.suptitle(title)
     return fig
 
@@ -127,3 +131,16 @@ def _gains_panel(ax, sol, reference) -> None:
     ax.set_ylabel(f"adaptive gains ν̂ [V·s/rad{', V/rad' if ff == 'V/rad' else ''}]")
     ax.set_title("(d) adaptive parameters")
     legend_outside(ax)
+
+
+DIVERGED_LABEL = "diverged at t = {:.4g} s"
+
+
+def mark_divergence(axes, t_stop: float, T: float) -> None:
+    """The divergence time of a run (`Solution.t_stop`) as a red vertical line in each panel,
+    labelled in the first (its legend redrawn outside the axes); the x-axis keeps the full
+    horizon [0, T] [s]."""
+    for i, ax in enumerate(axes):
+        ax.axvline(t_stop, color="red", lw=1.2, ls="--", label=DIVERGED_LABEL.format(t_stop) if i == 0 else None)
+        ax.set_xlim(0.0, T)
+    legend_outside(axes[0])
