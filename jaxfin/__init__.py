@@ -32,7 +32,7 @@ from ._distributions import (
     parse_uncertain as parse_uncertain,
     sample_parameters as sample_parameters,
 )
-from ._sweep import SweepResult as SweepResult, sweep as sweep
+from ._sweep import SweepResult as SweepResult, SweepView as SweepView, sweep as sweep
 from ._io import read_scenario as load_scenario
 from ._results import (
     CaseTable as CaseTable,

@@ -1,4 +1,4 @@
-"""A tiny dependency-free progress bar: done/total, rate, ETA, on stderr when it is a terminal.
+"""Progress of a long run on stderr: a tqdm bar on a terminal, log lines in a batch job's log.
 
 ```python
 with Progress(total=10_000, label="sweep", unit="samples") as bar:
@@ -7,9 +7,19 @@ with Progress(total=10_000, label="sweep", unit="samples") as bar:
         bar.update(len(chunk))
 ```
 
-It draws only when its stream is a TTY (or `enabled=True`), and redraws at most every
-`min_interval` seconds, so it costs nothing in logs and CI. Work counted through `skip`
-(e.g. chunks verified on `--resume`) advances the bar but not the rate.
+- On a terminal (or `mode="bar"`): a `tqdm` bar with done/total, rate and ETA.
+- Not a terminal (a batch job's log, `mode="log"`): one line every `log_interval_s` seconds
+  (30) or every `log_fraction` of the total (5 %), whichever comes first, and a last line:
+  `sweep: 5000/100000 samples (5 %), 480 samples/s, ETA 0:03:18, elapsed 0:00:10`.
+- `mode="off"`: nothing.
+
+After the first counted update the run announces what it will cost (`announce`): the
+measured rate and the estimated total time (the sweep replaces this line by its own
+estimate, which also gives the disk use and leaves compilation out). Work found already
+done (finished chunks on `--resume`) is given as `initial` and never counts toward the rate.
+
+tqdm (a runtime dependency) draws the bar: it handles terminal widths, notebooks and
+redraw throttling, which a hand-written bar did not.
 """
 
 from __future__ import annotations
@@ -17,84 +27,135 @@ from __future__ import annotations
 import sys
 import time
 
+from tqdm import tqdm
 
-def _fmt_time(s: float) -> str:
-    if s != s or s == float("inf"):
-        return "--:--"
-    s = int(round(s))
-    h, rem = divmod(s, 3600)
+MODES = ("auto", "bar", "log", "off")
+
+
+def fmt_time(s: float) -> str:
+    """Seconds as H:MM:SS (`--:--:--` when unknown)."""
+    if s != s or s in (float("inf"), float("-inf")) or s < 0:
+        return "--:--:--"
+    h, rem = divmod(int(round(s)), 3600)
     m, sec = divmod(rem, 60)
-    return f"{h:d}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
+    return f"{h:d}:{m:02d}:{sec:02d}"
+
+
+def fmt_bytes(n: float) -> str:
+    """A byte count in B, KiB, MiB, GiB."""
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024 or unit == "GiB":
+            return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.3g} GiB"
+
+
+def resolve_mode(enabled: bool | str | None, stream=None) -> str:
+    """`True` → "bar", `False` → "off", `None` / "auto" → "bar" on a terminal, else "log"."""
+    if enabled is True:
+        return "bar"
+    if enabled is False:
+        return "off"
+    if enabled in (None, "auto"):
+        stream = sys.stderr if stream is None else stream
+        try:
+            tty = bool(stream.isatty())
+        except (AttributeError, ValueError):
+            tty = False
+        return "bar" if tty else "log"
+    if enabled not in MODES:
+        raise ValueError(f"progress = {enabled!r} is invalid: must be True, False, None or one of {MODES}")
+    return enabled
 
 
 class Progress:
     """**Arguments:** `total` units of work; `label` shown in front; `unit` name of a unit;
-    `stream` (default `sys.stderr`); `enabled` (default: `stream.isatty()`); `width` of the
-    bar in characters; `min_interval` seconds between redraws."""
+    `stream` (default `sys.stderr`); `enabled`: True (bar), False (off), None (bar on a
+    terminal, log lines otherwise) or a mode of `MODES`; `initial` units already done (not
+    counted in the rate); `log_interval_s`, `log_fraction`: the log lines' cadence;
+    `announce`: print the rate and the estimated total after the first counted update."""
 
-    def __init__(self, total: int, *, label: str = "", unit: str = "it", stream=None, enabled: bool | None = None,
-                 width: int = 28, min_interval: float = 0.2):
+    def __init__(self, total: int, *, label: str = "", unit: str = "it", stream=None, enabled: bool | str | None = None,
+                 initial: int = 0, log_interval_s: float = 30.0, log_fraction: float = 0.05, announce: bool = True):
         self.total = max(int(total), 0)
-        self.label, self.unit, self.width, self.min_interval = label, unit, width, min_interval
+        self.label, self.unit = label, unit
         self.stream = sys.stderr if stream is None else stream
-        if enabled is None:
-            try:
-                enabled = bool(self.stream.isatty())
-            except (AttributeError, ValueError):
-                enabled = False
-        self.enabled = enabled
-        self.done = 0
-        self._counted = 0  # units done in this session (for the rate)
+        self.mode = resolve_mode(enabled, self.stream)
+        self.log_interval_s, self.log_fraction, self.announce = log_interval_s, log_fraction, announce
+        self.initial = self.done = int(initial)
         self._t0 = time.perf_counter()
-        self._last = 0.0
+        self._last_log_t, self._last_log_done = self._t0, self.done
+        self._bar = None
+        if self.mode == "bar":
+            self._bar = tqdm(total=self.total, initial=self.initial, desc=label or None, unit=f" {unit}",
+                             file=self.stream, dynamic_ncols=True, leave=True, smoothing=0.1)
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._t0
 
     @property
     def rate(self) -> float:
-        """Units per second done in this session (skipped units excluded)."""
-        dt = time.perf_counter() - self._t0
-        return self._counted / dt if dt > 0 else 0.0
+        """Units per second done in this session (the `initial` units excluded)."""
+        dt = self.elapsed
+        return (self.done - self.initial) / dt if dt > 0 else 0.0
+
+    @property
+    def eta(self) -> float:
+        """Seconds left at the session's rate (inf before any counted unit)."""
+        r = self.rate
+        left = self.total - self.done
+        return 0.0 if left <= 0 else (left / r if r > 0 else float("inf"))
+
+    def write(self, text: str) -> None:
+        """A message line that does not break the bar (nothing in mode "off")."""
+        if self.mode == "off":
+            return
+        if self._bar is not None:
+            self._bar.write(text, file=self.stream)
+        else:
+            self.stream.write(text + "\n")
+            self.stream.flush()
 
     def skip(self, n: int) -> None:
         """Advance without counting toward the rate (work found already done)."""
         self.done += n
-        self._draw(force=True)
+        self.initial += n
+        if self._bar is not None:
+            self._bar.update(n)
 
     def update(self, n: int = 1) -> None:
+        first = self.done == self.initial
         self.done += n
-        self._counted += n
-        self._draw()
+        if self._bar is not None:
+            self._bar.update(n)
+        if first and self.announce and self.done < self.total:
+            self.write(f"{self.label}: {self.rate:.3g} {self.unit}/s over the first {n} {self.unit}; estimated "
+                       f"{fmt_time(self.eta)} for the remaining {self.total - self.done}")
+        if self.mode == "log":
+            now = time.perf_counter()
+            step = max(1, int(self.total * self.log_fraction))
+            if now - self._last_log_t >= self.log_interval_s or self.done - self._last_log_done >= step:
+                self._log_line(now)
 
     def line(self) -> str:
-        frac = self.done / self.total if self.total else 1.0
-        fill = int(round(frac * self.width))
-        rate = self.rate
-        left = self.total - self.done
-        eta = left / rate if rate > 0 else float("inf")
-        head = f"{self.label} " if self.label else ""
-        return (
-            f"{head}[{'#' * fill}{'.' * (self.width - fill)}] {self.done}/{self.total} {self.unit} "
-            f"{rate:.3g} {self.unit}/s ETA {_fmt_time(eta if left else 0.0)} elapsed {_fmt_time(time.perf_counter() - self._t0)}"
-        )
+        pct = 100.0 * self.done / self.total if self.total else 100.0
+        return (f"{self.label}: {self.done}/{self.total} {self.unit} ({pct:.0f} %), {self.rate:.3g} {self.unit}/s, "
+                f"ETA {fmt_time(self.eta)}, elapsed {fmt_time(self.elapsed)}")
 
-    def _draw(self, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if not force and now - self._last < self.min_interval and self.done < self.total:
-            return
-        self._last = now
-        self.stream.write("\r" + self.line() + "\x1b[K")
-        self.stream.flush()
+    def _log_line(self, now: float) -> None:
+        self._last_log_t, self._last_log_done = now, self.done
+        self.write(self.line())
 
     def close(self) -> None:
-        if self.enabled:
-            self._draw(force=True)
-            self.stream.write("\n")
-            self.stream.flush()
-            self.enabled = False
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        elif self.mode == "log" and self.done != self._last_log_done:
+            self._log_line(time.perf_counter())
+        self.mode = "off"
 
     def __enter__(self) -> "Progress":
-        self._draw(force=True)
         return self
 
     def __exit__(self, *exc) -> None:

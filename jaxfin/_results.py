@@ -19,9 +19,7 @@ import numpy as np
 
 from ._io import import_pandas as _pandas, read_job_marker
 from ._metrics import SCALAR_METRICS
-from ._params import UNCERTAIN
-from ._sweep.result import _from_chunks
-from ._sweep.store import _chunk_indices, _chunk_path, _read_chunk
+from ._sweep.stream import SweepView
 
 
 def _num(v: Any) -> float:
@@ -205,24 +203,16 @@ def _load_study(p: Path, kind: str, name: str) -> StudyOutput:
     return StudyOutput(kind=kind, data=_nulls_to_nan(_read_json(p / name)))
 
 
-def _load_sweep(p: Path):
-    """The `SweepResult` of a finished sweep directory, from its verified chunks (so θ(t),
-    u(t) come back too, with or without trajectories.npz)."""
-    manifest = _read_json(p / "manifest.json")
-    h, n, c = manifest["config_hash"], int(manifest["n_samples"]), int(manifest["chunk_size"])
-    chunks = []
-    for k in range(int(manifest["n_chunks"])):
-        arrays = _read_chunk(_chunk_path(p, k), h, _chunk_indices(k, c, n))
-        if arrays is None:
-            raise ValueError(
-                f"{str(_chunk_path(p, k))!r} is missing or corrupt: finish the sweep with `jaxfin sweep --resume --out {p}`"
-            )
-        chunks.append(arrays)
-    # The chunk archives sort their names; the sweep orders its parameters by stream index.
-    names = sorted((k[2:] for k in chunks[0] if k.startswith("p:")), key=lambda n: UNCERTAIN[n].uncertain)
-    T = float(manifest["config"]["scenario"]["simulation"]["T"])
-    t = np.linspace(0.0, T, int(manifest["n_traj"]))
-    return _from_chunks(chunks, names=names, t=t, config_hash=h, seed=int(manifest["seed"]))
+def _load_sweep(p: Path) -> SweepView:
+    """A lazy `SweepView` of a finished sweep directory: reads manifest.json, checks that
+    the sweep finished (summary.json) and that every chunk file is there (a stat each); no
+    chunk, table or trajectory is read until asked."""
+    view = SweepView(p, manifest=_read_json(p / "manifest.json"))
+    missing = view.store.missing()
+    if missing or not (p / "summary.json").exists():
+        what = f"{len(missing)} of its {view.store.n_chunks} chunks are missing" if missing else "it has no summary.json"
+        raise ValueError(f"{str(p)!r} holds an unfinished sweep ({what}): finish it with `jaxfin sweep --resume --out {p}`")
+    return view
 
 
 _LOADERS = {
@@ -244,7 +234,7 @@ def load(path: str | os.PathLike):
     sensitivity or worst-case).
 
     **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
-    `jaxfin.SweepResult` or `StudyOutput`; each has `.to_pandas()` (pandas optional).
+    `jaxfin.SweepView` (a sweep, read lazily) or `StudyOutput`; each has `.to_pandas()` (pandas optional).
 
     **Raises:** `FileNotFoundError` / `NotADirectoryError` for the path, `ValueError` for a
     directory that is not a jaxfin output (or an unfinished sweep).

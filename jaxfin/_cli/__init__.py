@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 from .._distributed import ProcessLostError
@@ -67,8 +68,19 @@ def main(argv: list[str] | None = None) -> int:
     ctx = _one_line_warnings(args.command)
     try:
         return int(args._run(args) or 0)
-    except KeyboardInterrupt:
-        print("jaxfin: interrupted; finished work is kept (use --resume where offered)", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        # A second Ctrl-C must not break this exit; the run says what it kept (a sweep:
+        # `interrupted after 256/2000 samples (2 chunks kept …); rerun with --resume`).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        what = str(e) or "interrupted; finished work is kept (use --resume where offered)"
+        print(f"jaxfin {args.command}: {what}", file=sys.stderr)
+        # Skip the interpreter's teardown: XLA's compiler threads may still be running, and
+        # tearing down under them crashed (a segfault, exit 139, in 2 of 8 Ctrl-C tries).
+        # (In-process callers, main(argv), get 130 back.)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if argv is None:
+            os._exit(130)
         return 130
     except ProcessLostError as e:
         if getattr(args, "debug", False):

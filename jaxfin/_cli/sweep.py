@@ -53,11 +53,14 @@ def add_parser(sub):
     g.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
     g.add_argument("--force", action="store_true", help="overwrite a previous sweep in --out")
     p.add_argument("--save-trajectories", action="store_true", help="also write trajectories.npz")
+    p.add_argument("--table", choices=("auto", "csv", "parquet", "both"), default="auto",
+                   help="the per-sample table: samples.csv, samples.parquet (pyarrow, one row group per chunk) or both "
+                   "(default auto: CSV up to 100000 samples, Parquet above)")
     p.add_argument("--solver", choices=("default", "diffrax", "rosenbrock"), default="default",
                    help="time integrator: the scenario's default, diffrax Kvaerno5, or the structured RODAS4 "
                    "(RosenbrockSolver, much faster under vmap); part of the sweep's identity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
-                   help="progress bar on stderr (default auto: only on a terminal)")
+                   help="progress on stderr (default auto: a bar on a terminal, otherwise a line every 30 s or 5 %%)")
     add_distributed(p)
     return p
 
@@ -104,6 +107,7 @@ def run(args) -> int:
         progress=progress,
         title=f"jaxfin sweep {args.config or '(paper scenario, default ensemble)'}",
         job_config=args.config,
+        table=args.table,
     )
     if jax.process_index() != 0:
         return 0
@@ -128,6 +132,8 @@ def run(args) -> int:
     )
     if s["status_counts"]["solver_failed"] or s["status_counts"]["nonfinite"]:
         print("some solves FAILED: see the status column of samples.csv")
-    print(f"wrote {args.out}/samples.csv, summary.json, envelope.png, histograms.png"
+    from .._sweep import table_files
+
+    print(f"wrote {args.out}/{', '.join(table_files(args.table, r.n_samples))}, summary.json, envelope.png, histograms.png"
           + (", trajectories.npz" if args.save_trajectories else ""))
     return 0

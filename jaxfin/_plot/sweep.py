@@ -1,6 +1,8 @@
 """The sweep's figures: θ(t), u(t) percentile envelopes and metric histograms.
 
-Each takes a `jaxfin.SweepResult`. `*_figure` builds the `matplotlib.figure.Figure`;
+Each takes a `jaxfin.SweepResult` or a sweep directory's `SweepView`: the envelope is fed
+the percentiles per time point (`r.envelope()`, computed in streaming passes over the
+chunks for a view), the histograms the three metric columns. `*_figure` builds the `matplotlib.figure.Figure`;
 `plot_*` renders it as PNG bytes (`jaxfin._io.figure_bytes`) under the house `STYLE`, for
 `jaxfin._sweep.write_outputs` to write atomically.
 """
@@ -29,15 +31,15 @@ def envelope_figure(r, title: str = "") -> Figure:
     under `matplotlib.rc_context(STYLE)`, as `plot_envelope` does)."""
     sel = r.finished
     t = r.t
+    env = r.envelope()  # the 1, 5, 25, 50, 75, 95, 99th percentiles per time point (streamed)
     fig = Figure(figsize=(10.0, 4.0), constrained_layout=True)
     axes = fig.subplots(1, 2)
-    for ax, data, nom, scale, label in (
-        (axes[0], r.theta, r.nominal["theta"], 180.0 / math.pi, "fin angle θ [deg]"),
-        (axes[1], r.u, r.nominal["u"], 1.0, "control voltage u [V]"),
+    for ax, q, nom, scale, label in (
+        (axes[0], env["theta"], r.nominal["theta"], 180.0 / math.pi, "fin angle θ [deg]"),
+        (axes[1], env["u"], r.nominal["u"], 1.0, "control voltage u [V]"),
     ):
-        d = data[sel] * scale
-        if d.shape[0]:
-            q = np.percentile(d, [1, 5, 25, 50, 75, 95, 99], axis=0)
+        if np.any(sel):
+            q = q * scale
             ax.fill_between(t, q[0], q[6], color="C0", alpha=0.15, lw=0, label="1–99 %")
             ax.fill_between(t, q[1], q[5], color="C0", alpha=0.25, lw=0, label="5–95 %")
             ax.fill_between(t, q[2], q[4], color="C0", alpha=0.4, lw=0, label="25–75 %")

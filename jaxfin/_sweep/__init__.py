@@ -60,10 +60,11 @@ ensemble and the final files (the figures are `jaxfin._plot.sweep`; every file i
 by `jaxfin._io`).
 """
 
-from .api import DEFAULT_UNCERTAIN, load_sweep_config, sweep, write_outputs
-from .engine import DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
-from .result import PERCENTILES, RunStats, SweepResult, _metric_stats, _stats, _summary
+from .api import DEFAULT_UNCERTAIN, SweepInterrupted, default_batch_size, load_sweep_config, sweep, write_outputs
+from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
+from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, PERCENTILES, RunStats, SweepResult, _metric_stats, _stats, _summary
 from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
+from .stream import CSV_MAX_SAMPLES, TABLE_FORMATS, SweepView, table_files
 from .store import (
     _MAGIC,
     FINAL_FILES,
@@ -78,6 +79,6 @@ from .store import (
 
 __all__ = [
     "DEFAULT_BATCH_SIZE", "DEFAULT_UNCERTAIN", "FINAL_FILES", "FORMAT", "INVALID", "NONFINITE", "OK", "PERCENTILES",
-    "RunStats", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult", "UNSTABLE", "DeviceBatches",
+    "RunStats", "SweepInterrupted", "SweepView", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult", "UNSTABLE", "DeviceBatches",
     "evaluate_params", "load_sweep_config", "sweep", "write_outputs",
 ]

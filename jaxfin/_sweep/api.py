@@ -12,14 +12,15 @@ import numpy as np
 
 from .. import _distributed as _dist
 from .._distributions import UncertainSpec, parse_uncertain
-from .._io import atomic_write_bytes, csv_bytes, json_bytes, load_scenario, npz_bytes
+from .._io import atomic_write_bytes, json_bytes, load_scenario
 from .._plot.sweep import plot_envelope, plot_histograms
-from .._progress import Progress
+from .._progress import Progress, fmt_bytes, fmt_time
 from .._scenario import Scenario
 from .._validate import check_int, warn
 from . import store
-from .engine import DEFAULT_BATCH_SIZE, _Engine
+from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, _Engine
 from .result import RunStats, SweepResult, _from_chunks
+from .stream import SweepView, import_pyarrow, table_files, write_csv, write_parquet, write_trajectories
 from .store import _chunk_indices, _chunk_path, _config_hash, _open_out, _prepare_out, _read_manifest, _share_plan
 
 # The ensemble of `jaxfin sweep` without --config (the paper's scenario; the same table as
@@ -41,29 +42,30 @@ def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]
     return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))
 
 
-def _trajectories_bytes(r: SweepResult) -> bytes:
-    return npz_bytes(
-        {
-            "index": r.index,
-            "t": r.t,
-            "theta": r.theta,
-            "u": r.u,
-            "status": r.status,
-            "nominal_theta": np.asarray(r.nominal["theta"]),
-            "nominal_u": np.asarray(r.nominal["u"]),
-        }
-    )
-
-
-def write_outputs(r: SweepResult, out: str | os.PathLike, *, save_trajectories: bool = False, title: str = "") -> None:
-    """Write samples.csv, summary.json, envelope.png, histograms.png (and trajectories.npz)."""
+def write_outputs(r: SweepView, out: str | os.PathLike, *, save_trajectories: bool = False, title: str = "",
+                  table: str = "auto") -> None:
+    """Write the final files of the sweep in `out` from its chunks, in streaming passes
+    (`stream`): the samples table (`table`: "auto" = samples.csv up to
+    `stream.CSV_MAX_SAMPLES` samples, samples.parquet above; "csv", "parquet", "both"),
+    summary.json, envelope.png, histograms.png (and trajectories.npz)."""
     out = Path(out)
-    atomic_write_bytes(out / "samples.csv", csv_bytes(r.table()))
+    for name in table_files(table, r.n_samples):
+        (write_csv if name == "samples.csv" else write_parquet)(r, out / name)
     atomic_write_bytes(out / "summary.json", json_bytes(r.summary(), sort_keys=True))
     atomic_write_bytes(out / "envelope.png", plot_envelope(r, title))
     atomic_write_bytes(out / "histograms.png", plot_histograms(r, title))
     if save_trajectories:
-        atomic_write_bytes(out / "trajectories.npz", _trajectories_bytes(r))
+        write_trajectories(r, out / "trajectories.npz")
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a sweep; its message says what was kept and how to go on."""
+
+
+def default_batch_size(devices) -> int:
+    """The microbatch per device for these devices' platform (`BATCH_SIZE_BY_PLATFORM`)."""
+    platform = devices[0].platform if devices else "cpu"
+    return BATCH_SIZE_BY_PLATFORM.get(platform, DEFAULT_BATCH_SIZE)
 
 
 def sweep(
@@ -84,7 +86,8 @@ def sweep(
     on_chunk: Callable[[int, int], None] | None = None,
     title: str = "",
     job_config: str | os.PathLike | None = None,
-) -> SweepResult:
+    table: str = "auto",
+) -> SweepResult | SweepView:
     """Run a Monte Carlo sweep and return the table as numpy arrays.
 
     **Arguments:**
@@ -159,7 +162,10 @@ def sweep(
                     f"cannot resume in {str(out_path)!r}: {name} = {v} differs from the {old[name]} this sweep was "
                     f"started with; leave {flag} out (resume takes it from the manifest) or give {old[name]}"
                 )
-    defaults = {"seed": 0, "batch_size": DEFAULT_BATCH_SIZE, "n_traj": 101}
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty: give at least one jax device")
+    defaults = {"seed": 0, "batch_size": default_batch_size(devices), "n_traj": 101}
     for name, v in defaults.items():
         if given[name] is None:
             given[name] = v
@@ -172,9 +178,9 @@ def sweep(
     check_int("n_traj", n_traj, low=2, high=100_000)
     if chunk_size is not None:
         check_int("chunk_size", chunk_size, low=1)
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
-        raise ValueError("devices is empty: give at least one jax device")
+    table_files(table, n_samples)  # a bad `table` is an error before any work
+    if out_path is not None and writer and "samples.parquet" in table_files(table, n_samples):
+        import_pyarrow()
     config_hash, config_dict = _config_hash(
         scenario, spec, seed=seed, n_samples=n_samples, batch_size=batch_size, n_traj=n_traj
     )
@@ -204,37 +210,97 @@ def sweep(
     n_chunks = -(-n_samples // chunk_size)
 
     engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
+    keep = out_path is None  # in memory: every chunk is kept; with `out`, the chunks on disk are the result
     chunks: list[dict] = []
-    n_reused = n_skipped = 0
+    reused_sizes = [int(np.sum(_chunk_indices(k, chunk_size, n_samples) >= 0)) for k in reused]
+    n_reused, n_skipped = len(reused), sum(reused_sizes)
+    n_done = n_skipped
     t_start = time.perf_counter()
-    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress if writer else False)
-    with bar:
-        for k in range(n_chunks):
-            expected = _chunk_indices(k, chunk_size, n_samples)
-            idx = expected[expected >= 0]
-            arrays = reused.get(k)
-            if arrays is not None:
-                n_reused += 1
-                n_skipped += idx.size
-                bar.skip(idx.size)
-            else:
-                try:
-                    arrays = {"index": expected, **engine.run(expected)}
-                except _dist.ProcessLostError as e:
-                    kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
-                    raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
-                if out_path is not None and writer:
-                    # Through the module, so that a test can wrap `store._write_chunk`.
-                    store._write_chunk(_chunk_path(out_path, k), arrays, config_hash)
-                bar.update(idx.size)
-            chunks.append(arrays)
-            if on_chunk is not None:
-                on_chunk(k, int(idx[-1]) + 1)
-    elapsed = time.perf_counter() - t_start
-    stats = RunStats(elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused,
-                     chunks_recomputed=n_recomputed, n_devices=len(devices))
-    t = np.linspace(0.0, float(scenario.options.T), n_traj)
-    result = _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)
-    if out_path is not None and writer:
-        write_outputs(result, out_path, save_trajectories=save_trajectories, title=title)
-    return result
+    bar = Progress(n_samples, label="sweep", unit="samples", enabled=progress if writer else False,
+                   initial=n_skipped, announce=False)
+    estimate = _Estimate(bar, n_samples, n_skipped, engine.batches.width, len(devices), out_path)
+    try:
+        with bar:
+            for k in range(n_chunks):
+                expected = _chunk_indices(k, chunk_size, n_samples)
+                idx = expected[expected >= 0]
+                arrays = reused.get(k)
+                if arrays is None:
+                    try:
+                        arrays = {"index": expected, **estimate.run(engine, expected)}
+                    except _dist.ProcessLostError as e:
+                        kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
+                        raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
+                    if out_path is not None and writer:
+                        # Through the module, so that a test can wrap `store._write_chunk`.
+                        path = _chunk_path(out_path, k)
+                        store._write_chunk(path, arrays, config_hash)
+                        estimate.chunk_written(path, expected.size)
+                    bar.update(idx.size)
+                n_done += 0 if k in reused else idx.size
+                if keep:
+                    chunks.append(arrays)
+                del arrays
+                if on_chunk is not None:
+                    on_chunk(k, int(idx[-1]) + 1)
+            elapsed = time.perf_counter() - t_start
+            stats = RunStats(elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused,
+                             chunks_recomputed=n_recomputed, n_devices=len(devices))
+            if keep:
+                t = np.linspace(0.0, float(scenario.options.T), n_traj)
+                return _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)
+            view = SweepView(out_path, run_stats=stats)
+            if writer:
+                write_outputs(view, out_path, save_trajectories=save_trajectories, title=title, table=table)
+            return view
+    except KeyboardInterrupt:
+        if out_path is None:
+            raise SweepInterrupted(f"interrupted after {n_done}/{n_samples} samples (nothing is kept without an output "
+                                   "directory)") from None
+        kept = sum(1 for j in range(n_chunks) if _chunk_path(out_path, j).is_file())
+        raise SweepInterrupted(f"interrupted after {n_done}/{n_samples} samples ({kept} chunk{'s' * (kept != 1)} kept "
+                               f"in {str(out_path)!r}); rerun with --resume") from None
+
+
+class _Estimate:
+    """Runs the first computed chunk microbatch by microbatch so as to time one microbatch
+    after compilation, then prints the measured rate, the estimated total time and the disk
+    use (from the first chunk file's size) once, on the progress stream."""
+
+    def __init__(self, bar: Progress, n_samples, n_skipped, width, n_devices, out):
+        self.bar, self.n_left, self.width, self.n_devices, self.out = bar, n_samples - n_skipped, width, n_devices, out
+        self.n_samples = n_samples
+        self.rate = None  # samples/s after compilation
+        self.t_compile = None
+        self.done = False
+
+    def run(self, engine: _Engine, expected: np.ndarray) -> dict:
+        if self.rate is not None:
+            return engine.run(expected)
+        # Until timed: microbatch by microbatch (the same microbatches, so the same values);
+        # the first compiles, the next one gives the rate.
+        w = self.width
+        outs = []
+        for piece in (expected[:w], expected[w : 2 * w], expected[2 * w :]):
+            if piece.size == 0:
+                continue
+            t0 = time.perf_counter()
+            outs.append(engine.run(piece))
+            dt = time.perf_counter() - t0
+            if self.t_compile is None:
+                self.t_compile = dt
+            elif self.rate is None:
+                self.rate = w / max(dt, 1e-9)  # a full microbatch's cost (short ones are padded)
+        return outs[0] if len(outs) == 1 else {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+    def chunk_written(self, path: Path, rows: int) -> None:
+        if self.done or self.rate is None:
+            return
+        self.done = True
+        size = path.stat().st_size / max(rows, 1) * self.n_samples
+        left = self.n_left / self.rate
+        disk = f", about {fmt_bytes(size * 1.3)} on disk (chunks and final files)" if self.out is not None else ""
+        self.bar.write(
+            f"sweep: {self.rate:.3g} samples/s on {self.n_devices} device(s) after compilation ({self.t_compile:.1f} s); "
+            f"estimated {fmt_time(left)} for the {self.n_left} samples to go{disk}"
+        )

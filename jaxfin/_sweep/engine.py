@@ -27,6 +27,10 @@ from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, UNSTABL
 # Samples vmapped per device: large enough that the per-sample cost has flattened out
 # (benchmarks/README.md), small enough that a microbatch is a few MiB.
 DEFAULT_BATCH_SIZE = 64
+# The default microbatch per device by platform (`jax.Device.platform`). CPU: the measured
+# optimum (benchmarks/README.md, "Microbatch size"). GPU/TPU: enough lanes to fill the device
+# (an H100 runs ~2·10⁵ threads; one lane is one solver loop); not measured here (no GPU).
+BATCH_SIZE_BY_PLATFORM = {"cpu": DEFAULT_BATCH_SIZE, "gpu": 2048, "cuda": 2048, "rocm": 2048, "tpu": 2048}
 
 
 # ---------------------------------------------------------------------------------------

@@ -14,6 +14,11 @@ from .status import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE
 from .store import FORMAT
 
 PERCENTILES = (1, 5, 50, 95, 99)
+# The percentiles of the θ(t), u(t) envelope (envelope.png), per time point.
+ENVELOPE_PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+# The yes/no columns of the samples table: True/False in every file (`settled` is empty in
+# samples.csv, null in samples.parquet and <NA> in pandas for a sample without metrics).
+FLAG_COLUMNS = ("settled", "spr_ok")
 
 
 class RunStats(NamedTuple):
@@ -82,21 +87,64 @@ class SweepResult(eqx.Module):
         return np.asarray(STATUS)[self.status]
 
     def table(self) -> dict[str, np.ndarray]:
-        """The columns of `samples.csv`, in order."""
-        cols = {"index": self.index}
-        cols.update(self.params)
-        cols.update(self.metrics)
-        cols.update(num_steps=self.num_steps, mu_star=self.mu_star, spr_margin=self.spr_margin, spr_ok=self.spr_ok)
-        cols["status"] = self.status_names
-        return cols
+        """The columns of `samples.csv`, in order (`settled` 1.0/0.0/NaN, `spr_ok` bool)."""
+        return table_columns(self)
 
     def summary(self) -> dict:
         """Counts per status and statistics over the `ok` samples (see `summary.json`)."""
         return _summary(self)
 
-    def to_pandas(self):
-        """The `samples.csv` table as a `pandas.DataFrame` (needs pandas, an optional extra)."""
-        return _pandas().DataFrame(self.table())
+    def envelope(self) -> dict[str, np.ndarray]:
+        """The `ENVELOPE_PERCENTILES` of θ [rad] and u [V] over the finished samples, per
+        time point: {"theta": (7, n_traj), "u": (7, n_traj)}."""
+        sel = self.finished
+        return {"theta": _envelope_quantiles(self.theta[sel]), "u": _envelope_quantiles(self.u[sel])}
+
+    def to_pandas(self, columns: list[str] | None = None):
+        """The `samples.csv` table as a `pandas.DataFrame` (needs pandas, an optional extra);
+        the flags (`FLAG_COLUMNS`) as pandas' nullable "boolean"."""
+        return table_frame(table_columns(self, columns))
+
+
+def table_columns(r, columns: list[str] | None = None) -> dict[str, np.ndarray]:
+    """The samples table of a `SweepResult` (or `SweepView`, or one chunk), in column order:
+    index, the parameters, every metric, num_steps, mu_star, spr_margin, spr_ok, status
+    (words); only `columns` (in that order) if given."""
+    names = ["index", *r.params, *r.metrics, "num_steps", "mu_star", "spr_margin", "spr_ok", "status"]
+    if columns is not None:
+        unknown = [c for c in columns if c not in names]
+        if unknown:
+            raise ValueError(f"columns = {unknown!r}: not in the samples table (its columns: {', '.join(names)})")
+        names = [c for c in names if c in columns]
+    get = {"index": lambda: r.index, "num_steps": lambda: r.num_steps, "mu_star": lambda: r.mu_star,
+           "spr_margin": lambda: r.spr_margin, "spr_ok": lambda: r.spr_ok, "status": lambda: r.status_names}
+    return {n: get[n]() if n in get else (r.params[n] if n in r.params else r.metrics[n]) for n in names}
+
+
+def flag_cells(v: np.ndarray) -> np.ndarray:
+    """A flag column as the words of samples.csv: "True", "False", "" (no value: NaN)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(np.isnan(v), "", np.where(v == 1.0, "True", "False"))
+
+
+def table_frame(cols: dict[str, np.ndarray]):
+    """A `pandas.DataFrame` of `table_columns`, the flags as nullable "boolean"."""
+    pd = _pandas()
+    out = {}
+    for k, v in cols.items():
+        if k in FLAG_COLUMNS:
+            v = np.asarray(v, dtype=np.float64)
+            v = pd.array(np.where(np.isnan(v), False, v == 1.0), dtype="boolean")
+            v[np.isnan(np.asarray(cols[k], dtype=np.float64))] = pd.NA
+        out[k] = v
+    return pd.DataFrame(out)
+
+
+def _envelope_quantiles(d: np.ndarray) -> np.ndarray:
+    """`ENVELOPE_PERCENTILES` over the rows of d (n, m) per column: (7, m); NaN without rows."""
+    if d.shape[0] == 0:
+        return np.full((len(ENVELOPE_PERCENTILES), d.shape[1]), np.nan)
+    return np.percentile(d, ENVELOPE_PERCENTILES, axis=0)
 
 
 def _from_chunks(chunks: list[dict], *, names, t, config_hash: str, seed: int, run_stats: RunStats | None = None) -> SweepResult:

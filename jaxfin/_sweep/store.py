@@ -36,7 +36,7 @@ from .._version import __version__
 
 FORMAT = "jaxfin-sweep/1"
 _MAGIC = b"JAXFIN-CHUNK 1 "
-FINAL_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
+FINAL_FILES = ("samples.csv", "samples.parquet", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
 DEFAULT_CHUNK_SIZE = 256
 
 
