@@ -85,6 +85,7 @@ class Progress:
         self.initial = self.done = int(initial)
         self._t0 = time.perf_counter()
         self._last_log_t, self._last_log_done = self._t0, self.done
+        self._first = None  # (time, done) at the first counted update
         self._bar = None
         if self.mode == "bar":
             self._bar = tqdm(total=self.total, initial=self.initial, desc=label or None, unit=f" {unit}",
@@ -96,8 +97,13 @@ class Progress:
 
     @property
     def rate(self) -> float:
-        """Units per second done in this session (the `initial` units excluded)."""
-        dt = self.elapsed
+        """Units per second done in this session (the `initial` units excluded), measured
+        from the first update on once there are two (so a first unit that paid for the
+        compilation does not drag the estimate for the rest of the run)."""
+        now = time.perf_counter()
+        if self._first is not None and self.done > self._first[1] and now > self._first[0]:
+            return (self.done - self._first[1]) / (now - self._first[0])
+        dt = now - self._t0
         return (self.done - self.initial) / dt if dt > 0 else 0.0
 
     @property
@@ -127,6 +133,8 @@ class Progress:
     def update(self, n: int = 1) -> None:
         first = self.done == self.initial
         self.done += n
+        if first:
+            self._first = (time.perf_counter(), self.done)
         if self._bar is not None:
             self._bar.update(n)
         if first and self.announce and self.done < self.total:

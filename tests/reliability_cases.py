@@ -230,8 +230,17 @@ sys.exit(main(argv))
 """
 
 
+# A persistent compilation cache shared by the fault runs' subprocesses (`{"dir": path}`, set by
+# tests/test_reliability.py): the fault sweep then compiles once per test session.
+XLA_CACHE: dict = {}
+
+
 def _env() -> dict:
-    return {**os.environ, "JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg"}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg"}
+    if XLA_CACHE.get("dir"):
+        env.update(JAX_COMPILATION_CACHE_DIR=str(XLA_CACHE["dir"]), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    return env
 
 
 def kill_inside(mode: str, target: str, argv: list[str], timeout: float = 600) -> int:

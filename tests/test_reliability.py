@@ -12,8 +12,11 @@ truncated chunk, a different config refused on resume) is not repeated here.
 import json
 import math
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -31,6 +34,8 @@ from .reliability_cases import (
     fault_argv,
     finished_samples,
     kill_from_outside,
+    XLA_CACHE,
+    _env,
     kill_inside,
     run_main,
     same_files,
@@ -198,6 +203,15 @@ def test_sweep_into_unwritable_or_existing_dir(tmp_path):
 # kill -9, then --resume: the same bytes as an uninterrupted run.
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fault_xla_cache(tmp_path_factory):
+    """The fault sweep's subprocesses share one persistent compilation cache (one per
+    xdist worker's module): the first compiles, the others load."""
+    XLA_CACHE["dir"] = tmp_path_factory.mktemp("xla-cache")
+    yield
+    XLA_CACHE.clear()
+
+
 @pytest.fixture(scope="module")
 def fault_config(tmp_path_factory):
     p = tmp_path_factory.mktemp("faultcfg") / "sweep.toml"
@@ -272,3 +286,64 @@ def test_report_smoke(tmp_path):
     r = json.loads(out.read_text())
     assert r["bad_inputs_tried"] == len(BAD_INPUTS) and r["clean_errors"] == r["bad_inputs_tried"]
     assert r["finished_samples_lost"] == 0
+
+
+# ---------------------------------------------------------------------------------------
+# Ctrl-C: exit 130 every time, with the finished chunks kept and said.
+
+_INTERRUPTED = re.compile(r"^jaxfin sweep: interrupted after (\d+)/(\d+) samples \((\d+) chunks? kept in '.*'\); "
+                          r"(rerun with --resume|every output is written)$")
+
+
+def _until_manifest(proc, out) -> float:
+    while proc.poll() is None and not (out / "manifest.json").exists():
+        time.sleep(0.005)
+    return time.monotonic()
+
+
+def test_sigint_at_random_moments_exits_130_and_keeps_the_work(fault_config, tmp_path):
+    """SIGINT at 10 random moments of a sweep (loading the compiled program, running chunks,
+    writing the final files): every time exit 130 (never a crash in the teardown, which
+    segfaulted 2 times in 8 during compilation), one line saying how many samples and chunks
+    were kept, and those chunks are valid. One interrupted run resumed gives the bytes of
+    an uninterrupted one. 40 samples (the fault
+    sweep's compiled program: N is a run-time value); the delays are drawn over the length of
+    a first, uninterrupted run."""
+    n = 40
+
+    def argv(out, resume=False):
+        a = fault_argv(fault_config, out, resume=resume)
+        a[a.index("--n-samples") + 1] = str(n)
+        return [sys.executable, "-m", "jaxfin", *a]
+
+    ref = tmp_path / "ref"
+    proc = subprocess.Popen(argv(ref), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t_run = _until_manifest(proc, ref)  # this run fills the compilation cache; the others load it
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    t_run = time.monotonic() - t_run  # from the manifest to the exit: compile (cache), chunks, files
+    rng = np.random.default_rng()
+    kept_runs, tries = [], 0
+    while len(kept_runs) < 10:
+        tries += 1
+        assert tries <= 20, f"the sweep ended before the signal {tries - 1 - len(kept_runs)} times"
+        out = tmp_path / f"int{tries}"
+        proc = subprocess.Popen(argv(out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        _until_manifest(proc, out)
+        time.sleep(rng.uniform(0.0, 0.8 * t_run))
+        if proc.poll() is not None:  # finished before the signal: not a try
+            proc.communicate()
+            continue
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, (tries, proc.returncode, err[-3000:])
+        line = err.strip().splitlines()[-1]
+        m = _INTERRUPTED.match(line)
+        assert m, line
+        done, total, chunks = (int(g) for g in m.groups())
+        assert total == n and done == finished_samples(out) == min(n, chunks * FAULT_CHUNK), line
+        kept_runs.append(out)
+    out = kept_runs[-1]
+    p = subprocess.run(argv(out, resume=True), env=_env(), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert same_files(ref, out) == []

@@ -5,6 +5,7 @@ and p_a uniform over [0, 1.5] N·m/rad, wide enough that about half the samples 
 ω₁² ≤ 0 (the tip stiffness is overwhelmed near p_a ≈ 0.74).
 """
 
+import csv
 import json
 import os
 import subprocess
@@ -19,6 +20,7 @@ import pytest
 
 import jaxfin
 from jaxfin._distributions import apply_parameters
+from jaxfin._io import json_bytes
 from jaxfin._metrics import SCALAR_METRICS
 from jaxfin._online import simulate_metrics
 from jaxfin._sweep import FINAL_FILES, STATUS, load_sweep_config, sweep
@@ -49,7 +51,7 @@ def config(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference(config, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "out"
-    r = sweep(config, chunk_size=3, out=out, save_trajectories=True, **KW)
+    r = sweep(config, chunk_size=3, out=out, save_trajectories=True, table="both", **KW)
     return out, r
 
 
@@ -74,6 +76,16 @@ def test_statuses_and_summary(reference):
     assert header[:3] == ["index", "zeta", "p_a"] and header[-4:] == ["mu_star", "spr_margin", "spr_ok", "status"]
     assert set(SCALAR_METRICS) <= set(header)
     assert not r.spr_ok[r.status_names == "unstable_plant"].any()
+    # One convention for the yes/no columns: True/False, and no value (an empty cell) where
+    # the sample has no metrics (was: settled 1.0/0.0/nan, spr_ok True/False).
+    rows = list(csv.DictReader((out / "samples.csv").open()))
+    finished = [row["status"] in ("ok", "spr_violated") for row in rows]
+    assert {row["spr_ok"] for row in rows} <= {"True", "False"}
+    assert [row["settled"] in ("True", "False") for row in rows] == finished
+    assert all(row["settled"] == "" for row, f in zip(rows, finished) if not f)
+    df = jaxfin.load(out).to_pandas()
+    assert str(df["settled"].dtype) == str(df["spr_ok"].dtype) == "boolean"
+    assert df["settled"].isna().tolist() == [not f for f in finished]
 
 
 def test_vmap_equals_loop(config, reference):
@@ -92,11 +104,30 @@ def test_vmap_equals_loop(config, reference):
 
 
 def test_chunk_size_invariance_and_in_memory(config, reference, tmp_path):
+    import pandas as pd
+    import pyarrow.parquet as pq
+
     ref_out, ref = reference
-    r = sweep(config, chunk_size=2, out=tmp_path / "o", save_trajectories=True, **KW)
+    r = sweep(config, chunk_size=2, out=tmp_path / "o", save_trajectories=True, table="both", **KW)
     _same_files(ref_out, tmp_path / "o")
     for k in ref.metrics:
         np.testing.assert_array_equal(ref.metrics[k], r.metrics[k])
+    # samples.parquet: one row group per chunk, the same values whatever the chunk size, and
+    # the same table as samples.csv (each read in one pandas call).
+    assert [pq.ParquetFile(d / "samples.parquet").num_row_groups for d in (ref_out, tmp_path / "o")] == [2, 3]
+    a, b = pd.read_parquet(ref_out / "samples.parquet"), pd.read_parquet(tmp_path / "o" / "samples.parquet")
+    pd.testing.assert_frame_equal(a, b)
+    c = pd.read_csv(ref_out / "samples.csv", dtype={"settled": "boolean", "spr_ok": "boolean"})
+    pd.testing.assert_frame_equal(a.astype({"settled": "boolean", "spr_ok": "boolean", "status": object}),
+                                  c.astype({"status": object}))
+    # In memory (no `out`): the same rows, summary and envelope as streamed from the chunks.
+    mem = sweep(config, **KW)
+    assert isinstance(mem, jaxfin.SweepResult) and isinstance(ref, jaxfin.SweepView)
+    assert json_bytes(mem.summary(), sort_keys=True) == (ref_out / "summary.json").read_bytes()
+    np.testing.assert_array_equal(mem.theta, ref.theta)
+    for name in ("theta", "u"):  # the streamed envelope, in passes of one time point, = one in-memory call
+        want = np.percentile(mem.theta[mem.finished] if name == "theta" else mem.u[mem.finished], [1, 5, 25, 50, 75, 95, 99], axis=0)
+        np.testing.assert_array_equal(ref.envelope(block_bytes=1)[name], want)
 
 
 def test_resume_after_interruption_and_corruption(config, reference, tmp_path):
@@ -204,18 +235,143 @@ def test_api_bad_arguments(config):
         sweep(jaxfin.Scenario.paper(), n_samples=2)
 
 
-def test_progress_bar():
+def test_progress_bar_and_log_lines():
     import io
 
     from jaxfin._progress import Progress
 
-    buf = io.StringIO()
-    with Progress(10, label="sweep", unit="samples", stream=buf, enabled=True, min_interval=0.0) as bar:
-        bar.skip(2)
+    buf = io.StringIO()  # a bar (tqdm): done/total, rate and the time left
+    with Progress(10, label="sweep", unit="samples", stream=buf, enabled=True, initial=2) as bar:
         bar.update(3)
     text = buf.getvalue()
-    assert "5/10 samples" in text and "samples/s" in text and "ETA" in text and text.endswith("\n")
-    quiet = io.StringIO()  # not a TTY: silent by default
-    with Progress(10, stream=quiet) as bar:
+    assert "5/10" in text and "samples/s" in text and "<" in text and text.endswith("\n")
+    # Not a terminal (a batch job's log): one line per 5 % of the total (interval not reached
+    # here), the last one at the end; after the first update, the rate and the estimate.
+    log = io.StringIO()
+    with Progress(200, label="sweep", unit="samples", stream=log) as bar:
+        for _ in range(40):
+            bar.update(5)
+    lines = log.getvalue().splitlines()
+    assert lines[0].startswith("sweep: ") and "estimated" in lines[0] and "remaining 195" in lines[0]
+    progress = lines[1:]
+    assert len(progress) == 20 and progress[-1].startswith("sweep: 200/200 samples (100 %)")
+    assert progress[0].startswith("sweep: 10/200 samples (5 %)") and all("ETA" in l and "samples/s" in l for l in progress)
+    log = io.StringIO()  # and every `log_interval_s` seconds whatever the fraction
+    with Progress(10**6, stream=log, log_interval_s=0.0, announce=False) as bar:
+        bar.update(1)
+        bar.update(1)
+    assert len(log.getvalue().splitlines()) == 2
+    quiet = io.StringIO()
+    with Progress(10, stream=quiet, enabled=False) as bar:
         bar.update(10)
     assert quiet.getvalue() == ""
+
+
+# ---------------------------------------------------------------------------------------
+# Streaming passes over the chunks on disk (no compilation: a synthetic 10⁴-sample sweep).
+
+
+def _synthetic_rows(n: int, n_traj: int = 11) -> dict:
+    """Rows 0 … n (row 0: the nominal) of every chunk member, with every status, NaN
+    metrics for the unfinished rows and some finished rows that never settle."""
+    from jaxfin._sweep import SPR_VIOLATED
+
+    rng = np.random.default_rng(0)
+    status = rng.choice(len(STATUS), size=n + 1, p=[0.55, 0.25, 0.05, 0.05, 0.05, 0.05]).astype(np.int8)
+    status[0] = 0
+    bad = status > SPR_VIOLATED
+    rows = {"index": np.arange(-1, n, dtype=np.int64), "p:zeta": rng.uniform(0.003, 0.008, n + 1),
+            "p:p_a": rng.normal(0.5, 0.1, n + 1)}
+    for k in SCALAR_METRICS:
+        v = rng.integers(0, 2, n + 1).astype(float) if k == "settled" else rng.lognormal(size=n + 1)
+        if k in ("settling_time", "rise_time"):
+            v[rng.random(n + 1) < 0.2] = np.nan  # never reached
+        rows[f"m:{k}"] = np.where(bad, np.nan, v)
+    rows.update(mu_star=rng.random(n + 1), spr_margin=rng.normal(size=n + 1), spr_ok=status == 0, status=status,
+                num_steps=rng.integers(50, 500, n + 1))
+    for name in ("theta", "u"):
+        rows[name] = np.where(bad[:, None], np.nan, rng.normal(size=(n + 1, n_traj)))
+    return rows
+
+
+def _synthetic_sweep(out: Path, rows: dict, chunk_size: int) -> Path:
+    from jaxfin._sweep import _chunk_indices, _chunk_path, _write_chunk
+
+    n = rows["index"].size - 1
+    n_chunks = -(-n // chunk_size)
+    (out / "chunks").mkdir(parents=True)
+    config = {"uncertain": {"zeta": {}, "p_a": {}}, "scenario": {"simulation": {"T": 2.0}}}
+    manifest = {"config_hash": "synthetic", "seed": 0, "n_samples": n, "chunk_size": chunk_size, "n_chunks": n_chunks,
+                "n_traj": rows["theta"].shape[1], "batch_size": 8, "config": config}
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    for k in range(n_chunks):
+        idx = _chunk_indices(k, chunk_size, n) + 1  # row 0 is the nominal (index −1)
+        _write_chunk(_chunk_path(out, k), {name: v[idx] for name, v in rows.items()}, "synthetic")
+    return out
+
+
+def test_streamed_statistics_tables_and_envelope_equal_in_memory(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from jaxfin._sweep import SweepView, _from_chunks, _summary
+    from jaxfin._sweep import stream
+
+    n = 10_000
+    rows = _synthetic_rows(n)
+    a = SweepView(_synthetic_sweep(tmp_path / "a", rows, 1000))
+    b = SweepView(_synthetic_sweep(tmp_path / "b", rows, 384))
+    mem = _from_chunks([rows], names=("zeta", "p_a"), t=a.t, config_hash="synthetic", seed=0)
+    # Summary: a column at a time from the chunks = the in-memory computation, byte for byte,
+    # whatever the chunk size; the exact percentiles are numpy's over the whole column.
+    summary = json_bytes(_summary(mem), sort_keys=True)
+    assert json_bytes(_summary(a), sort_keys=True) == summary == json_bytes(_summary(b), sort_keys=True)
+    ok = rows["status"][1:] == 0
+    x = rows["m:peak_voltage"][1:][ok]
+    s = json.loads(summary)
+    assert s["metrics"]["peak_voltage"]["p95"] == np.percentile(x, 95) and s["metrics"]["peak_voltage"]["n"] == ok.sum()
+    t_fin = rows["m:settling_time"][1:][rows["status"][1:] <= 1]
+    assert s["metrics_incl_spr_violated"]["settling_time"]["n_not_reached"] == np.isnan(t_fin).sum()
+    # Envelope: exact per-time-point percentiles in passes of a few time points (here 4
+    # passes of 3 of the 11 points), equal to one numpy call over all finished rows.
+    fin = rows["status"][1:] <= 1
+    block = 3 * 2 * 8 * int(fin.sum())
+    for view in (a, b):
+        env = view.envelope(block_bytes=block)
+        for name in ("theta", "u"):
+            want = np.percentile(rows[name][1:][fin], [1, 5, 25, 50, 75, 95, 99], axis=0)
+            np.testing.assert_array_equal(env[name], want)
+    # Tables: samples.csv and trajectories.npz byte-identical across chunk sizes and equal to
+    # the whole table; samples.parquet the same values in one row group per chunk.
+    for v in (a, b):
+        stream.write_csv(v, v.path / "samples.csv")
+        stream.write_parquet(v, v.path / "samples.parquet")
+        stream.write_trajectories(v, v.path / "trajectories.npz")
+    for f in ("samples.csv", "trajectories.npz"):
+        assert (a.path / f).read_bytes() == (b.path / f).read_bytes(), f
+    with np.load(a.path / "trajectories.npz") as z:
+        np.testing.assert_array_equal(z["theta"], rows["theta"][1:])
+        np.testing.assert_array_equal(z["nominal_u"], rows["u"][0])
+    pa_, pb = pd.read_parquet(a.path / "samples.parquet"), pd.read_parquet(b.path / "samples.parquet")
+    pd.testing.assert_frame_equal(pa_, pb)
+    np.testing.assert_array_equal(pa_["ise_theta"].to_numpy(), rows["m:ise_theta"][1:])
+    assert pa_["settled"].isna().tolist() == (rows["status"][1:] > 1).tolist()
+    # jaxfin.load: a lazy view; opening it and reading two columns from the Parquet table
+    # reads no chunk at all.
+    (a.path / "samples.csv").unlink()
+    (a.path / "summary.json").write_bytes(summary)
+
+    def no_chunk_reads(*args, **kw):
+        raise AssertionError("a chunk was read")
+
+    monkeypatch.setattr(stream.ChunkStore, "members", no_chunk_reads)
+    monkeypatch.setattr(stream.ChunkStore, "read", no_chunk_reads)
+    view = jaxfin.load(a.path)
+    df = view.to_pandas(columns=["index", "peak_voltage"])
+    assert list(df.columns) == ["index", "peak_voltage"] and len(df) == n
+    np.testing.assert_array_equal(df["peak_voltage"].to_numpy(), rows["m:peak_voltage"][1:])
+    assert view.summary() == json.loads(summary)
+    # An unfinished directory (a chunk missing) is refused with the resume command.
+    (b.path / "summary.json").write_bytes(summary)
+    (b.path / "chunks" / "chunk_000003.bin").unlink()
+    with pytest.raises(ValueError, match=r"unfinished sweep \(1 of its 27 chunks are missing\).*--resume"):
+        jaxfin.load(b.path)

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 
+from .. import _interrupt
 from .._distributed import ProcessLostError
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
@@ -62,26 +63,39 @@ def _one_line_warnings(command: str):
     return ctx
 
 
+def _interrupted(args, e: BaseException, argv) -> int:
+    """Exit 130 after Ctrl-C, saying what was kept (the sweep: `interrupted after 256/2000
+    samples (2 chunks kept …); rerun with --resume`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break this exit
+    what = (str(e) if isinstance(e, KeyboardInterrupt) and str(e) else _interrupt.done_message()
+            or "interrupted; finished work is kept (use --resume where offered)")
+    print(f"jaxfin {args.command}: {what}", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if argv is None:
+        # Skip the interpreter's teardown: XLA's compiler threads may still be running, and
+        # tearing down under them crashed (a segfault, exit 139, in 2 of 8 Ctrl-C tries).
+        # (In-process callers, main(argv), get 130 back.)
+        os._exit(130)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     ctx = _one_line_warnings(args.command)
     try:
-        return int(args._run(args) or 0)
-    except KeyboardInterrupt as e:
-        # A second Ctrl-C must not break this exit; the run says what it kept (a sweep:
-        # `interrupted after 256/2000 samples (2 chunks kept …); rerun with --resume`).
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        what = str(e) or "interrupted; finished work is kept (use --resume where offered)"
-        print(f"jaxfin {args.command}: {what}", file=sys.stderr)
-        # Skip the interpreter's teardown: XLA's compiler threads may still be running, and
-        # tearing down under them crashed (a segfault, exit 139, in 2 of 8 Ctrl-C tries).
-        # (In-process callers, main(argv), get 130 back.)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        if argv is None:
-            os._exit(130)
-        return 130
+        with _interrupt.catching():
+            try:
+                rc = int(args._run(args) or 0)
+                _interrupt.check()  # a Ctrl-C swallowed late in the run still stops with 130
+                return rc
+            except KeyboardInterrupt as e:
+                return _interrupted(args, e, argv)
+            except Exception as e:
+                if _interrupt.requested():  # the KeyboardInterrupt came out as another error
+                    return _interrupted(args, e, argv)
+                raise
     except ProcessLostError as e:
         if getattr(args, "debug", False):
             raise

@@ -62,7 +62,7 @@ by `jaxfin._io`).
 
 from .api import DEFAULT_UNCERTAIN, SweepInterrupted, default_batch_size, load_sweep_config, sweep, write_outputs
 from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
-from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, PERCENTILES, RunStats, SweepResult, _metric_stats, _stats, _summary
+from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, PERCENTILES, RunStats, SweepResult, _from_chunks, _metric_stats, _stats, _summary
 from .status import INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
 from .stream import CSV_MAX_SAMPLES, TABLE_FORMATS, SweepView, table_files
 from .store import (

@@ -10,7 +10,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from .. import _distributed as _dist
+from .. import _distributed as _dist, _interrupt
 from .._distributions import UncertainSpec, parse_uncertain
 from .._io import atomic_write_bytes, json_bytes, load_scenario
 from .._plot.sweep import plot_envelope, plot_histograms
@@ -51,9 +51,13 @@ def write_outputs(r: SweepView, out: str | os.PathLike, *, save_trajectories: bo
     out = Path(out)
     for name in table_files(table, r.n_samples):
         (write_csv if name == "samples.csv" else write_parquet)(r, out / name)
+        _interrupt.check()
     atomic_write_bytes(out / "summary.json", json_bytes(r.summary(), sort_keys=True))
+    _interrupt.check()
     atomic_write_bytes(out / "envelope.png", plot_envelope(r, title))
+    _interrupt.check()
     atomic_write_bytes(out / "histograms.png", plot_histograms(r, title))
+    _interrupt.check()
     if save_trajectories:
         write_trajectories(r, out / "trajectories.npz")
 
@@ -97,19 +101,33 @@ def sweep(
     - `n_samples`: N ≥ 1 samples, indices 0 … N−1 (< 2³²); required unless resuming.
     - `seed`: the one seed all samples derive from (integer ≥ 0; default 0).
     - `chunk_size`: samples per checkpointed chunk (default 256).
-    - `batch_size`: samples vmapped together per device (default `DEFAULT_BATCH_SIZE`; part of
-      the config).
+    - `batch_size`: samples vmapped together per device (default `default_batch_size(devices)`:
+      64 on CPU, 2048 on GPU/TPU, `BATCH_SIZE_BY_PLATFORM`; part of the config).
     - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2; default 101).
     On resume every one of these five left out (None) is taken from the manifest, and one
     given must equal the manifest's (else a `ValueError` naming it).
-    - `out`: a directory to write chunks and the final files to; `None` keeps all in memory.
+    - `out`: a directory to write chunks and the final files to (in streaming passes over the
+      chunks, `jaxfin._sweep.stream`); `None` keeps all in memory.
     - `resume`, `force`: see the module docs. `save_trajectories`: also write trajectories.npz.
     - `devices`: the devices to shard over (default `jax.devices()`).
-    - `progress`: draw a progress bar on stderr (default: when stderr is a terminal).
+    - `progress`: True: a progress bar on stderr; False: silent; None (default): a bar on a
+      terminal, else a progress line every 30 s or 5 % (a batch job's log). Either way the
+      measured rate and the estimated time and disk use are printed after the first
+      microbatch that follows compilation.
     - `on_chunk(k, n_done)`: called after chunk k is finished (and written).
     - `job_config`: the config path recorded in the job marker (default: `config` if a path).
 
-    **Returns:** a `SweepResult` (its `run_stats`: the timing and resume statistics).
+    - `table`: the per-sample table, "auto" (samples.csv up to 100 000 samples, samples.parquet
+      above), "csv", "parquet" (needs pyarrow, `jaxfin[parquet]`) or "both".
+
+    **Returns:** without `out`, a `SweepResult` (every row in memory); with `out`, a
+    `SweepView` of the directory (the chunks on disk are the result, read lazily: memory
+    stays flat in N). Both have `run_stats` (timing and resume statistics). In a
+    multi-process run, the other processes get the view where they share the directory's
+    file system, else None.
+
+    **Raises:** `SweepInterrupted` (a `KeyboardInterrupt`) on Ctrl-C, saying how many
+    samples and chunks were kept.
 
     **Raises:** `ValueError` / `TypeError` for bad inputs (before any compilation);
     `FileExistsError` for a non-empty `out` without `resume`/`force`; `ValueError` when
@@ -238,6 +256,7 @@ def sweep(
                         estimate.chunk_written(path, expected.size)
                     bar.update(idx.size)
                 n_done += 0 if k in reused else idx.size
+                _interrupt.check()
                 if keep:
                     chunks.append(arrays)
                 del arrays
@@ -249,17 +268,25 @@ def sweep(
             if keep:
                 t = np.linspace(0.0, float(scenario.options.T), n_traj)
                 return _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)
+            if not writer:
+                # The other processes of a multi-process run: the directory's view where
+                # they share its file system, else None.
+                return SweepView(out_path, run_stats=stats) if (out_path / "manifest.json").is_file() else None
             view = SweepView(out_path, run_stats=stats)
-            if writer:
-                write_outputs(view, out_path, save_trajectories=save_trajectories, title=title, table=table)
+            write_outputs(view, out_path, save_trajectories=save_trajectories, title=title, table=table)
+            _interrupt.finished(f"interrupted after {n_samples}/{n_samples} samples ({n_chunks} chunk{'s' * (n_chunks != 1)} "
+                                f"kept in {str(out_path)!r}); every output is written")
+            _interrupt.check()
             return view
     except KeyboardInterrupt:
         if out_path is None:
             raise SweepInterrupted(f"interrupted after {n_done}/{n_samples} samples (nothing is kept without an output "
                                    "directory)") from None
-        kept = sum(1 for j in range(n_chunks) if _chunk_path(out_path, j).is_file())
-        raise SweepInterrupted(f"interrupted after {n_done}/{n_samples} samples ({kept} chunk{'s' * (kept != 1)} kept "
-                               f"in {str(out_path)!r}); rerun with --resume") from None
+        # What is on disk (a chunk file is complete or absent: atomic renames).
+        kept = [j for j in range(n_chunks) if _chunk_path(out_path, j).is_file()]
+        n_kept = sum(int(np.sum(_chunk_indices(j, chunk_size, n_samples) >= 0)) for j in kept)
+        raise SweepInterrupted(f"interrupted after {n_kept}/{n_samples} samples ({len(kept)} chunk{'s' * (len(kept) != 1)} "
+                               f"kept in {str(out_path)!r}); rerun with --resume") from None
 
 
 class _Estimate:
@@ -287,6 +314,7 @@ class _Estimate:
             t0 = time.perf_counter()
             outs.append(engine.run(piece))
             dt = time.perf_counter() - t0
+            _interrupt.check()
             if self.t_compile is None:
                 self.t_compile = dt
             elif self.rate is None:
