@@ -38,8 +38,10 @@ def test_golden_sweep_loads_as_its_table(golden_run):
         got = df[col].tolist()
         if col == "status":
             assert got == want
-        else:  # numbers (and True/False): the CSV's repr round-trips exactly; nan == nan here
-            np.testing.assert_array_equal(np.asarray(got, dtype=float), np.asarray([{"True": 1, "False": 0}.get(v, v) for v in want], dtype=float))
+        else:  # numbers (and True/False/empty): the CSV's repr round-trips exactly; nan == nan here
+            col_ = df[col]
+            got = col_.astype("Float64").to_numpy(dtype=float, na_value=np.nan) if str(col_.dtype) == "boolean" else np.asarray(got, dtype=float)
+            np.testing.assert_array_equal(got, np.asarray([{"True": 1, "False": 0, "": "nan"}.get(v, v) for v in want], dtype=float))
 
 
 @pytest.fixture(scope="module")

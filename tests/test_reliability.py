@@ -340,7 +340,7 @@ def test_sigint_at_random_moments_exits_130_and_keeps_the_work(fault_config, tmp
         line = err.strip().splitlines()[-1]
         m = _INTERRUPTED.match(line)
         assert m, line
-        done, total, chunks = (int(g) for g in m.groups())
+        done, total, chunks = (int(g) for g in m.group(1, 2, 3))
         assert total == n and done == finished_samples(out) == min(n, chunks * FAULT_CHUNK), line
         kept_runs.append(out)
     out = kept_runs[-1]

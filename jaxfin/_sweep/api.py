@@ -263,8 +263,11 @@ def sweep(
                 if on_chunk is not None:
                     on_chunk(k, int(idx[-1]) + 1)
             elapsed = time.perf_counter() - t_start
+            first = estimate.t_compile if estimate.t_compile is not None else float("nan")
+            after = n_samples - n_skipped - min(engine.batches.width, n_samples - n_skipped)
             stats = RunStats(elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused,
-                             chunks_recomputed=n_recomputed, n_devices=len(devices))
+                             chunks_recomputed=n_recomputed, n_devices=len(devices), first_microbatch_s=first,
+                             samples_per_s=after / (elapsed - first) if after > 0 and elapsed > first else float("nan"))
             if keep:
                 t = np.linspace(0.0, float(scenario.options.T), n_traj)
                 return _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)

@@ -29,6 +29,8 @@ class RunStats(NamedTuple):
     - `chunks_reused`: finished chunks read back on resume.
     - `chunks_recomputed`: corrupt or partial chunk files found on resume (recomputed).
     - `n_devices`: devices the samples were spread over.
+    - `first_microbatch_s`: wall time of the first microbatch [s] (compilation and one run).
+    - `samples_per_s`: the rate after it (all devices; NaN with a single microbatch).
     """
 
     elapsed_s: float
@@ -36,6 +38,8 @@ class RunStats(NamedTuple):
     chunks_reused: int
     chunks_recomputed: int
     n_devices: int
+    first_microbatch_s: float = float("nan")
+    samples_per_s: float = float("nan")
 
 
 class SweepResult(eqx.Module):
