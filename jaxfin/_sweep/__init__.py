@@ -37,7 +37,9 @@ lane's result does not depend on its neighbours, so the final files — `samples
 `summary.json`, `envelope.png`, `histograms.png`, `trajectories.npz` — are byte-identical
 for any chunk size, any number of devices and any interruption/resume (same machine type,
 same `batch_size`; a different `batch_size` changes results only by rounding). They hold
-no timestamps. `manifest.json` and `chunks/` describe how the run was made.
+no timestamps. `samples.parquet` holds the same values for any chunk size (its row groups,
+one per chunk, follow the chunk size). `manifest.json` and `chunks/` describe how the run
+was made.
 
 **Devices and hosts.** All of `jax.devices()` are used (or `devices=`). On one host with
 CPUs only, `XLA_FLAGS=--xla_force_host_platform_device_count=K` splits the CPU into K
@@ -49,13 +51,25 @@ computes the microbatch slices of its own devices, results are all-gathered, and
 others). A lost process makes the others raise `jaxfin._distributed.ProcessLostError` at
 their next collective.
 
-**Memory.** Host memory is about (2·n_traj + 30)·8 bytes per sample for the final tables
-(≈ 1.9 kB with the default 101-point grid), device memory one microbatch.
+**Memory.** With `out`, the chunks on disk are the result: the loop holds one chunk, and
+the final files are built in streaming passes over the chunks (`stream`: a column of 8
+bytes per sample at a time for the statistics, a block of time points of θ/u per pass for
+the exact envelope percentiles, chunk by chunk for the tables), so host memory is flat in N
+up to those columns (8 MB each at N = 10⁶) and the 128 MiB envelope block. `sweep()`
+returns a lazy `SweepView` of the directory. Without `out`, every row is kept in memory
+(`SweepResult`, (2·n_traj + 30)·8 bytes per sample, ≈ 1.9 kB). Device memory: one
+microbatch (default size per platform, `BATCH_SIZE_BY_PLATFORM`).
+
+**Progress and Ctrl-C.** A tqdm bar on a terminal, a line every 30 s or 5 % otherwise; after
+the first microbatch that follows compilation, the measured rate and the estimated time and
+disk use. Ctrl-C raises `SweepInterrupted` at the next microbatch, chunk or final file (a
+`jaxfin._interrupt` handler remembers a SIGINT that Python swallowed in a gc callback), saying
+how many samples and chunks are kept.
 
 **Layout.** `status`: the `Status` codes. `engine`: the per-sample computation
 (`evaluate_params`) and the per-device dispatch (`DeviceBatches`, `_Engine`). `result`:
 `SweepResult`, `RunStats` and the summary statistics. `store`: the chunk format, the
-manifest, resume and the config hash. `api`: `sweep()`, `load_sweep_config`, the default
+manifest, resume and the config hash. `stream`: `SweepView` and the streamed final files. `api`: `sweep()`, `load_sweep_config`, the default
 ensemble and the final files (the figures are `jaxfin._plot.sweep`; every file is written
 by `jaxfin._io`).
 """
