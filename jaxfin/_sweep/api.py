@@ -242,8 +242,7 @@ def sweep(
             for k in range(n_chunks):
                 expected = _chunk_indices(k, chunk_size, n_samples)
                 idx = expected[expected >= 0]
-                arrays = reused.get(k)
-                if arrays is None:
+                if k not in reused:
                     try:
                         arrays = {"index": expected, **estimate.run(engine, expected)}
                     except _dist.ProcessLostError as e:
@@ -255,11 +254,11 @@ def sweep(
                         store._write_chunk(path, arrays, config_hash)
                         estimate.chunk_written(path, expected.size)
                     bar.update(idx.size)
-                n_done += 0 if k in reused else idx.size
+                    n_done += idx.size
+                    if keep:
+                        chunks.append(arrays)
+                    del arrays
                 _interrupt.check()
-                if keep:
-                    chunks.append(arrays)
-                del arrays
                 if on_chunk is not None:
                     on_chunk(k, int(idx[-1]) + 1)
             elapsed = time.perf_counter() - t_start

@@ -144,11 +144,12 @@ def table_frame(cols: dict[str, np.ndarray]):
     return pd.DataFrame(out)
 
 
-def _envelope_quantiles(d: np.ndarray) -> np.ndarray:
-    """`ENVELOPE_PERCENTILES` over the rows of d (n, m) per column: (7, m); NaN without rows."""
+def _envelope_quantiles(d: np.ndarray, overwrite: bool = False) -> np.ndarray:
+    """`ENVELOPE_PERCENTILES` over the rows of d (n, m) per column: (7, m); NaN without rows.
+    `overwrite`: partition d in place (no copy; the same values)."""
     if d.shape[0] == 0:
         return np.full((len(ENVELOPE_PERCENTILES), d.shape[1]), np.nan)
-    return np.percentile(d, ENVELOPE_PERCENTILES, axis=0)
+    return np.percentile(d, ENVELOPE_PERCENTILES, axis=0, overwrite_input=overwrite)
 
 
 def _from_chunks(chunks: list[dict], *, names, t, config_hash: str, seed: int, run_stats: RunStats | None = None) -> SweepResult:

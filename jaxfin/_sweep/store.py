@@ -260,9 +260,10 @@ def _open_out(out: Path | None, old: dict | None, *, chunk_size, n_samples, conf
         path = _chunk_path(out, k)
         arrays = _read_chunk(path, config_hash, _chunk_indices(k, chunk_size, n_samples))
         if arrays is not None:
-            reused[k] = arrays
+            reused[k] = {}  # verified; its arrays are read again when the final files stream over it
         elif path.exists():
             n_bad += 1
+        del arrays
     return chunk_size, reused, n_bad
 
 

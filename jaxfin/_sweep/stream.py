@@ -241,12 +241,16 @@ class SweepView:
         rows = np.split(sel, np.cumsum([c.size for c in self._chunk_row_counts()])[:-1])
         for j0 in range(0, n_t, block):
             j1 = min(n_t, j0 + block)
-            parts = {"theta": [], "u": []}
+            # Filled in place, and partitioned in place by the percentile: one block in memory.
+            blk = {name: np.empty((n_fin, j1 - j0)) for name in out}
+            r0 = 0
             for mask, c in zip(rows, self.store.iter_members(("theta", "u"))):
-                for name in parts:
-                    parts[name].append(c[name][mask, j0:j1])
-            for name in parts:
-                out[name][:, j0:j1] = _envelope_quantiles(np.concatenate(parts[name]))
+                m = int(mask.sum())
+                for name in out:
+                    blk[name][r0 : r0 + m] = c[name][mask, j0:j1]
+                r0 += m
+            for name in out:
+                out[name][:, j0:j1] = _envelope_quantiles(blk.pop(name), overwrite=True)
         return out
 
     def _chunk_row_counts(self):
