@@ -140,7 +140,7 @@ class Progress:
         if first and self.announce and self.done < self.total:
             self.write(f"{self.label}: {self.rate:.3g} {self.unit}/s over the first {n} {self.unit}; estimated "
                        f"{fmt_time(self.eta)} for the remaining {self.total - self.done}")
-        if self.mode == "log":
+        if self.mode == "log" and not first:  # one update gives no rate yet (it may hold a compilation)
             now = time.perf_counter()
             step = max(1, int(self.total * self.log_fraction))
             if now - self._last_log_t >= self.log_interval_s or self.done - self._last_log_done >= step:
@@ -148,7 +148,7 @@ class Progress:
 
     def line(self) -> str:
         pct = 100.0 * self.done / self.total if self.total else 100.0
-        return (f"{self.label}: {self.done}/{self.total} {self.unit} ({pct:.0f} %), {self.rate:.3g} {self.unit}/s, "
+        return (f"{self.label + ': ' if self.label else ''}{self.done}/{self.total} {self.unit} ({pct:.0f} %), {self.rate:.3g} {self.unit}/s, "
                 f"ETA {fmt_time(self.eta)}, elapsed {fmt_time(self.elapsed)}")
 
     def _log_line(self, now: float) -> None:

@@ -256,11 +256,11 @@ def test_progress_bar_and_log_lines():
     progress = lines[1:]
     assert len(progress) == 20 and progress[-1].startswith("sweep: 200/200 samples (100 %)")
     assert progress[0].startswith("sweep: 10/200 samples (5 %)") and all("ETA" in l and "samples/s" in l for l in progress)
-    log = io.StringIO()  # and every `log_interval_s` seconds whatever the fraction
-    with Progress(10**6, stream=log, log_interval_s=0.0, announce=False) as bar:
-        bar.update(1)
-        bar.update(1)
-    assert len(log.getvalue().splitlines()) == 2
+    log = io.StringIO()  # and every `log_interval_s` seconds whatever the fraction, from the
+    with Progress(10**6, stream=log, log_interval_s=0.0, announce=False) as bar:  # second update
+        for _ in range(3):
+            bar.update(1)
+    assert log.getvalue().splitlines()[0].startswith("2/1000000 it (0 %)") and len(log.getvalue().splitlines()) == 2
     quiet = io.StringIO()
     with Progress(10, stream=quiet, enabled=False) as bar:
         bar.update(10)
