@@ -181,13 +181,13 @@ FAULT_SWEEP_TOML = textwrap.dedent(
     """
 )
 FAULT_N, FAULT_CHUNK = 10, 2  # 5 chunks
-SWEEP_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
+SWEEP_FILES = ("samples.csv", "samples.parquet", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
 
 
 def fault_argv(config: Path, out: Path, *, resume: bool = False) -> list[str]:
     argv = ["sweep", "--config", str(config), "--n-samples", str(FAULT_N), "--chunk-size", str(FAULT_CHUNK),
             "--batch-size", "2", "--n-traj", "5", "--seed", "7", "--out", str(out), "--progress", "never",
-            "--save-trajectories"]
+            "--save-trajectories", "--table", "both"]
     return argv + (["--resume"] if resume else [])
 
 

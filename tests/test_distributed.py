@@ -30,7 +30,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 540  # s, per job: generous for a shared 2-core machine; a hang fails the test
-SWEEP_FILES = ("samples.csv", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
+SWEEP_FILES = ("samples.csv", "samples.parquet", "summary.json", "envelope.png", "histograms.png", "trajectories.npz")
 
 SWEEP_TOML = textwrap.dedent(
     """
@@ -48,7 +48,7 @@ SWEEP_TOML = textwrap.dedent(
 )
 # N = 7 in chunks of 2: 4 chunks (chunk 0 also holds the nominal), each one microbatch.
 SWEEP_ARGS = ["--n-samples", "7", "--chunk-size", "2", "--batch-size", "2", "--n-traj", "11", "--seed", "3",
-              "--save-trajectories", "--progress", "never"]
+              "--save-trajectories", "--progress", "never", "--table", "both"]
 
 TUNE_TOML = textwrap.dedent(
     """

@@ -37,6 +37,7 @@ from typing import Iterator
 import numpy as np
 
 from .._io import csv_bytes, import_pandas as _pandas
+from .._io.files import _file_mode
 from .._metrics import SCALAR_METRICS
 from .._params import UNCERTAIN
 from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, RunStats, _envelope_quantiles, _summary, flag_cells, table_columns, table_frame
@@ -297,9 +298,7 @@ def atomic_file(path: Path):
     place (readers see the old file or the complete new one, as `_io.atomic_write_bytes`)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
+        os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "w+b") as f:
             yield f
             f.flush()
