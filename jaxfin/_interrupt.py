@@ -34,14 +34,16 @@ def check() -> None:
         raise KeyboardInterrupt
 
 
-def finished(message: str) -> None:
-    """What an interrupt from now on would find done (the sweep, once its files are written:
-    `interrupted after 2000/2000 samples (8 chunks kept in 'DIR'); every output is written`)."""
+def finished(message) -> None:
+    """What an interrupt from now on would find done: a string, or a callable that says it
+    when asked (the sweep: what its directory holds, `interrupted after 256/2000 samples (1
+    chunk kept in 'DIR'); rerun with --resume`)."""
     _state["done"] = message
 
 
 def done_message() -> str:
-    return _state["done"]
+    m = _state["done"]
+    return m() if callable(m) else m
 
 
 @contextmanager

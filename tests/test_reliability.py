@@ -321,7 +321,7 @@ def test_sigint_at_random_moments_exits_130_and_keeps_the_work(fault_config, tmp
     t_run = _until_manifest(proc, ref)  # this run fills the compilation cache; the others load it
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
-    t_run = time.monotonic() - t_run  # from the manifest to the exit: compile (cache), chunks, files
+    t_run = time.monotonic() - t_run  # from the manifest to the exit: compile, chunks, files (shorter once cached)
     rng = np.random.default_rng()
     kept_runs, tries = [], 0
     while len(kept_runs) < 10:
@@ -329,10 +329,11 @@ def test_sigint_at_random_moments_exits_130_and_keeps_the_work(fault_config, tmp
         assert tries <= 20, f"the sweep ended before the signal {tries - 1 - len(kept_runs)} times"
         out = tmp_path / f"int{tries}"
         proc = subprocess.Popen(argv(out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        _until_manifest(proc, out)
+        t0 = _until_manifest(proc, out)
         time.sleep(rng.uniform(0.0, 0.8 * t_run))
-        if proc.poll() is not None:  # finished before the signal: not a try
+        if proc.poll() is not None:  # finished before the signal: not a try; the warm run is this long
             proc.communicate()
+            t_run = min(t_run, time.monotonic() - t0)
             continue
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)

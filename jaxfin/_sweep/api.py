@@ -209,6 +209,9 @@ def sweep(
     reused: dict[int, dict] = {}
     n_recomputed = 0
     error = None
+    if writer and out_path is not None:
+        # A Ctrl-C from here on, wherever it lands, is reported from what the directory holds.
+        _interrupt.finished(lambda: _kept_message(out_path))
     if writer:
         try:
             chunk_size, reused, n_recomputed = _open_out(
@@ -284,11 +287,20 @@ def sweep(
         if out_path is None:
             raise SweepInterrupted(f"interrupted after {n_done}/{n_samples} samples (nothing is kept without an output "
                                    "directory)") from None
-        # What is on disk (a chunk file is complete or absent: atomic renames).
-        kept = [j for j in range(n_chunks) if _chunk_path(out_path, j).is_file()]
-        n_kept = sum(int(np.sum(_chunk_indices(j, chunk_size, n_samples) >= 0)) for j in kept)
-        raise SweepInterrupted(f"interrupted after {n_kept}/{n_samples} samples ({len(kept)} chunk{'s' * (len(kept) != 1)} "
-                               f"kept in {str(out_path)!r}); rerun with --resume") from None
+        raise SweepInterrupted(_kept_message(out_path)) from None
+
+
+def _kept_message(out: Path) -> str:
+    """What an interrupted sweep left in `out` (a chunk file is complete or absent: atomic
+    renames), read from the directory itself."""
+    m = _read_manifest(out)
+    if m is None:
+        return f"interrupted before the sweep started: nothing is kept in {str(out)!r}"
+    n, c, n_chunks = int(m["n_samples"]), int(m["chunk_size"]), int(m["n_chunks"])
+    kept = [j for j in range(n_chunks) if _chunk_path(out, j).is_file()]
+    n_kept = sum(int(np.sum(_chunk_indices(j, c, n) >= 0)) for j in kept)
+    return (f"interrupted after {n_kept}/{n} samples ({len(kept)} chunk{'s' * (len(kept) != 1)} kept in "
+            f"{str(out)!r}); rerun with --resume")
 
 
 class _Estimate:
