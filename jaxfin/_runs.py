@@ -24,7 +24,7 @@ from ._modal import SPRCertificate, warn_if_unsafe
 from ._online import forward_mode, simulate_with_metrics
 from ._plot.case import plot_case
 from ._plot.compare import plot_compare
-from ._scenario import Scenario, simulate
+from ._scenario import Scenario
 from ._solver.base import outcome_word
 from ._solver.loop import H_FLOOR
 

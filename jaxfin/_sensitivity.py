@@ -40,7 +40,7 @@ from ._distributions import Distribution, UncertainSpec, parse_uncertain
 from ._ensemble import run_points
 from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import sensitivity_figure
-from ._metrics import METRIC_UNITS, SCALAR_METRICS
+from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
 from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
 from ._validate import check_int, did_you_mean

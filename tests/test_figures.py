@@ -232,8 +232,10 @@ def sweep_result(n=64, seed=0):
     metrics["settling_time"][2:5] = np.nan
     nom = {"theta": np.deg2rad(10.0) * (1 - np.exp(-t / 2)), "u": 1100.0 * (1 - np.exp(-t / 2)),
            "metrics": {"settling_time": 8.0, "peak_voltage": 1100.0, "ise_theta": 0.2}}
+    pct = (1, 5, 25, 50, 75, 95, 99)  # what SweepResult.envelope() returns, by numpy
+    envelope = lambda: {"theta": np.percentile(theta[fin], pct, axis=0), "u": np.percentile(u[fin], pct, axis=0)}
     return types.SimpleNamespace(finished=fin, t=t, theta=theta, u=u, nominal=nom, n_samples=n, metrics=metrics,
-                                 spr_ok=rng.random(n) > 0.3)
+                                 spr_ok=rng.random(n) > 0.3, envelope=envelope)
 
 
 def test_histogram_bins_follow_n():

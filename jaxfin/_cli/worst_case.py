@@ -63,7 +63,8 @@ def search_report(r, starts: int, unit: str) -> list[str]:
 
 
 def run(args) -> int:
-    from .._sensitivity import METRIC_UNITS, check_metrics
+    from .._metrics import METRIC_UNITS
+    from .._sensitivity import check_metrics
     from .._worst_case import uncertainty_box, worst_case
 
     scenario, spec = load_study(args.config)  # validate before any tracing

@@ -1,6 +1,8 @@
 """The sweep's figures: θ(t), u(t) percentile envelopes and metric histograms.
 
-Each takes a `jaxfin.SweepResult`. `*_figure` builds the `matplotlib.figure.Figure`;
+Each takes a `jaxfin.SweepResult` or a sweep directory's `SweepView`: the envelope is fed
+the percentiles per time point (`r.envelope()`, computed in streaming passes over the
+chunks for a view), the histograms the three metric columns. `*_figure` builds the `matplotlib.figure.Figure`;
 `plot_*` renders it as PNG bytes (`jaxfin._io.figure_bytes`) under the house `STYLE`, for
 `jaxfin._sweep.write_outputs` to write atomically.
 """
@@ -26,11 +28,11 @@ _HIST_LABELS = {"settling_time": "settling time [s]", "peak_voltage": "peak |u| 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 
 
-def _bands(ax, t, d) -> None:
-    """The 1–99, 5–95, 25–75 % bands and the median of the rows of `d` (nothing for no rows)."""
-    if not d.shape[0]:
+def _bands(ax, t, q) -> None:
+    """The 1–99, 5–95, 25–75 % bands and the median from the percentiles `q` (7, n_t) of
+    `jaxfin._sweep.ENVELOPE_PERCENTILES`, 1 … 99 % (nothing for None: no finished samples)."""
+    if q is None:
         return
-    q = np.percentile(d, PERCENTILES, axis=0)
     ax.fill_between(t, q[0], q[6], color="C0", alpha=0.15, lw=0, label="1–99 %")
     ax.fill_between(t, q[1], q[5], color="C0", alpha=0.25, lw=0, label="5–95 %")
     ax.fill_between(t, q[2], q[4], color="C0", alpha=0.4, lw=0, label="25–75 %")
@@ -45,20 +47,22 @@ def envelope_figure(r, title: str = "") -> Figure:
     under `matplotlib.rc_context(STYLE)`, as `plot_envelope` does.)"""
     sel = r.finished
     t = r.t
+    env = r.envelope()  # the 1, 5, 25, 50, 75, 95, 99th percentiles per time point (streamed)
     fig = Figure(figsize=(10.0, 6.6), constrained_layout=True)
     axes = fig.subplots(2, 2, sharex=True)
-    for j, (data, nom, scale, what, unit) in enumerate((
-        (r.theta, r.nominal["theta"], 180.0 / math.pi, "fin angle θ", "deg"),
-        (r.u, r.nominal["u"], 1.0, "control voltage u", "V"),
+    for j, (q, nom, scale, what, unit) in enumerate((
+        (env["theta"], r.nominal["theta"], 180.0 / math.pi, "fin angle θ", "deg"),
+        (env["u"], r.nominal["u"], 1.0, "control voltage u", "V"),
     )):
-        d = data[sel] * scale
+        q = np.asarray(q) * scale if np.any(sel) else None
         nom = np.asarray(nom) * scale
         ax = axes[0, j]
-        _bands(ax, t, d)
+        _bands(ax, t, q)
         ax.plot(t, nom, color="k", lw=1.4, ls="--", label="nominal")
         ax.set_ylabel(f"{what} [{unit}]")
         ax = axes[1, j]
-        _bands(ax, t, d - nom)
+        # The percentiles of θ − θ_nom are those of θ less θ_nom (a shift at each time point).
+        _bands(ax, t, None if q is None else q - nom)
         ax.axhline(0.0, color="k", lw=1.4, ls="--")
         sym = what.split()[-1]
         ax.set_ylabel(f"{sym} − {sym}_nominal [{unit}]")
