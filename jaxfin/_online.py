@@ -292,7 +292,8 @@ class OnlineResult(eqx.Module):
 
     **Fields:** `metrics` (`Metrics`), `t` (n_traj,) [s], `theta` [rad] and `u` [V] on it,
     `result` (`diffrax.RESULTS`; its word: `outcome`), `num_steps`, `num_rejected`, and
-    `t_stop` [s], `y_stop` where the integration ended (see `Solution`).
+    `t_stop` [s], `y_stop` where the integration ended (see `Solution`); `peak_nu` max |ν̂ᵢ|
+    over the continuous solution (`GainPeaks`; filled by `simulate_with_metrics` only).
     """
 
     metrics: Metrics
@@ -304,6 +305,7 @@ class OnlineResult(eqx.Module):
     num_rejected: Int[Array, ""]
     t_stop: Float[Array, ""] = None
     y_stop: Float[Array, " n_state"] = None
+    peak_nu: Float[Array, "3"] | None = None  # max |ν̂ᵢ| (simulate_with_metrics only)
 
     @property
     def ok(self):
@@ -371,34 +373,53 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
     return _online_result(obs, st, *outcome)
 
 
+class GainPeaks(AbstractObserver):
+    """max |ν̂ᵢ(t)| over the run (3,), from the dense output at the 5 Lobatto nodes of every
+    accepted step, as the voltage peak (never a save grid)."""
+
+    def init(self, cl, t0, y0):
+        return jnp.abs(cl.split(y0)[2][:3])
+
+    def buffers(self, state):
+        return ()
+
+    def update(self, cl, state, step, accept):
+        nodes = jnp.stack([jnp.abs(cl.split(step.at(s))[2][:3]) for s in _NODES[1:]])
+        return jnp.where(accept, jnp.maximum(state, jnp.max(nodes, axis=0)), state)
+
+
 class _Both(AbstractObserver):
-    """A save grid and the online metrics, fed the same steps."""
+    """A save grid, the online metrics and the gains' peaks, fed the same steps."""
 
     grid: SaveGrid
     online: MetricsObserver
+    gains: GainPeaks
 
     def init(self, cl, t0, y0):
-        return (self.grid.init(cl, t0, y0), self.online.init(cl, t0, y0))
+        return (self.grid.init(cl, t0, y0), self.online.init(cl, t0, y0), self.gains.init(cl, t0, y0))
 
     def buffers(self, state):
         return (self.grid.buffers(state[0]), self.online.buffers(state[1]))
 
     def update(self, cl, state, step, accept):
-        return (self.grid.update(cl, state[0], step, accept), self.online.update(cl, state[1], step, accept))
+        return (self.grid.update(cl, state[0], step, accept), self.online.update(cl, state[1], step, accept),
+                self.gains.update(cl, state[2], step, accept))
 
 
 @eqx.filter_jit
 def simulate_with_metrics(scenario: Scenario) -> tuple[Solution, OnlineResult]:
     """`simulate(scenario)` (the trajectory on the save grid) and `simulate_metrics(scenario,
     2)` (the metrics of the continuous solution) from ONE solve: both observers watch the same
-    steps. What `jaxfin simulate`, `reproduce` and `compare` run."""
+    steps, and the gains' peaks max |ν̂ᵢ| (`OnlineResult.peak_nu`). What `jaxfin simulate`,
+    `reproduce` and `compare` run."""
     opts = scenario.options
     cl = scenario.closed_loop()
     ts = opts.ts
     obs = _Both(grid=SaveGrid(ts=jnp.asarray(ts), per_step=points_per_step(opts.solver.h_max, ts)),
-                online=_metrics_observer(scenario, cl, 2))
+                online=_metrics_observer(scenario, cl, 2), gains=GainPeaks())
     rtol, atol = opts.tolerances
-    (ys, st), *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
-                                             max_steps=opts.max_steps)
+    (ys, st, nu_peak), *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
+                                                      max_steps=opts.max_steps)
     sol = make_solution(cl, jnp.asarray(ts), ys, *outcome)
-    return sol, _online_result(obs.online, st, *outcome)
+    return sol, eqx.tree_at(lambda r: r.peak_nu, _online_result(obs.online, st, *outcome), nu_peak,
+                            is_leaf=lambda x: x is None)

@@ -38,7 +38,8 @@ class CaseRun:
     **Fields:** `scenario`; `solution` (a `jaxfin.Solution` on the save grid); `metrics`
     (`metrics_to_dict` of the online metrics, from the continuous solution: plain floats, NaN
     for a time never reached, θ(6 s) when T < 6 s included); `cert` (the SPR
-    certificate of the scenario's plant and μ); `wall_s` [s] the solve's wall time.
+    certificate of the scenario's plant and μ); `wall_s` [s] the solve's wall time; `peak_nu`
+    (3,) max |ν̂ᵢ| over the continuous solution (the dense output, not the save grid).
     """
 
     scenario: Scenario
@@ -46,6 +47,7 @@ class CaseRun:
     metrics: dict
     cert: SPRCertificate
     wall_s: float
+    peak_nu: np.ndarray  # (3,) max |ν̂ᵢ| of the continuous solution (NaN-free only when ok)
 
     @property
     def ok(self) -> bool:
@@ -118,7 +120,8 @@ def run_case(sc: Scenario, *, warn: bool = True) -> CaseRun:
     sol, online = simulate_with_metrics(forward_mode(sc))
     sol.theta.block_until_ready()
     wall = time.perf_counter() - t0
-    return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(online.metrics), cert=cert, wall_s=wall)
+    return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(online.metrics), cert=cert, wall_s=wall,
+                   peak_nu=np.asarray(online.peak_nu))
 
 
 def _certificate(cert: SPRCertificate) -> dict:
@@ -253,7 +256,7 @@ def law_record(run: CaseRun) -> dict[str, Any]:
         "metrics": run.metrics,
         "solver_ok": run.ok,
         "num_steps": int(run.solution.num_steps),
-        "max_abs_nu": np.max(np.abs(nu), axis=0).tolist(),
+        "max_abs_nu": run.peak_nu.tolist(),  # of the continuous solution
         "nu_final": nu[-1].tolist(),
         "controller": scenario_to_dict(run.scenario)["controller"],
     }

@@ -23,6 +23,7 @@ from scipy.optimize import minimize_scalar
 
 import jaxfin
 from jaxfin._cli import main
+from jaxfin._runs import run_case
 from jaxfin._tune import Constants, TuneConfig
 from jaxfin._tune.config import with_tuning_options
 from jaxfin._tune.loss import sample_terms
@@ -72,17 +73,21 @@ def _dense_peak(sc) -> float:
     dt = ts[1]
     r = minimize_scalar(lambda t: -float(absu(np.array([t]))[0]), bounds=(max(ts[k] - dt, 0.0), min(ts[k] + dt, T)), method="bounded",
                         options={"xatol": 1e-12})
-    return max(-r.fun, vals[k])
+    # The gains' peaks max |ν̂ᵢ| (compare's max_abs_nu) from the same dense output.
+    nu_of = jax.jit(jax.vmap(lambda y: cl.split(y)[2][:3], in_axes=1))
+    nu_peak = np.max(np.abs(np.asarray(nu_of(jnp.asarray(sol.sol(ts))))), axis=0)
+    return max(-r.fun, vals[k]), nu_peak
 
 
 @pytest.fixture(scope="module")
 def case(tmp_path_factory):
     path, sc = _scenario(tmp_path_factory.mktemp("peak"))
-    return path, sc, _dense_peak(sc)
+    ref, nu_peak = _dense_peak(sc)
+    return path, sc, ref, nu_peak
 
 
 def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tmp_path):
-    path, sc, ref = case
+    path, sc, ref, nu_peak = case
     # jaxfin simulate: metrics.json. The spike is between the saved instants: the maximum
     # over the saved trajectory (what the old metrics.json reported) cannot see it.
     out = tmp_path / "sim"
@@ -92,6 +97,8 @@ def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tm
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     assert m["peak_voltage"] == pytest.approx(ref, rel=1e-3)
     assert m["theta_6s_deg"] is None  # T < 6 s: not reached (null), not θ(T)
+    # The single runs' gain peaks (compare.json's max_abs_nu): the same compiled solve.
+    np.testing.assert_allclose(run_case(sc).peak_nu, nu_peak, rtol=1e-4)
 
     # The tuner (examples/tune_angle.toml's settings: explicit Tsit5, voltage = "peak"):
     # its loss term U and the peak of its report are the continuous peak.

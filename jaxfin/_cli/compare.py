@@ -45,10 +45,10 @@ def run(args) -> int:
     write_compare(out, runs, sc, params, title=f"jaxfin compare: {args.config or 'the paper case'}")
     rows = []
     for name, r in runs.items():
-        m, nu = r.metrics, np.asarray(r.solution.nu)
+        m, nu = r.metrics, r.peak_nu  # peaks of the continuous solution
         rows.append([
             name, f"{m['iae_theta']:.4f}", f"{m['peak_voltage']:.0f}", f"{m['time_saturated']:.2f}",
-            f"{np.max(np.abs(nu[:, 0])):.3g}", f"{np.max(np.abs(nu[:, 1:])):.3g}", r.solution.outcome,
+            f"{nu[0]:.3g}", f"{np.max(nu[1:]):.3g}", r.solution.outcome,
         ])
     print_table(rows, ["law", "IAE θ [rad·s]", "peak |u| [V]", "saturated [s]", "max|ν̂₁|", "max|ν̂₂,₃|", "solver"])
     print(f"wrote {out / 'compare.png'} and {out / 'compare.json'}")
