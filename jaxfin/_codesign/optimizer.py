@@ -21,7 +21,7 @@ import optax
 from .._distributions import parse_uncertain
 from .._scenario import Scenario, SimulationOptions
 from .._tune.config import DEFAULT_UNCERTAIN, VAL_OFFSET
-from .._tune.ensemble import sample_ensemble
+from .._tune.ensemble import valid_samples
 from .config import CodesignConfig, DesignVar
 from .problem import (
     Box,
@@ -149,18 +149,7 @@ class Codesigner:
     # -- ensembles (the sweep's sample stream: training from index 0, validation far away)
     def samples(self, start: int, n: int) -> Scenario:
         """`n` valid samples of the stream from index `start` on (invalid draws skipped)."""
-        got, kept, k = [], 0, start
-        while kept < n:
-            want = 2 * (n - kept) + 4
-            b, idx = sample_ensemble(self.base, self.spec_table, self.cfg.seed, range(k, k + want))
-            got.append(b)
-            kept += idx.size
-            k += want
-            if k - start > 100 * n + 100:
-                raise ValueError("the [uncertain] distributions give almost no valid samples")
-        dyn = [eqx.partition(b, eqx.is_array) for b in got]
-        cat = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *[d for d, _ in dyn])
-        return eqx.combine(cat, dyn[0][1])
+        return valid_samples(self.base, self.spec_table, self.cfg.seed, start, n)
 
     def train_batch(self) -> Scenario:
         return self.samples(0, self.cfg.n_samples)

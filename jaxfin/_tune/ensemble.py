@@ -45,3 +45,21 @@ def sample_ensemble(base: Scenario, spec, seed: int, indices) -> tuple[Scenario,
     draws = {k: jnp.asarray(np.asarray(v)[keep]) for k, v in draws.items()}
     batch = eqx.filter_vmap(lambda p: apply_parameters(base, p))(draws)
     return batch, np.asarray(indices)[keep]
+
+
+def valid_samples(base: Scenario, spec, seed: int, start: int, n: int) -> Scenario:
+    """`n` valid samples of the sweep's stream from index `start` on, as one batched
+    `Scenario` (invalid draws, e.g. a normal E_b < 0, are skipped deterministically): the
+    training and validation sets of the tuner and of the co-design."""
+    got, kept, k = [], 0, start
+    while kept < n:
+        want = 2 * (n - kept) + 4
+        b, idx = sample_ensemble(base, spec, seed, range(k, k + want))
+        got.append(b)
+        kept += idx.size
+        k += want
+        if k - start > 100 * n + 100:
+            raise ValueError("the [uncertain] distributions give almost no valid samples")
+    dyn = [eqx.partition(b, eqx.is_array) for b in got]
+    cat = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *[d for d, _ in dyn])
+    return eqx.combine(cat, dyn[0][1])

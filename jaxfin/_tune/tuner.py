@@ -19,7 +19,7 @@ from .._metrics import Metrics
 from .._online import OnlineResult, forward_mode, simulate_metrics
 from .._scenario import Scenario
 from .config import DEFAULT_UNCERTAIN, VAL_OFFSET, TuneConfig, with_tuning_options
-from .ensemble import batch_size, index_batch, sample_ensemble
+from .ensemble import batch_size, index_batch, valid_samples
 from .loss import (
     SampleTerms,
     _batch_sums,
@@ -131,21 +131,8 @@ class Tuner:
 
     # -- ensembles
     def samples(self, start: int, n: int) -> Scenario:
-        """`n` valid samples of the sweep's stream from index `start` on (invalid draws,
-        e.g. a normal E_b < 0, are skipped deterministically)."""
-        got, kept, k = [], 0, start
-        while kept < n:
-            want = 2 * (n - kept) + 4
-            b, idx = sample_ensemble(self.base, self.spec, self.cfg.seed, range(k, k + want))
-            got.append(b)
-            kept += idx.size
-            k += want
-            if k - start > 100 * n + 100:
-                raise ValueError("the [uncertain] distributions give almost no valid samples")
-        dyn = [eqx.partition(b, eqx.is_array) for b in got]
-        static = dyn[0][1]
-        cat = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *[d for d, _ in dyn])
-        return eqx.combine(cat, static)
+        """`n` valid samples of the sweep's stream from index `start` on (`valid_samples`)."""
+        return valid_samples(self.base, self.spec, self.cfg.seed, start, n)
 
     def train_batch(self, step: int) -> Scenario:
         n = self.cfg.n_samples
