@@ -277,7 +277,8 @@ def _synthetic_rows(n: int, n_traj: int = 11) -> dict:
     from jaxfin._sweep import SPR_VIOLATED
 
     rng = np.random.default_rng(0)
-    status = rng.choice(len(STATUS), size=n + 1, p=[0.55, 0.25, 0.05, 0.05, 0.05, 0.05]).astype(np.int8)
+    p = np.r_[0.55, 0.25, np.full(len(STATUS) - 2, 0.2 / (len(STATUS) - 2))]  # every status appears
+    status = rng.choice(len(STATUS), size=n + 1, p=p).astype(np.int8)
     status[0] = 0
     bad = status > SPR_VIOLATED
     rows = {"index": np.arange(-1, n, dtype=np.int64), "p:zeta": rng.uniform(0.003, 0.008, n + 1),
