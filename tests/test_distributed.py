@@ -71,7 +71,7 @@ TUNE_TOML = textwrap.dedent(
     n_calib = 4
     T = 0.3
     n_save = 31
-    solver = "rosenbrock"
+    solver = "Tsit5"
     learning_rate = 0.2
     """
 )

@@ -100,9 +100,10 @@ def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tm
     # The single runs' gain peaks (compare.json's max_abs_nu): the same compiled solve.
     np.testing.assert_allclose(run_case(sc).peak_nu, nu_peak, rtol=1e-4)
 
-    # The tuner (examples/tune_angle.toml's settings: RODAS4, voltage = "peak"):
+    # The tuner (voltage = "peak", on the explicit Tsit5 of examples/tune_paper.toml: the
+    # value of its peak term comes from the continuous solution for a diffrax solver too):
     # its loss term U and the peak of its report are the continuous peak.
-    cfg = TuneConfig(voltage="peak", gamma="scalar", solver="rosenbrock", T=T, n_save=N_SAVE, objective="reference")
+    cfg = TuneConfig(voltage="peak", gamma="scalar", solver="Tsit5", T=T, n_save=N_SAVE, objective="reference")
     base = with_tuning_options(sc, cfg)
     f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
     consts = Constants(f64(1.0), f64(1.0), f64(1.0), f64(sc.controller.nu0), f64(sc.controller.Gamma), f64(sc.controller.Gamma_p))

@@ -44,7 +44,10 @@ class TuneConfig(eqx.Module):
     - `T` [s], `n_save`: horizon and save grid for tuning (None: `[simulation]`'s).
     - `solver`: `"scenario"` (the scenario's solver), `"rosenbrock"` (jaxfin's structured
       RODAS4) or a diffrax solver class name (e.g. `"Tsit5"`: explicit, several times faster
-      than Kvaerno5 for the coarse meshes used here).
+      than Kvaerno5 for the coarse meshes used here). For a voltage term prefer
+      `"rosenbrock"`: through an explicit solver in the stiff start-up transient the
+      forward-mode derivative of the peak |u| was measured 150× off the finite differences
+      (that of ∫u² 2 % off); RODAS4's matched them (README "Tuning").
     """
 
     objective: str | None = eqx.field(default=None, static=True)
