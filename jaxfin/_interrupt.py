@@ -47,8 +47,12 @@ def done_message() -> str:
 
 
 @contextmanager
-def catching():
-    """Install the recording SIGINT handler (main thread only; elsewhere a no-op)."""
+def catching(restore: bool = True):
+    """Install the recording SIGINT handler (main thread only; elsewhere a no-op). On exit
+    the previous handler comes back, or with `restore=False` (a `jaxfin` process whose
+    command has finished) SIGINT is ignored from then on: every output is written, and the
+    interpreter's teardown resets a Python handler to the default action, which would end
+    the process by the signal (exit -2, silently) instead of its exit code."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -58,4 +62,4 @@ def catching():
         yield
     finally:
         if not _state["requested"]:
-            signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGINT, previous if restore else signal.SIG_IGN)

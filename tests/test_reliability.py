@@ -337,6 +337,11 @@ def test_sigint_at_random_moments_exits_130_and_keeps_the_work(fault_config, tmp
             continue
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
+        if proc.returncode == 0:
+            # The signal came after the command had finished (the interpreter's exit), when
+            # Ctrl-C is ignored: a success only with every output written; not a try.
+            assert (out / "summary.json").is_file() and finished_samples(out) == n, (tries, err[-3000:])
+            continue
         assert proc.returncode == 130, (tries, proc.returncode, err[-3000:])
         line = err.strip().splitlines()[-1]
         m = _INTERRUPTED.match(line)

@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     ctx = _one_line_warnings(args.command)
     try:
-        with _interrupt.catching():
+        # A command-line process (argv None) ignores Ctrl-C once its command is done.
+        with _interrupt.catching(restore=argv is not None):
             try:
                 rc = int(args._run(args) or 0)
                 _interrupt.check()  # a Ctrl-C swallowed late in the run still stops with 130
