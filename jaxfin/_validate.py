@@ -120,3 +120,26 @@ def check_shape(name: str, x: Any, shapes: tuple[tuple[int, ...], ...]) -> None:
 def check_choice(name: str, x: Any, choices: tuple[str, ...]) -> None:
     if x not in choices:
         raise ValueError(f"{name} = {x!r} is invalid: must be one of {', '.join(map(repr, choices))}")
+
+
+def check_table(name: str, data: dict, keys, *, ints=(), strs=(), bools=()) -> dict:
+    """A config table's keys and types (`[tune]`, `[codesign]`): an unknown key is a
+    `ValueError` naming it and the valid keys, a wrong type a `TypeError` naming `name.key`;
+    every other key is a number, returned as float. **Returns:** the checked copy."""
+    data = dict(data)
+    for key, value in data.items():
+        if key not in keys:
+            raise ValueError(f"unknown key {key!r} in [{name}]{did_you_mean(key, keys)}; valid keys: {', '.join(sorted(keys))}")
+        if key in bools:
+            ok = isinstance(value, bool)
+        elif key in ints:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif key in strs:
+            ok = isinstance(value, str)
+        else:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if ok:
+                data[key] = float(value)
+        if not ok:
+            raise TypeError(f"{name}.{key} = {value!r} has type {type(value).__name__}: wrong type")
+    return data

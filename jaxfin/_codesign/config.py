@@ -11,7 +11,7 @@ import numpy as np
 from .._metrics import SCALAR_METRICS
 from .._params import BY_TOML, DESIGNABLE, get
 from .._scenario import Scenario
-from .._validate import did_you_mean
+from .._validate import check_table, did_you_mean
 
 # The objective: a scalar metric of a run (`jaxfin.Metrics`, computed online) or a
 # structural quantity of the design (`mass` [kg], `omega1` [rad/s], `mu_star` [1/s]).
@@ -213,19 +213,7 @@ def codesign_config_from_dict(table: dict, **overrides) -> CodesignConfig:
     """Validate a `[codesign]` table (unknown keys and wrong types are errors naming the key)."""
     data = dict(table)
     data.update({k: v for k, v in overrides.items() if v is not None})
-    for key, value in data.items():
-        if key not in _KEYS:
-            raise ValueError(f"unknown key {key!r} in [codesign]{did_you_mean(key, _KEYS)}; valid keys: {', '.join(sorted(_KEYS))}")
-        if key in _INT_KEYS:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif key in _STR_KEYS:
-            ok = isinstance(value, str)
-        else:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if ok:
-                data[key] = float(value)
-        if not ok:
-            raise TypeError(f"codesign.{key} = {value!r} has type {type(value).__name__}: wrong type")
+    data = check_table("codesign", data, _KEYS, ints=_INT_KEYS, strs=_STR_KEYS)
     return CodesignConfig(**data)
 
 

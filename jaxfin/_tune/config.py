@@ -12,7 +12,7 @@ import equinox as eqx
 from .._scenario import Scenario, SimulationOptions
 from .._solver import DiffraxSolver
 from .._solver.rosenbrock import RosenbrockSolver
-from .._validate import did_you_mean
+from .._validate import check_table
 
 OBJECTIVES = ("command", "reference")
 VOLTAGE_TERMS = ("ise_u", "peak")
@@ -124,21 +124,7 @@ def tune_config_from_dict(table: dict, **overrides) -> TuneConfig:
     """Validate a `[tune]` table (unknown keys and wrong types are errors naming the key)."""
     data = dict(table)
     data.update({k: v for k, v in overrides.items() if v is not None})
-    for key, value in data.items():
-        if key not in _TUNE_KEYS:
-            raise ValueError(f"unknown key {key!r} in [tune]{did_you_mean(key, _TUNE_KEYS)}; valid keys: {', '.join(sorted(_TUNE_KEYS))}")
-        if key in _BOOL_KEYS:
-            ok = isinstance(value, bool)
-        elif key in _INT_KEYS:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif key in _STR_KEYS:
-            ok = isinstance(value, str)
-        else:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            if ok:
-                data[key] = float(value)
-        if not ok:
-            raise TypeError(f"tune.{key} = {value!r} has type {type(value).__name__}: wrong type")
+    data = check_table("tune", data, _TUNE_KEYS, ints=_INT_KEYS, strs=_STR_KEYS, bools=_BOOL_KEYS)
     return TuneConfig(**data)
 
 def with_tuning_options(sc: Scenario, cfg: TuneConfig) -> Scenario:
