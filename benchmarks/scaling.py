@@ -1,6 +1,7 @@
 """Per-sample cost of the online-metrics path (what sweeps run) vs batch size N and vs
-n_elements (model size), peak RSS; and whole sweeps (`jaxfin.sweep`, default flags, written
-to a temporary folder) up to N = 10⁶: samples/s per device after compilation, peak RSS.
+n_elements (model size), peak RSS; and whole sweeps (the `jaxfin sweep` command, default flags, written
+to a temporary folder) up to N = 10⁶: samples/s per device after compilation, wall time of
+the sweep and of its final files, peak RSS (`/usr/bin/time -v`), disk.
 
 Each configuration runs in a fresh subprocess so that peak RSS is its own.
 Usage: python benchmarks/scaling.py [--smoke] [--ns 1,16,256,4096] [--elements 2,5,10,20]
@@ -13,6 +14,7 @@ import argparse
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -33,20 +35,33 @@ def one(N, n_el, T, n_save, rep):
 
 
 def one_sweep(N):
+    """`jaxfin sweep --n-samples N` with default flags, the command users run, under
+    `/usr/bin/time -v` (peak RSS of the whole process, the final files included)."""
+    import re
+    import shutil
     import tempfile
+    import time
 
-    import jax
-
-    import jaxfin
-    from jaxfin._sweep import DEFAULT_UNCERTAIN
-
+    jaxfin_cmd = shutil.which("jaxfin") or sys.executable
+    cmd = [jaxfin_cmd] if jaxfin_cmd != sys.executable else [sys.executable, "-m", "jaxfin"]
     with tempfile.TemporaryDirectory() as d:
-        r = jaxfin.sweep(jaxfin.Scenario.paper(), DEFAULT_UNCERTAIN, n_samples=N, out=d, progress=False)
-        st = r.run_stats
-    n_dev = len(jax.devices())
-    return dict(N=N, devices=n_dev, platform=jax.devices()[0].platform, elapsed_s=st.elapsed_s,
-                first_microbatch_s=st.first_microbatch_s, samples_per_s=st.samples_per_s,
-                samples_per_s_per_device=st.samples_per_s / n_dev, peak_rss_mib=C.peak_rss_mib())
+        t0 = time.perf_counter()
+        res = subprocess.run(["/usr/bin/time", "-v", *cmd, "sweep", "--n-samples", str(N), "--out", d],
+                             capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if res.returncode:
+            raise RuntimeError(res.stderr[-3000:])
+        disk = sum(f.stat().st_size for f in Path(d).rglob("*") if f.is_file())
+    rss_kib = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", res.stderr).group(1))
+    m = re.search(r"computed (\d+) samples in ([\d.]+) s \(([\d.e+]+) samples/s, (\d+) device\(s\)", res.stdout)
+    after = re.search(r"; ([\d.e+]+) samples/s after the first microbatch's ([\d.]+) s", res.stdout)
+    n_dev = int(m.group(4))
+    rate = float(after.group(1)) if after else float("nan")
+    return dict(N=N, devices=n_dev, platform="cpu", command=" ".join(["jaxfin", "sweep", "--n-samples", str(N)]),
+                wall_s=wall, sweep_s=float(m.group(2)), files_s=wall - float(m.group(2)),
+                first_microbatch_s=float(after.group(2)) if after else float("nan"),
+                samples_per_s=rate, samples_per_s_per_device=rate / n_dev, peak_rss_mib=rss_kib / 1024.0,
+                disk_mib=disk / 2**20, stdout=res.stdout.strip().splitlines())
 
 
 def main(argv=None):
@@ -59,16 +74,12 @@ def main(argv=None):
     ap.add_argument("--child", default=None)
     a = ap.parse_args(argv)
     if a.sweep_ns:
-        if a.child:
-            print("RESULT" + json.dumps(one_sweep(int(a.child))))
-            return
         rows = []
         for N in (int(x) for x in a.sweep_ns.split(",")):
-            res = subprocess.run([sys.executable, __file__, "--sweep-ns", a.sweep_ns, "--child", str(N)], capture_output=True, text=True)
-            if res.returncode:
-                raise RuntimeError(res.stderr[-3000:])
-            rows.append(json.loads([l for l in res.stdout.splitlines() if l.startswith("RESULT")][0][6:]))
-        C.print_table(rows, ["N", "platform", "devices", "samples_per_s_per_device", "first_microbatch_s", "elapsed_s", "peak_rss_mib"])
+            rows.append(one_sweep(N))
+            print(json.dumps({k: v for k, v in rows[-1].items() if k != "stdout"}), flush=True)
+        C.print_table(rows, ["N", "platform", "devices", "samples_per_s_per_device", "first_microbatch_s", "sweep_s",
+                             "files_s", "wall_s", "peak_rss_mib", "disk_mib"])
         print("wrote", C.write_json("scaling_sweep", dict(rows=rows), False))
         return
     T, n_save, rep = (0.5, 51, 1) if a.smoke else (10.0, 1001, 1)

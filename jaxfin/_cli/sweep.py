@@ -121,7 +121,10 @@ def run(args) -> int:
     reused = st.chunks_reused
     print(
         f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {st.n_devices} device(s), "
-        f"compilation included)" + (f"; {reused} finished chunk(s) reused" if reused else "")
+        f"compilation included"
+        + (f"; {st.samples_per_s:.3g} samples/s after the first microbatch's {st.first_microbatch_s:.1f} s"
+           if st.samples_per_s == st.samples_per_s else "")
+        + ")" + (f"; {reused} finished chunk(s) reused" if reused else "")
         + (f"; {st.chunks_recomputed} corrupt/partial chunk(s) recomputed" if st.chunks_recomputed else "")
     )
     if s["status_counts"]["diverged"]:
