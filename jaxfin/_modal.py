@@ -1,7 +1,9 @@
 """Modal model (eqs 15-19) and the strict-positive-realness certificate (eqs 24-28).
 
 docs/model.md §4-5. The generalized symmetric eigenproblem K_m v = ω² M v is solved through the
-Cholesky factor of M, so it runs under `jit` and is differentiable (distinct eigenvalues).
+Cholesky factor of M, so it runs under `jit`; it is differentiable in forward and reverse mode
+through `eigh`, a guarded symmetric eigensolver whose derivative stays finite at repeated
+eigenvalues (crossing modes; docs/codesign.md "Derivatives").
 """
 
 from __future__ import annotations
@@ -18,6 +20,53 @@ from ._state_space import StateSpace
 from ._validate import is_tracer, warn
 
 _Modes = Float[Array, " 2n"]
+
+# Two eigenvalues belong to one degenerate cluster when |λ_j − λ_i| ≤ DEGENERATE_RTOL·max(|λ_i|, |λ_j|)
+# + n·ε·max_k |λ_k| (ε the float64 machine epsilon: the second term is the absolute accuracy of
+# the computed eigenvalues themselves). `eigh`'s eigenvector derivative drops the coupling of a
+# cluster's members to each other.
+DEGENERATE_RTOL = 1e-10
+
+
+@jax.custom_jvp
+def eigh(A: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
+    """`jnp.linalg.eigh` of a symmetric A (ascending eigenvalues λ, orthonormal eigenvectors U,
+    A = U diag(λ) Uᵀ) with a derivative that is finite at repeated eigenvalues.
+
+    Derivative (first-order perturbation theory, e.g. Giles 2008, "An extended collection of
+    matrix derivative results", §3.1; degenerate case: Kato, "Perturbation theory for linear
+    operators", II §2): with P = Uᵀ dA U (dA symmetrized, as `jnp.linalg.eigh` does),
+
+        dλ_i = P_ii,      dU = U (F ∘ P),   F_ij = 1/(λ_j − λ_i)  (i ≠ j, distinct),
+
+    and F_ij = 0 when λ_i, λ_j are one degenerate cluster (`DEGENERATE_RTOL`) and F_ii = 0.
+    Where all eigenvalues are distinct this is jax's own rule (the same numbers, to rounding);
+    jax's rule has 1/0 = inf there and gives NaN (inf·0) or overflow. Inside a cluster the
+    eigenvectors are not unique: the rule then keeps U's basis of the cluster's subspace
+    fixed to first order (the standard degenerate-perturbation choice). It is exact when
+    that basis diagonalizes P on the cluster (P_ij = 0 for i ≠ j in the cluster: uncoupled
+    modes that cross, the case of an exact crossing); otherwise the derivative of a single
+    eigenvalue at the crossing is one element of its (non-unique) one-sided derivatives'
+    convex hull, and every derivative stays finite. The rule is linear in dA, so `jax.grad`
+    transposes it.
+    """
+    lam, U = jnp.linalg.eigh(A)
+    return lam, U
+
+
+@eigh.defjvp
+def _eigh_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    lam, U = eigh(A)
+    n = lam.shape[0]
+    gap = lam[None, :] - lam[:, None]  # λ_j − λ_i
+    tol = DEGENERATE_RTOL * jnp.maximum(jnp.abs(lam)[None, :], jnp.abs(lam)[:, None])
+    tol = tol + n * jnp.finfo(lam.dtype).eps * jnp.max(jnp.abs(lam))
+    distinct = jnp.abs(gap) > tol  # False on the diagonal
+    F = jnp.where(distinct, 1.0 / jnp.where(distinct, gap, 1.0), 0.0)
+    dot = lambda X, Y: jnp.matmul(X, Y, precision=jax.lax.Precision.HIGHEST)
+    P = dot(dot(U.T, 0.5 * (dA + dA.T)), U)
+    return (lam, U), (jnp.diagonal(P), dot(U, F * P))
 
 
 class ModalModel(eqx.Module):
@@ -112,7 +161,8 @@ def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
 
     K_m = K − (p_a/L²)·e* e*ᵀ (eq 16, docs/model.md §3) is symmetric, so K_m v = ω² M v is a
     symmetric-definite problem: with M = R Rᵀ, R⁻¹ K_m R⁻ᵀ = U Λ Uᵀ and V = R⁻ᵀ U, which
-    gives Vᵀ M V = I and V⁻¹ = Vᵀ M.
+    gives Vᵀ M V = I and V⁻¹ = Vᵀ M. Differentiable through `eigh` (finite at repeated
+    eigenvalues).
     """
     n_dof = fe.M.shape[0]
     tip = fe.tip
@@ -122,7 +172,7 @@ def modal_model(fe: FEModel, aero: AeroPoint, zeta) -> ModalModel:
     solve_R = lambda X: jax.scipy.linalg.solve_triangular(R, X, lower=True)
     A = solve_R(solve_R(K_m).T).T
     A = 0.5 * (A + A.T)
-    lam, U = jnp.linalg.eigh(A)
+    lam, U = eigh(A)  # derivative finite at crossing modes
     V = jax.scipy.linalg.solve_triangular(R.T, U, lower=False)
     # Fix the arbitrary eigenvector sign: tip displacement component non-negative.
     sign = jnp.where(V[tip] < 0, -1.0, 1.0)
