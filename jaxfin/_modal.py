@@ -43,12 +43,13 @@ def eigh(A: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"
     Where all eigenvalues are distinct this is jax's own rule (the same numbers, to rounding);
     jax's rule has 1/0 = inf there and gives NaN (inf·0) or overflow. Inside a cluster the
     eigenvectors are not unique: the rule then keeps U's basis of the cluster's subspace
-    fixed to first order (the standard degenerate-perturbation choice). It is exact when
-    that basis diagonalizes P on the cluster (P_ij = 0 for i ≠ j in the cluster: uncoupled
-    modes that cross, the case of an exact crossing); otherwise the derivative of a single
-    eigenvalue at the crossing is one element of its (non-unique) one-sided derivatives'
-    convex hull, and every derivative stays finite. The rule is linear in dA, so `jax.grad`
-    transposes it.
+    fixed to first order (the standard degenerate-perturbation choice). The cluster's
+    spectral projector and eigenvalue sum always get their exact derivative; everything is
+    exact when that basis diagonalizes P on the cluster (P_ij = 0 for i ≠ j in it: uncoupled
+    modes that cross); otherwise a crossing eigenvalue's derivative is a point of the convex
+    hull of its one-sided derivatives, and a function of the cluster's eigenvectors misses
+    P's off-diagonal cluster terms, but every derivative is finite. The rule is linear in
+    dA, so `jax.grad` transposes it.
     """
     lam, U = jnp.linalg.eigh(A)
     return lam, U
