@@ -19,6 +19,8 @@ aero_default(alpha_deg)                    MODEL §3, eq (14)
 modal(p, m_a0, p_a)                        MODEL §4, eqs (17)-(19)
 closed_loop_physical(p, m_a0, p_a, ctrl, t_eval, ...)     MODEL §6, physical coords
 closed_loop_modal_numpy(p, m_a0, p_a, ctrl, t_eval, ...)  MODEL §6, modal coords
+closed_loop_metrics(p, m_a0, p_a, ctrl, T, ...)           ISE θ and peak |u| from the dense solution
+static_voltage(p, m_a0, p_a, theta_cmd_deg)               the voltage that holds θ_cmd at rest
 cantilever_frequencies_analytic(EI, rhoA, L, n_modes, tip_inertia_J, tip_mass)
 static_tip_deflection_moment(M, EI, L), static_tip_slope_moment(M, EI, L)
 """
@@ -43,6 +45,8 @@ __all__ = [
     "modal",
     "closed_loop_physical",
     "closed_loop_modal_numpy",
+    "closed_loop_metrics",
+    "static_voltage",
     "cantilever_frequency_equation",
     "cantilever_frequencies_analytic",
     "static_tip_deflection_moment",
@@ -577,6 +581,66 @@ def closed_loop_modal_numpy(
     out["eta"] = out["z"][:, :N]
     out["eta_dot"] = out["z"][:, N : 2 * N]
     return out
+
+
+def closed_loop_metrics(
+    p: Mapping[str, Any] | None,
+    m_a0: float,
+    p_a: float,
+    ctrl: Mapping[str, Any] | None,
+    T: float,
+    rtol: float = 1e-8,
+    atol: float = 1e-11,
+) -> dict[str, float]:
+    """ISE and peak voltage of the modal closed loop (MODEL §6) on [0, T], from the DENSE
+    solution (``solve_ivp(..., dense_output=True)``, Radau with the analytic Jacobian), never
+    from a save grid:
+
+    * ``ise_theta`` = int_0^T (theta - theta_cmd)^2 dt [rad^2 s]: Gauss-Legendre with 6 nodes
+      on every accepted step of the interpolant (Radau's is a cubic per step, so the
+      integrand is a polynomial of degree 6 there and the rule is exact on it);
+    * ``peak_voltage`` = max_t |u(t)| [V]: |u| on 16 points per step, then a bounded scalar
+      maximization on the best step and its neighbours.
+
+    Tolerances: the closed loop's state spans nu_hat ~ 1e3 and eta ~ 1e-5; at rtol = 1e-8,
+    atol = 1e-11 the ISE agrees with rtol = 1e-10, atol = 1e-12 to ~1e-11 relative.
+    Returns dict(ise_theta, peak_voltage, success, nfev).
+    """
+    loop = _make_loop("modal", p, m_a0, p_a, ctrl)
+    c = _ctrl(ctrl)
+    th_cmd = math.radians(float(c["theta_cmd_deg"]))
+    sol = solve_ivp(loop.rhs, (0.0, float(T)), loop.z0(c["nu0"]), method="Radau", jac=loop.jac, rtol=rtol, atol=atol,
+                    dense_output=True)
+    ts = sol.t
+    x, w = np.polynomial.legendre.leggauss(6)
+    mid, half = 0.5 * (ts[1:] + ts[:-1]), 0.5 * (ts[1:] - ts[:-1])
+    tq = (mid[:, None] + half[:, None] * x[None, :]).ravel()
+    e = loop.outputs(sol.sol(tq))["theta"] - th_cmd
+    ise = float(np.sum((half[:, None] * w[None, :]).ravel() * e**2))
+    absu = lambda t: float(np.abs(loop.outputs(sol.sol(np.atleast_1d(t)))["u"][0]))
+    fr = np.linspace(0.0, 1.0, 16)
+    tg = (ts[:-1, None] + (ts[1:] - ts[:-1])[:, None] * fr[None, :]).ravel()
+    ug = np.abs(loop.outputs(sol.sol(tg))["u"])
+    k = int(np.argmax(ug)) // fr.size
+    lo, hi = ts[max(k - 1, 0)], ts[min(k + 2, ts.size - 1)]
+    res = scipy.optimize.minimize_scalar(lambda t: -absu(t), bounds=(lo, hi), method="bounded",
+                                         options={"xatol": 1e-12 * max(float(T), 1.0)})
+    peak = max(float(ug.max()), -float(res.fun), absu(0.0), absu(float(T)))
+    return dict(ise_theta=ise, peak_voltage=peak, success=bool(sol.success), nfev=int(sol.nfev))
+
+
+def static_voltage(p: Mapping[str, Any] | None, m_a0: float, p_a: float, theta_cmd_deg: float) -> float:
+    """The voltage [V] that holds the fin at theta_cmd at rest (MODEL §2-3): the static
+    balance K_m q = B0 u + e* m_a0 / L with theta = w_{n+1} / L, solved for u (two linear
+    solves with the reference FE model)."""
+    p = params(p)
+    n, L = int(p["n_elements"]), float(p["L"])
+    M, K, B0 = fem_matrices(p)
+    Km = _aero_stiffness(K, p_a, L)
+    e = _estar(n)
+    q_u = np.linalg.solve(Km, B0)  # per volt
+    q_a = np.linalg.solve(Km, e * (float(m_a0) / L))  # the aerodynamic moment at theta = 0
+    return float((math.radians(float(theta_cmd_deg)) * L - e @ q_a) / (e @ q_u))
 
 
 def _make_loop(kind: str, p, m_a0, p_a, ctrl) -> _Loop:
