@@ -40,8 +40,8 @@ def eigh(A: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n"
         dλ_i = P_ii,      dU = U (F ∘ P),   F_ij = 1/(λ_j − λ_i)  (i ≠ j, distinct),
 
     and F_ij = 0 when λ_i, λ_j are one degenerate cluster (`DEGENERATE_RTOL`) and F_ii = 0.
-    Where all eigenvalues are distinct this is jax's own rule (the same numbers, to rounding);
-    jax's rule has 1/0 = inf there and gives NaN (inf·0) or overflow. Inside a cluster the
+    Outside degenerate clusters this is jax's own rule (the same numbers, to rounding); at a
+    repeated eigenvalue jax's rule divides by 0 and gives NaN (inf·0). Inside a cluster the
     eigenvectors are not unique: the rule then keeps U's basis of the cluster's subspace
     fixed to first order (the standard degenerate-perturbation choice). The cluster's
     spectral projector and eigenvalue sum always get their exact derivative; everything is
