@@ -189,14 +189,21 @@ def _load_tune(p: Path) -> TuneOutput:
 @dataclass
 class StudyOutput:
     """A sensitivity, worst-case or co-design study as written (`sensitivity.json` /
-    `worst_case.json` / `codesign.json`, nulls read as NaN). **Fields:** `kind`
-    ("sensitivity", "worst-case" or "codesign"), `data` (the JSON)."""
+    `worst_case.json` / `codesign.json` / a Pareto study's `pareto.json`, nulls read as
+    NaN). **Fields:** `kind` ("sensitivity", "worst-case", "codesign" or
+    "codesign-pareto"), `data` (the JSON; a Pareto study's points are also in
+    `point_K/codesign.json`, `jaxfin.load(DIR / "point_K")`)."""
 
     kind: str
     data: dict
 
     def to_pandas(self):
         """Co-design: one row per step (objective, max violation, constraints, design).
+
+        Co-design Pareto study: one row per point, in solve order (the columns of
+        `pareto.csv`): `index`, the swept limit (named by it), `objective_train`,
+        `objective_val`, `feasible`, `feasible_train`, `limiting` (";"-joined), each
+        constraint's validation value, the design.
 
         Sensitivity: one row per (metric, parameter): `S1`, its 95 % CI `S1_lo`, `S1_hi`,
         `ST`, `ST_lo`, `ST_hi`, `dgsm` and `st_bound` (the DGSM upper bound on ST).
@@ -210,6 +217,12 @@ class StudyOutput:
         if self.kind == "codesign":
             return pd.DataFrame([{"objective": e["objective"], "max_violation": e["max_violation"], **e["constraints"],
                                   **e["design"]} for e in d["history"]])
+        if self.kind == "codesign-pareto":
+            return pd.DataFrame([{"index": p["index"], d["limit"]: p["limit"], "objective_train": p["objective"]["train"],
+                                  "objective_val": p["objective"]["val"], "feasible": p["feasible"],
+                                  "feasible_train": p["feasible_train"], "limiting": ";".join(p["limiting"]),
+                                  **{n: c["value"] for n, c in p["constraints"].items()}, **p["design"]}
+                                 for p in d["points"]])
         if self.kind == "sensitivity":
             rows = []
             for m, per in d["indices"].items():
@@ -258,15 +271,16 @@ _LOADERS = {
     "sensitivity": lambda p: _load_study(p, "sensitivity", "sensitivity.json"),
     "worst-case": lambda p: _load_study(p, "worst-case", "worst_case.json"),
     "codesign": lambda p: _load_study(p, "codesign", "codesign.json"),
+    "codesign --pareto": lambda p: _load_study(p, "codesign-pareto", "pareto.json"),  # the marker's command
 }
 # Directories without a marker: the file that identifies each kind.
-_SIGNATURES = (("codesign.json", "codesign"), ("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
+_SIGNATURES = (("pareto.json", "codesign --pareto"), ("codesign.json", "codesign"), ("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
                ("metrics.json", "simulate"), ("summary.json", "reproduce"))
 
 
 def load(path: str | os.PathLike):
     """Read a jaxfin output directory (reproduce, simulate, compare, sweep, tune,
-    sensitivity, worst-case or codesign).
+    sensitivity, worst-case, codesign or a codesign Pareto study).
 
     **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
     `jaxfin.SweepView` (a sweep, read lazily) or `StudyOutput`; each has `.to_pandas()` (pandas optional).

@@ -1,8 +1,10 @@
-"""`jaxfin codesign`: structure–control co-design by gradient → codesign.json, codesign.png."""
+"""`jaxfin codesign`: structure–control co-design by gradient → codesign.json, codesign.png;
+with `--pareto` (or a `[pareto]` table) the Pareto study over one limit → pareto.json,
+pareto.csv, pareto.png, point_K/codesign.json."""
 
 from __future__ import annotations
 
-from ._common import add_config, add_out, out_dir
+from ._common import OUT_ROOT, add_config, add_out, out_dir, print_table
 from .sweep import _int_at_least
 
 
@@ -31,8 +33,33 @@ def add_parser(sub):
     p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N",
                    help="validation samples (overrides codesign.n_val)")
     p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help="seed of the ensembles (overrides codesign.seed)")
+    p.add_argument("--pareto", default=None, metavar="LIMIT=LOW:HIGH:N",
+                   help="a Pareto study: re-solve at N limits linearly spaced in [LOW, HIGH] of one [codesign] limit "
+                   "(field_max, u_max, mass_max, omega1_min, spr_margin_min), from the tightest to the loosest, each "
+                   "point warm-started from the previous one's design (e.g. field_max=0.5e6:4e6:8; replaces a "
+                   "[pareto] table's limit, low, high and n). Writes pareto.json, pareto.csv, pareto.png and "
+                   "point_K/codesign.json, each point as soon as it is done; exits 1 when no point is feasible "
+                   "(default --out: jaxfin-out/codesign_pareto)")
     add_out(p, "codesign")
     return p
+
+
+PARETO_COMMAND = "codesign --pareto"  # the job marker of a Pareto study's directory (jaxfin.load tells them apart)
+
+
+def print_pareto(result) -> None:
+    """The summary `jaxfin codesign --pareto` prints, from a `ParetoRun`: a line, then one
+    row per point (by limit)."""
+    keys = list(result.design_vars)
+    o = result.objective
+    n_ok = sum(p.feasible for p in result.points)
+    print(f"Pareto front of {o['statistic']} {o['name']} ({o['direction']}) over {result.limit}, solved {result.order}: "
+          f"{n_ok}/{len(result.points)} points feasible on every validation sample")
+    rows = [[f"{p.limit:.5g}", f"{p.objective['train']:.5g}", f"{p.objective['val']:.5g}",
+             "yes" if p.feasible else "NO", ", ".join(p.limiting) or "none", *[f"{p.design[k]:.4g}" for k in keys]]
+            for p in sorted(result.points, key=lambda p: p.limit)]
+    print_table(rows, [f"{result.limit} [{result.unit}]", "objective (train)", "objective (val)", "feasible", "limiting",
+                       *[f"{k} [{result.design_vars[k]['unit']}]" for k in keys]])
 
 
 def report(run) -> str:
@@ -69,7 +96,7 @@ def run(args) -> int:
     from .._scenario import Scenario
 
     if args.config:
-        sc, extras = load_scenario(args.config, extra_tables=("design", "codesign", "uncertain"))
+        sc, extras = load_scenario(args.config, extra_tables=("design", "codesign", "uncertain", "pareto"))
         if "design" not in extras:
             raise ValueError(f"{args.config}: no [design] table: name the parameters to optimize, e.g. "
                              "h_p = { low = 1e-4, high = 1e-3 }")
@@ -80,6 +107,9 @@ def run(args) -> int:
     overrides = dict(steps=args.steps, n_samples=args.n_samples, n_val=args.n_val, seed=args.seed)
     cfg = codesign_config_from_dict(table, **overrides)
     dvars = parse_design(design, sc)
+    pcfg = _pareto_config(args, extras)
+    if pcfg is not None:
+        return _run_pareto(args, sc, dvars, cfg, extras.get("uncertain"), pcfg)
     designer = Codesigner(sc, dvars, cfg, extras.get("uncertain"))
     out = out_dir(args, "codesign")
     result = run_codesign(designer, progress=None, log=lambda msg: print(msg, file=sys.stderr))
@@ -88,3 +118,44 @@ def run(args) -> int:
     print(f"wrote {json_path} and {figure_path}")
     # An infeasible end is not a success: exit 1, the report names the failing constraint.
     return 0 if result.feasible else 1
+
+
+def _pareto_config(args, extras):
+    """The study's `ParetoConfig` (the `[pareto]` table, its limit/low/high/n replaced by
+    `--pareto`), or None; validated before anything is traced."""
+    from .._codesign.pareto import parse_pareto_flag, pareto_config_from_dict
+
+    table = extras.get("pareto")
+    if table is not None:
+        pareto_config_from_dict(table)  # the file's table is checked even when the flag replaces it
+    if args.pareto is not None:
+        table = {**({"steps": table["steps"]} if table and "steps" in table else {}), **parse_pareto_flag(args.pareto)}
+    return None if table is None else pareto_config_from_dict(table)
+
+
+def _run_pareto(args, sc, dvars, cfg, uncertain, pcfg) -> int:
+    import sys
+
+    from .. import _interrupt
+    from .._codesign.pareto import run_pareto
+    from .._codesign.pareto_outputs import ParetoWriter
+
+    if args.out == f"{OUT_ROOT}/codesign":  # the default --out: a study has its own
+        args.out = f"{OUT_ROOT}/codesign_pareto"
+    out = out_dir(args, PARETO_COMMAND)
+    writer = ParetoWriter(out)
+
+    def on_point(partial, run):
+        writer.point(partial, run)
+        k = len(partial.points)
+        _interrupt.finished(f"interrupted after {k}/{pcfg.n} Pareto points (kept in {str(out)!r}: pareto.json, "
+                            f"pareto.csv, pareto.png, point_0..point_{k - 1})")
+
+    result = run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=None, log=lambda msg: print(msg, file=sys.stderr),
+                        on_point=on_point)
+    paths = writer.finish(result)
+    print_pareto(result)
+    print(f"wrote {', '.join(str(p) for p in paths)} and point_0..point_{len(result.points) - 1}/codesign.json")
+    # An infeasible point is an answer (no design meets that limit); a front without any
+    # feasible point is not a success.
+    return 0 if any(p.feasible for p in result.points) else 1

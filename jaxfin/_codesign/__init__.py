@@ -52,8 +52,10 @@ failed or SPR-uncertifiable validation samples are listed and make `feasible` fa
 Modules: `config` (`DesignVar`, `CodesignConfig`, parsers, defaults), `problem`
 (design ↔ scenario, per-sample quantities, objective, constraints, the Lagrangian),
 `optimizer` (`Codesigner`: the compiled step and evaluation), `run` (`run_codesign`,
-`codesign`), `result` (`CodesignRun`), `outputs` (files of `jaxfin codesign`; imported
-only by the CLI, as it loads matplotlib).
+`codesign`), `result` (`CodesignRun`), `pareto` (the Pareto study over one limit,
+warm-started from the tightest limit to the loosest: `ParetoConfig`, `run_pareto`,
+`pareto`, `ParetoRun`), `outputs` and `pareto_outputs` (files of `jaxfin codesign` and of
+its `--pareto` study; imported only by the CLI, as they load matplotlib).
 """
 
 from .config import (
@@ -82,3 +84,15 @@ from .problem import (
 )
 from .result import CodesignRun as CodesignRun, CodesignTrajectories as CodesignTrajectories
 from .run import codesign as codesign, run_codesign as run_codesign
+from .pareto import (
+    LIMITS as LIMITS,
+    ParetoConfig as ParetoConfig,
+    ParetoPoint as ParetoPoint,
+    ParetoRun as ParetoRun,
+    pareto_config_from_dict as pareto_config_from_dict,
+    parse_pareto_flag as parse_pareto_flag,
+    run_pareto as run_pareto,
+)
+# The function shadows the submodule as an attribute: `from jaxfin._codesign.pareto import …` still reaches
+# the module (sys.modules["jaxfin._codesign.pareto"]).
+from .pareto import pareto as pareto

@@ -62,9 +62,11 @@ class _Bar:
         self.bar.close()
 
 
-def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None) -> CodesignRun:
+def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None, mu_star_ref: float | None = None) -> CodesignRun:
     """Optimize, then certify on the validation ensemble. **Returns** a `CodesignRun`.
-    `progress`: the bar (None: on a TTY; False: off); `log`: a callable for messages."""
+    `progress`: the bar (None: on a TTY; False: off); `log`: a callable for messages;
+    `mu_star_ref` [1/s]: the SPR constraint's scale (None: the initial design's mean μ* on
+    the training set; a Pareto study fixes it for all its points, `pareto.run_pareto`)."""
     cfg, dvars = designer.cfg, designer.dvars
     log = log or (lambda *a: None)
     t_start = time.perf_counter()
@@ -76,7 +78,8 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     ok0 = np.asarray(ev0.ok)
     if not ok0.any():
         raise ValueError("every training sample failed to solve at the initial design")
-    mu_star_ref = float(np.mean(np.asarray(ev0.Q)[ok0, Q_NAMES.index("mu_star")]))
+    if mu_star_ref is None:
+        mu_star_ref = float(np.mean(np.asarray(ev0.Q)[ok0, Q_NAMES.index("mu_star")]))
     designer.set_constraints(mu_star_ref)
     F0 = float(objective_value(jnp.where(jnp.asarray(ok0)[:, None], jnp.asarray(ev0.Q), 0.0), jnp.asarray(ok0), designer.spec))
     f0 = abs(F0) if abs(F0) > 0 and math.isfinite(F0) else 1.0

@@ -1,0 +1,351 @@
+"""The Pareto study of co-design: the optimum re-solved over a range of one limit
+(`jaxfin codesign --pareto field_max=0.5e6:4e6:8`, or a `[pareto]` table), warm-started,
+with one compilation of the step for the whole front (docs/codesign.md, "Pareto study").
+
+**Order: from the tightest limit to the loosest.** Point k + 1 starts from point k's
+returned design. That design met point k's tighter limit on the training set with the
+back-off (when point k was training-feasible), so it meets point k + 1's looser limit too:
+a feasible start. `run_codesign` counts its start among the candidates it returns the best
+of (the best training-feasible iterate), so point k + 1's training objective is at least as
+good as point k's: the front is monotone in the training objective wherever the previous
+point is training-feasible (up to the rounding of one re-evaluation, ~1e-15 relative). The
+reverse order would start every point outside its own feasible set and guarantee nothing.
+The validation objective (the held-out estimate, what `pareto.png` draws) is not selected
+on, so it is not guaranteed monotone. For this guarantee the SPR constraint's scale (its
+normalizer, which also sets the back-off slack 5 %·μ*) is the first point's initial mean μ*
+for every point, not each point's own start. A tight first point gets `[codesign] steps`
+(the cold start); later points get `[pareto] steps` (default: the same).
+
+"Tight" is the small end of an upper limit (`field_max` [V/m], `u_max` [V], `mass_max` [kg])
+and the large end of a lower one (`omega1_min` [rad/s], `spr_margin_min` [1/s]).
+
+**One compilation.** The limits, the SPR scale, the start and the multipliers are array
+arguments of the compiled step (`optimizer`); the swept constraint is on at every point,
+so every point has the same constraint names and the same `Spec`: the step and the forward
+evaluation compile once for the study (each point's `step_traces` is 0 after the first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import equinox as eqx
+import numpy as np
+
+from .. import _interrupt
+from .._progress import Progress
+from .._scenario import Scenario
+from .._validate import check_table, did_you_mean
+from .config import (
+    DEFAULT_CODESIGN,
+    DEFAULT_DESIGN,
+    DEFAULT_THETA_CMD_DEG,
+    CodesignConfig,
+    DesignVar,
+    codesign_config_from_dict,
+    parse_design,
+)
+from .optimizer import TRACES, Codesigner
+from .result import CodesignRun
+from .run import run_codesign
+
+
+class Limit(eqx.Module):
+    """A limit of `[codesign]` that a Pareto study can sweep. **Fields:** `name` (the
+    `[codesign]` key), `constraint` (the constraint it bounds, `problem.constraints_of`),
+    `sense` ("<=": an upper limit, tight at its small end; ">=": a lower limit, tight at its
+    large end), `unit`, `strict` (the valid range is value > 0; else value ≥ 0)."""
+
+    name: str = eqx.field(static=True)
+    constraint: str = eqx.field(static=True)
+    sense: str = eqx.field(static=True)
+    unit: str = eqx.field(static=True)
+    strict: bool = eqx.field(static=True)
+
+    def range_text(self) -> str:
+        return f"{'> 0' if self.strict else '≥ 0'} [{self.unit}]"
+
+
+LIMITS = {
+    "field_max": Limit("field_max", "field", "<=", "V/m", True),
+    "u_max": Limit("u_max", "peak_voltage", "<=", "V", True),
+    "mass_max": Limit("mass_max", "mass", "<=", "kg", True),
+    "omega1_min": Limit("omega1_min", "omega1", ">=", "rad/s", True),
+    "spr_margin_min": Limit("spr_margin_min", "spr_margin", ">=", "1/s", False),
+}
+FLAG_SYNTAX = "LIMIT=LOW:HIGH:N (e.g. field_max=0.5e6:4e6:8)"
+
+
+class ParetoConfig(eqx.Module):
+    """The `[pareto]` table (or `--pareto LIMIT=LOW:HIGH:N`).
+
+    **Fields:** `limit` (a key of `LIMITS`), `low` < `high` (in the limit's unit, within its
+    valid range: `LIMITS[limit].range_text()`), `n` ≥ 2 points, linearly spaced,
+    `np.linspace(low, high, n)`; `steps` (optimizer steps of every point after the first;
+    None: `[codesign] steps`).
+    """
+
+    limit: str = eqx.field(static=True)
+    low: float = eqx.field(static=True)
+    high: float = eqx.field(static=True)
+    n: int = eqx.field(static=True)
+    steps: int | None = eqx.field(default=None, static=True)
+
+    def __check_init__(self):
+        if self.limit not in LIMITS:
+            raise ValueError(f"pareto.limit = {self.limit!r}{did_you_mean(str(self.limit), LIMITS)}: must be one of "
+                             f"{', '.join(map(repr, LIMITS))} (an optional limit of [codesign])")
+        lim = LIMITS[self.limit]
+        for name in ("low", "high"):
+            v = getattr(self, name)
+            ok = math.isfinite(v) and (v > 0 if lim.strict else v >= 0)
+            if not ok:
+                raise ValueError(f"pareto.{name} = {v!r}: {self.limit} must be finite and {lim.range_text()}")
+        if not self.low < self.high:
+            raise ValueError(f"pareto: low = {self.low!r} must be < high = {self.high!r} ({self.limit} [{lim.unit}])")
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 2:
+            raise ValueError(f"pareto.n = {self.n!r}: must be an integer ≥ 2 (points of the front)")
+        if self.steps is not None and (isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1):
+            raise ValueError(f"pareto.steps = {self.steps!r}: must be an integer ≥ 1 (steps of each point after the first)")
+
+    @property
+    def spec(self) -> Limit:
+        return LIMITS[self.limit]
+
+    def values(self) -> np.ndarray:
+        """The limits in the order they are solved: from the tightest to the loosest (module doc)."""
+        v = np.linspace(self.low, self.high, self.n)
+        return v if self.spec.sense == "<=" else v[::-1]
+
+    def to_dict(self) -> dict:
+        return {"limit": self.limit, "low": self.low, "high": self.high, "n": self.n, "steps": self.steps}
+
+
+_KEYS = ("limit", "low", "high", "n", "steps")
+
+
+def pareto_config_from_dict(table: dict) -> ParetoConfig:
+    """Validate a `[pareto]` table {limit, low, high, n[, steps]}: unknown or missing keys,
+    wrong types and values outside the valid range are one-line errors naming the key."""
+    data = check_table("pareto", table, _KEYS, ints=("n", "steps"), strs=("limit",))
+    missing = [k for k in ("limit", "low", "high", "n") if k not in data]
+    if missing:
+        raise ValueError(f"[pareto] needs limit, low, high and n; missing: {', '.join(missing)} "
+                         f"(e.g. limit = \"field_max\", low = 0.5e6, high = 4e6, n = 8)")
+    return ParetoConfig(**data)
+
+
+def parse_pareto_flag(text: str) -> dict:
+    """`--pareto LIMIT=LOW:HIGH:N` → the `[pareto]` table {limit, low, high, n} (validated
+    by `pareto_config_from_dict`)."""
+    name, eq, rest = str(text).partition("=")
+    parts = rest.split(":")
+    if not eq or len(parts) != 3 or not name.strip():
+        raise ValueError(f"--pareto {text!r}: must be {FLAG_SYNTAX}")
+    try:
+        low, high = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"--pareto {text!r}: LOW and HIGH must be numbers ({FLAG_SYNTAX})") from None
+    try:
+        n = int(parts[2])
+    except ValueError:
+        raise ValueError(f"--pareto {text!r}: N = {parts[2]!r} must be an integer ≥ 2 ({FLAG_SYNTAX})") from None
+    return {"limit": name.strip(), "low": low, "high": high, "n": n}
+
+
+@dataclass(frozen=True)
+class ParetoPoint:
+    """One point of the front (one re-solve of the co-design at one limit).
+
+    **Fields:** `index` (solve order, 0 = the tightest), `limit` (the swept limit's value),
+    `steps`; `initial` (the warm start: the previous point's design; point 0: the
+    scenario's) and `design` {key: value}; `objective` {train, val, initial_train,
+    initial_val} (the returned design on the training and validation sets; at the start);
+    `feasible` (every constraint on every validation sample, as `CodesignRun.feasible`),
+    `feasible_train`; `limiting` (the constraints active on the training set or violated on
+    validation, `CodesignRun.limiting`), `swept_limiting` (the swept limit's constraint is
+    among them); `constraints` {name: {value, limit, unit, sense, satisfied}} on validation;
+    `n_failed` (validation samples that failed or are SPR-uncertifiable); `time_s`,
+    `step_traces` (compilations of the step during this point: 0 after the first);
+    `dir` (where `jaxfin codesign --pareto` writes its `codesign.json`).
+    """
+
+    index: int
+    limit: float
+    steps: int
+    initial: dict[str, float]
+    design: dict[str, float]
+    objective: dict[str, float]
+    feasible: bool
+    feasible_train: bool
+    limiting: list[str]
+    swept_limiting: bool
+    constraints: dict[str, dict]
+    n_failed: int
+    time_s: float
+    step_traces: int
+    dir: str
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def point_of(k: int, value: float, run: CodesignRun, lim: Limit, time_s: float) -> ParetoPoint:
+    o, f = run.objective, run.failures["val"]
+    keep = ("value", "limit", "unit", "sense", "satisfied")
+    return ParetoPoint(
+        index=k, limit=float(value), steps=int(run.config["steps"]), initial=dict(run.initial), design=dict(run.design),
+        objective={"train": o["final"], "val": o["final_val"], "initial_train": o["initial"], "initial_val": o["initial_val"]},
+        feasible=bool(run.feasible), feasible_train=bool(run.feasible_train), limiting=list(run.limiting),
+        swept_limiting=lim.constraint in run.limiting,
+        constraints={n: {k2: c[k2] for k2 in keep} for n, c in run.constraints.items()},
+        n_failed=int(f["n_failed"] + f["n_uncertifiable"]), time_s=float(time_s),
+        step_traces=int(run.timing["step_traces"]), dir=f"point_{k}")
+
+
+@dataclass(frozen=True)
+class ParetoRun:
+    """What `run_pareto` returns; `to_dict()` is exactly `pareto.json`.
+
+    **Fields:** `limit` (the swept `[codesign]` key), `constraint` (the constraint it
+    bounds), `unit`, `sense`, `order` ("tightest to loosest"); `pareto` (the `[pareto]`
+    table), `config` (the `[codesign]` configuration of point 0, every field), `design_vars`
+    {key: {low, high, scale, unit}}, `objective` {name, statistic, direction}; `spr_scale`
+    [1/s] (the SPR constraint's normalizer, fixed for the study); `points` (`ParetoPoint`,
+    in solve order); `complete` (False while points are missing: a study written point by
+    point, or interrupted); `timing` {total_s, step_traces (compilations of the step in
+    the study: 0 or 1), first_step_incl_compile_s}. `runs` (each point's `CodesignRun`,
+    written as `point_K/codesign.json`) is not in the JSON.
+    """
+
+    limit: str
+    constraint: str
+    unit: str
+    sense: str
+    order: str
+    pareto: dict[str, Any]
+    config: dict[str, Any]
+    design_vars: dict[str, dict]
+    objective: dict[str, str]
+    spr_scale: float
+    points: list[ParetoPoint]
+    complete: bool
+    timing: dict[str, float]
+    runs: list[CodesignRun]
+
+    def to_dict(self) -> dict:
+        """The contents of `pareto.json` (no per-point runs: those are `point_K/codesign.json`)."""
+        return {
+            "limit": self.limit, "constraint": self.constraint, "unit": self.unit, "sense": self.sense,
+            "order": self.order, "pareto": self.pareto, "config": self.config, "design_vars": self.design_vars,
+            "objective": self.objective, "spr_scale": self.spr_scale, "complete": self.complete,
+            "n_points": len(self.points), "n_feasible": sum(p.feasible for p in self.points),
+            "points": [p.to_dict() for p in self.points], "timing": self.timing,
+        }
+
+    def table(self) -> dict[str, np.ndarray]:
+        """One row per point (the columns of `pareto.csv`): `index`, the limit (named by
+        it), `objective_train`, `objective_val`, `feasible`, `feasible_train`, `limiting`
+        (names joined by ";"), each validation constraint's value, then the design."""
+        pts = self.points
+        cols: dict[str, np.ndarray] = {
+            "index": np.asarray([p.index for p in pts], dtype=int),
+            self.limit: np.asarray([p.limit for p in pts], dtype=float),
+            "objective_train": np.asarray([p.objective["train"] for p in pts], dtype=float),
+            "objective_val": np.asarray([p.objective["val"] for p in pts], dtype=float),
+            "feasible": np.asarray([p.feasible for p in pts], dtype=bool),
+            "feasible_train": np.asarray([p.feasible_train for p in pts], dtype=bool),
+            "limiting": np.asarray([";".join(p.limiting) for p in pts], dtype=object),
+        }
+        for name in (pts[0].constraints if pts else {}):
+            cols[name] = np.asarray([p.constraints[name]["value"] for p in pts], dtype=float)
+        for key in self.design_vars:
+            cols[key] = np.asarray([p.design[key] for p in pts], dtype=float)
+        return cols
+
+
+def _warm(dvars: tuple[DesignVar, ...], design: dict[str, float]) -> tuple[DesignVar, ...]:
+    """The design variables started at `design` (clipped onto each box: the returned
+    design is inside it up to the rounding of z ↔ x)."""
+    return tuple(dataclasses.replace(v, init=min(max(float(design[v.key]), v.low), v.high)) for v in dvars)
+
+
+def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None,
+               pcfg: ParetoConfig, *, progress: bool | str | None = None, log: Callable[[str], None] | None = None,
+               on_point: Callable[[ParetoRun, CodesignRun], None] | None = None) -> ParetoRun:
+    """Re-solve the co-design at each limit of `pcfg` (tightest first, warm-started: module
+    doc). `on_point(partial, run)` is called after each point with the study so far
+    (`complete` False) and that point's `CodesignRun` (the CLI writes its files there, so
+    that an interrupted study keeps its finished points). **Returns** a `ParetoRun`.
+    **Raises:** `ValueError` before tracing for a configuration of any point that is
+    invalid."""
+    log = log or (lambda msg: None)
+    lim = pcfg.spec
+    values = pcfg.values()
+    steps_later = pcfg.steps if pcfg.steps is not None else cfg.steps
+    # Every point's configuration, validated before anything is traced.
+    cfgs = [dataclasses.replace(cfg, **{pcfg.limit: float(v)}, steps=cfg.steps if k == 0 else steps_later)
+            for k, v in enumerate(values)]
+    # The ensembles and the checks of the design against [uncertain], once, before tracing.
+    Codesigner(base, dvars, cfgs[0], uncertain)
+    t_start = time.perf_counter()
+    traces0 = TRACES["step"]
+    bar = Progress(total=len(values), label=f"pareto {pcfg.limit}", unit="points", enabled=progress, announce=False)
+    say = bar.write if bar.mode != "off" else log
+    meta = dict(limit=pcfg.limit, constraint=lim.constraint, unit=lim.unit, sense=lim.sense, order="tightest to loosest",
+                pareto=pcfg.to_dict(), config={k: getattr(cfgs[0], k) for k in CodesignConfig.__dataclass_fields__},
+                design_vars={v.key: {"low": v.low, "high": v.high, "scale": v.scale, "unit": v.unit} for v in dvars},
+                objective={"name": cfg.objective, "statistic": cfg.statistic, "direction": cfg.direction})
+    points: list[ParetoPoint] = []
+    runs: list[CodesignRun] = []
+    spr_scale: float | None = None
+    dv = dvars
+    t_compile = math.nan
+
+    def study(complete: bool) -> ParetoRun:
+        return ParetoRun(**meta, spr_scale=spr_scale, points=list(points), complete=complete, runs=list(runs),
+                         timing={"total_s": time.perf_counter() - t_start, "step_traces": TRACES["step"] - traces0,
+                                 "first_step_incl_compile_s": t_compile})
+
+    try:
+        for k, (value, cfg_k) in enumerate(zip(values, cfgs)):
+            t0 = time.perf_counter()
+            run = run_codesign(Codesigner(base, dv, cfg_k, uncertain), progress=False, mu_star_ref=spr_scale)
+            if k == 0:
+                spr_scale = float(run.constraints_train["spr_margin"]["scale"])
+                t_compile = float(run.timing["first_step_incl_compile_s"])
+            point = point_of(k, value, run, lim, time.perf_counter() - t0)
+            points.append(point)
+            runs.append(run)
+            say(f"pareto point {k + 1}/{len(values)}: {pcfg.limit} = {value:.6g} {lim.unit}: {cfg.objective} "
+                f"{point.objective['train']:.5g} (training), {point.objective['val']:.5g} (validation); "
+                f"{'feasible' if point.feasible else 'NOT feasible'}; limiting: {', '.join(point.limiting) or 'none'}")
+            if on_point is not None:
+                on_point(study(False), run)
+            bar.update(1)
+            _interrupt.check()  # a Ctrl-C swallowed during the point stops here, its files written
+            dv = _warm(dvars, run.design)  # the next (looser) point starts from this design
+    finally:
+        bar.close()
+    return study(True)
+
+
+def pareto(scenario: Scenario | None = None, design: dict | None = None, codesign: dict | None = None,
+           uncertain: dict | None = None, pareto: dict | ParetoConfig | None = None, *, progress: bool | None = False,
+           log=None, on_point=None) -> ParetoRun:
+    """A Pareto study from Python: the tables as dicts, as `codesign(...)` (None: the
+    documented defaults, `DEFAULT_DESIGN`, `DEFAULT_CODESIGN` on the paper's case at a 3°
+    command), and `pareto` the `[pareto]` table {limit, low, high, n[, steps]} (or a
+    `ParetoConfig`; required). Bad input raises `ValueError`/`TypeError` naming the key
+    before anything is traced."""
+    if pareto is None:
+        raise ValueError("pareto = None: give the [pareto] table, e.g. {'limit': 'field_max', 'low': 0.5e6, 'high': 4e6, 'n': 8}")
+    pcfg = pareto if isinstance(pareto, ParetoConfig) else pareto_config_from_dict(pareto)
+    sc = Scenario.paper(theta_cmd_deg=DEFAULT_THETA_CMD_DEG) if scenario is None else scenario
+    dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
+    cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
+    return run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=progress, log=log, on_point=on_point)
