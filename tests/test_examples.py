@@ -44,7 +44,7 @@ SHORT = {
     "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
-    "codesign": [],  # at full length: the example is small, and shares its compilation with tests/test_codesign.py
+    "codesign": [],  # at full length: the examples are small, and share their compilation with tests/test_codesign.py
     "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
     "worst-case": ["--starts", "2", "--steps", "2"],
 }
@@ -109,7 +109,9 @@ def check_files(out: Path, command: str):
         assert nan_equal([float(r["theta"]) for r in rows], npz["theta"])
         assert nan_equal([float(r["nu1"]) for r in rows], npz["nu"][:, 0])
         assert nan_equal([float(r[f"eta_dot{npz['eta'].shape[1]}"]) for r in rows], npz["eta_dot"][:, -1])
-    assert strict_json(out / JOB_MARKER)["command"] == command
+    # A co-design Pareto study (a [pareto] table or --pareto) marks its directory as its own job.
+    job = "codesign --pareto" if command == "codesign" and (out / "pareto.json").exists() else command
+    assert strict_json(out / JOB_MARKER)["command"] == job
 
 
 def nan_equal(a, b) -> bool:
@@ -154,6 +156,15 @@ def check_load_round_trip(out: Path, argv: list[str]):
         data = strict_json(out / "tune.json")
         assert nan_equal(r.loss_per_step, [null_to_nan(v) for v in data["loss_per_step"]])
         assert r.tuned["mu"] == data["tuned"]["mu"]
+    elif command == "codesign" and (out / "pareto.json").exists():  # a Pareto study: one row per point
+        data = strict_json(out / "pareto.json")
+        rows = list(csv.DictReader((out / "pareto.csv").open()))
+        df = r.to_pandas()
+        assert r.kind == "codesign-pareto" and data["complete"] and len(df) == len(rows) == data["pareto"]["n"]
+        assert nan_equal(df["objective_val"], [float(x["objective_val"]) for x in rows])
+        assert any(p["feasible"] for p in data["points"])  # the command exits 1 when no point is feasible
+        for p in data["points"]:
+            assert strict_json(out / p["dir"] / "codesign.json")["design"] == p["design"]
     elif command == "codesign":
         data = strict_json(out / "codesign.json")
         assert r.kind == "codesign" and r.data["design"] == data["design"] and r.data["feasible"] is True

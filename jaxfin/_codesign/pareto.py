@@ -2,19 +2,24 @@
 (`jaxfin codesign --pareto field_max=0.5e6:4e6:8`, or a `[pareto]` table), warm-started,
 with one compilation of the step for the whole front (docs/codesign.md, "Pareto study").
 
-**Order: from the tightest limit to the loosest.** Point k + 1 starts from point k's
-returned design. That design met point k's tighter limit on the training set with the
-back-off (when point k was training-feasible), so it meets point k + 1's looser limit too:
-a feasible start. `run_codesign` counts its start among the candidates it returns the best
-of (the best training-feasible iterate), so point k + 1's training objective is at least as
-good as point k's: the front is monotone in the training objective wherever the previous
-point is training-feasible (up to the rounding of one re-evaluation, ~1e-15 relative). The
-reverse order would start every point outside its own feasible set and guarantee nothing.
-The validation objective (the held-out estimate, what `pareto.png` draws) is not selected
-on, so it is not guaranteed monotone. For this guarantee the SPR constraint's scale (its
-normalizer, which also sets the back-off slack 5 %·μ*) is the first point's initial mean μ*
-for every point, not each point's own start. A tight first point gets `[codesign] steps`
-(the cold start); later points get `[pareto] steps` (default: the same).
+**Order: from the tightest limit to the loosest, warm-started.** A design that met a
+tighter limit on the training set (with the back-off) meets every looser one: so each point
+after the first starts from the best design evaluated so far in the study (every iterate of
+every earlier point: its training objective and worst-sample constraint values are in the
+history, no re-evaluation) that meets *this* point's limits with the back-off; when there
+is none, from the previous point's returned design. The previous point's returned design is
+among those candidates whenever that point is training-feasible, and `run_codesign` counts
+its start among the iterates it returns the best of (the best training-feasible iterate),
+so a looser limit never gives a worse training objective than a tighter one: the front is
+monotone in the training objective from the first training-feasible point on (up to the
+rounding of one re-evaluation, ~1e-15 relative). The reverse order would start every point
+outside its own feasible set and guarantee nothing. Each point's multipliers restart at 0
+(its first steps explore; the start remains a candidate). The validation objective (the
+held-out estimate, what `pareto.png` draws) is not selected on, so it is not guaranteed
+monotone. For the guarantee the SPR constraint's scale (its normalizer, which also sets the
+back-off slack 5 %·μ*) is the first point's initial mean μ* for every point, not each
+point's own start. The first point gets `[codesign] steps` (the cold start); later points
+get `[pareto] steps` (default: the same).
 
 "Tight" is the small end of an upper limit (`field_max` [V/m], `u_max` [V], `mass_max` [kg])
 and the large end of a lower one (`omega1_min` [rad/s], `spr_margin_min` [1/s]).
@@ -31,7 +36,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import equinox as eqx
 import numpy as np
@@ -50,6 +55,7 @@ from .config import (
     parse_design,
 )
 from .optimizer import TRACES, Codesigner
+from .problem import Constraint, constraints_of, normalized
 from .result import CodesignRun
 from .run import run_codesign
 
@@ -177,6 +183,7 @@ class ParetoPoint:
     index: int
     limit: float
     steps: int
+    start: dict[str, int | None] | None
     initial: dict[str, float]
     design: dict[str, float]
     objective: dict[str, float]
@@ -194,11 +201,12 @@ class ParetoPoint:
         return dataclasses.asdict(self)
 
 
-def point_of(k: int, value: float, run: CodesignRun, lim: Limit, time_s: float) -> ParetoPoint:
+def point_of(k: int, value: float, run: CodesignRun, lim: Limit, time_s: float, start: dict | None) -> ParetoPoint:
     o, f = run.objective, run.failures["val"]
     keep = ("value", "limit", "unit", "sense", "satisfied")
     return ParetoPoint(
-        index=k, limit=float(value), steps=int(run.config["steps"]), initial=dict(run.initial), design=dict(run.design),
+        index=k, limit=float(value), steps=int(run.config["steps"]), start=start, initial=dict(run.initial),
+        design=dict(run.design),
         objective={"train": o["final"], "val": o["final_val"], "initial_train": o["initial"], "initial_val": o["initial_val"]},
         feasible=bool(run.feasible), feasible_train=bool(run.feasible_train), limiting=list(run.limiting),
         swept_limiting=lim.constraint in run.limiting,
@@ -268,6 +276,37 @@ class ParetoRun:
         return cols
 
 
+class Candidate(NamedTuple):
+    """A design evaluated on the training set during the study: its objective, its worst
+    sample's constraint values {name: value}, where it was evaluated (`point`, `step`; step
+    None: the point's returned design)."""
+
+    objective: float
+    values: dict[str, float]
+    design: dict[str, float]
+    point: int
+    step: int | None
+
+
+def candidates_of(k: int, run: CodesignRun) -> list[Candidate]:
+    """Every iterate of point k's history with every training sample solved, and its
+    returned design."""
+    out = [Candidate(e["objective"], e["constraints"], e["design"], k, e["step"]) for e in run.history
+           if e["n_failed"] == 0 and math.isfinite(e["objective"])]
+    if run.failures["train"]["n_failed"] == 0:
+        out.append(Candidate(run.objective["final"], {n: c["value"] for n, c in run.constraints_train.items()},
+                             run.design, k, None))
+    return out
+
+
+def best_start(pool: list[Candidate], cons: tuple[Constraint, ...], backoff: float, direction: str) -> Candidate | None:
+    """The best candidate (by training objective) that meets every constraint of `cons`
+    with the back-off, g_j + backoff ≤ 0 as the step enforces it; None if none does."""
+    ok = [c for c in pool if all(normalized(c.values[x.name], x.limit, x.scale, x.sense) + backoff <= 0.0 for x in cons)]
+    sign = 1.0 if direction == "minimize" else -1.0
+    return min(ok, key=lambda c: sign * c.objective) if ok else None
+
+
 def _warm(dvars: tuple[DesignVar, ...], design: dict[str, float]) -> tuple[DesignVar, ...]:
     """The design variables started at `design` (clipped onto each box: the returned
     design is inside it up to the rounding of z ↔ x)."""
@@ -303,7 +342,8 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
     points: list[ParetoPoint] = []
     runs: list[CodesignRun] = []
     spr_scale: float | None = None
-    dv = dvars
+    dv, start = dvars, None
+    pool: list[Candidate] = []
     t_compile = math.nan
 
     def study(complete: bool) -> ParetoRun:
@@ -318,7 +358,7 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
             if k == 0:
                 spr_scale = float(run.constraints_train["spr_margin"]["scale"])
                 t_compile = float(run.timing["first_step_incl_compile_s"])
-            point = point_of(k, value, run, lim, time.perf_counter() - t0)
+            point = point_of(k, value, run, lim, time.perf_counter() - t0, start)
             points.append(point)
             runs.append(run)
             say(f"pareto point {k + 1}/{len(values)}: {pcfg.limit} = {value:.6g} {lim.unit}: {cfg.objective} "
@@ -328,7 +368,11 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
                 on_point(study(False), run)
             bar.update(1)
             _interrupt.check()  # a Ctrl-C swallowed during the point stops here, its files written
-            dv = _warm(dvars, run.design)  # the next (looser) point starts from this design
+            if k + 1 < len(values):  # the next (looser) point's start (module doc)
+                pool += candidates_of(k, run)
+                best = best_start(pool, constraints_of(cfgs[k + 1], base, spr_scale), cfg.backoff, cfg.direction)
+                best = best or Candidate(math.nan, {}, run.design, k, None)
+                dv, start = _warm(dvars, best.design), {"point": best.point, "step": best.step}
     finally:
         bar.close()
     return study(True)

@@ -20,8 +20,8 @@ _DISPLAY = {"V/m": (1e-6, "kV/mm")}
 def pareto_figure(run) -> Figure:
     """`run`: a `jaxfin._codesign.ParetoRun` (complete or partial). (a) the objective of
     each point's returned design against the limit: validation (the held-out estimate; ●
-    feasible on every validation sample, ✕ not) and training (the selection criterion,
-    dashed), each point labelled with its limiting constraints; (b) the design variables in
+    feasible on every validation sample, joined: the front; ✕ not) and training (the
+    selection criterion, dashed), each point labelled with its limiting constraints; (b) the design variables in
     their boxes (box coordinate z ∈ [0, 1], so that every variable shares the axis)."""
     pts = sorted(run.points, key=lambda p: p.limit)
     factor, unit = _DISPLAY.get(run.unit, (1.0, run.unit))
@@ -35,7 +35,7 @@ def pareto_figure(run) -> Figure:
         f_val = np.asarray([p.objective["val"] for p in pts], dtype=float)
         f_tr = np.asarray([p.objective["train"] for p in pts], dtype=float)
         ax[0].plot(x, f_tr, "--", color="0.5", lw=1.0, marker=".", label="training (selection criterion)")
-        ax[0].plot(x, f_val, "-", color="C0", lw=1.2)
+        ax[0].plot(x[feas], f_val[feas], "-", color="C0", lw=1.2)  # the front: feasible points only
         ax[0].plot(x[feas], f_val[feas], "o", color="C0", ms=6, label="validation, feasible")
         ax[0].plot(x[~feas], f_val[~feas], "x", color="C3", ms=8, mew=2, label="validation, NOT feasible")
         for xi, fi, p in zip(x, f_val, pts):
