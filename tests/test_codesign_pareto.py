@@ -25,6 +25,8 @@ from jaxfin._cli import main
 from jaxfin._codesign import (
     TRACES,
     Codesigner,
+    ParetoPoint,
+    ParetoRun,
     codesign_config_from_dict,
     pareto,
     pareto_config_from_dict,
@@ -33,6 +35,7 @@ from jaxfin._codesign import (
     run_codesign,
 )
 from jaxfin._io import JOB_MARKER, load_scenario
+from jaxfin._plot.pareto import pareto_figure
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "codesign_field.toml"
 PARETO_MODULE = sys.modules["jaxfin._codesign.pareto"]  # the attribute is the function `pareto`
@@ -266,3 +269,34 @@ def test_pareto_flag_parses_and_cli_refuses_bad_input_before_tracing(tmp_path, c
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "unknown key 'step' in [pareto] (did you mean 'steps'?)" in err, err
     assert TRACES == traces
+
+
+def test_pareto_figure_marks_infeasible_points():
+    """pareto.png's panels from a hand-made study: the front joins the feasible points only,
+    the infeasible one is a separate ✕, the design panel draws each variable's box coordinate."""
+    box = {"beam.h_p": {"low": 1e-4, "high": 1e-3, "scale": "log", "unit": "m"},
+           "controller.mu": {"low": 0.05, "high": 2.0, "scale": "linear", "unit": "1/s"}}
+
+    def point(k, limit, f, feasible, h_p, mu):
+        return ParetoPoint(index=k, limit=limit, steps=2, start=None, initial={}, design={"beam.h_p": h_p, "controller.mu": mu},
+                           objective={"train": f * 1.1, "val": f, "initial_train": f, "initial_val": f}, feasible=feasible,
+                           feasible_train=feasible, limiting=["field"], swept_limiting=True, constraints={}, n_failed=0,
+                           time_s=1.0, step_traces=0, dir=f"point_{k}")
+
+    pts = [point(0, 1e6, 3.0, False, 1e-4, 0.05), point(1, 2e6, 2.0, True, 10 ** -3.5, 1.025), point(2, 3e6, 1.0, True, 1e-3, 2.0)]
+    run = ParetoRun(limit="field_max", constraint="field", unit="V/m", sense="<=", order="tightest to loosest",
+                    pareto={"limit": "field_max", "low": 1e6, "high": 3e6, "n": 4, "steps": None}, config={},
+                    design_vars=box, objective={"name": "ise_theta", "statistic": "mean", "direction": "minimize"},
+                    spr_scale=0.5, points=pts, complete=False, timing={}, runs=[])
+    fig = pareto_figure(run)
+    a, b = fig.axes[:2]
+    lines = {ln.get_label(): ln for ln in a.lines}
+    np.testing.assert_array_equal(lines["validation, feasible"].get_xdata(), [2.0, 3.0])  # kV/mm
+    np.testing.assert_array_equal(lines["validation, NOT feasible"].get_xdata(), [1.0])
+    np.testing.assert_array_equal(lines["validation, NOT feasible"].get_ydata(), [3.0])
+    front = [ln for ln in a.lines if ln.get_label().startswith("_") and ln.get_linestyle() == "-"]
+    assert len(front) == 1 and list(front[0].get_xdata()) == [2.0, 3.0]
+    z = {ln.get_label().split(" ")[0]: ln.get_ydata() for ln in b.lines}
+    np.testing.assert_allclose(z["beam.h_p"], [0.0, 0.5, 1.0], atol=1e-12)
+    np.testing.assert_allclose(z["controller.mu"], [0.0, 0.5, 1.0], atol=1e-12)
+    assert "3 of 4 points" in fig._suptitle.get_text()

@@ -21,7 +21,8 @@ def add_parser(sub):
         "with projected Adam steps and forward-mode derivatives through the FEM, the eigenproblem and the closed "
         "loop. The result is re-evaluated on a held-out validation ensemble. Writes codesign.json (design, "
         "initial, objective, constraints {value, limit, satisfied}, feasible, history) and codesign.png; exits 1 "
-        "when the returned design is not feasible on every validation sample. "
+        "when the returned design is not feasible on every validation sample. A [pareto] table (or --pareto) "
+        "makes it a Pareto study over one limit. "
         "Without --config: the paper's case at a 3 deg command, h_p in [0.1, 1] mm, h_b in [0.3, 0.8] mm, "
         "mu in [0.05, 2] 1/s, minimizing the mean ISE of theta under a 2 kV/mm field limit "
         "(jaxfin._codesign.DEFAULT_DESIGN, DEFAULT_CODESIGN).",
@@ -36,7 +37,8 @@ def add_parser(sub):
     p.add_argument("--pareto", default=None, metavar="LIMIT=LOW:HIGH:N",
                    help="a Pareto study: re-solve at N limits linearly spaced in [LOW, HIGH] of one [codesign] limit "
                    "(field_max, u_max, mass_max, omega1_min, spr_margin_min), from the tightest to the loosest, each "
-                   "point warm-started from the previous one's design (e.g. field_max=0.5e6:4e6:8; replaces a "
+                   "point warm-started from the best design found so far that meets its limits, so that a looser "
+                   "limit never gives a worse training objective (e.g. field_max=0.5e6:4e6:8; replaces a "
                    "[pareto] table's limit, low, high and n). Writes pareto.json, pareto.csv, pareto.png and "
                    "point_K/codesign.json, each point as soon as it is done; exits 1 when no point is feasible "
                    "(default --out: jaxfin-out/codesign_pareto)")
