@@ -1,9 +1,10 @@
 """The co-design Pareto study (jaxfin._codesign.pareto, `jaxfin codesign --pareto`): the
 front is solved from the tightest limit to the loosest, each point warm-started from the
-previous one's design, and is then monotone in the training objective; the points reproduce
-a hand-written loop of `run_codesign`; the step compiles once for the whole study; the
-files, the `jaxfin.load` round trip, an interrupted study's kept points, and the one-line
-errors for bad `[pareto]` / `--pareto` input (before anything is traced).
+best design evaluated before it that meets its limits (recomputed here from the histories),
+and is then monotone in the training objective; the last point reproduces `run_codesign`
+started by hand; the step compiles once for the whole study; the files, the `jaxfin.load`
+round trip, an interrupted study's kept points, the figure's marking of infeasible points,
+and the one-line errors for bad `[pareto]` / `--pareto` input (before anything is traced).
 
 Kept cheap: the problem has the structure of examples/codesign_field.toml (n_elements = 2,
 T = 8 s, 4 training samples, the same design keys, scales and constraints), so it shares the
