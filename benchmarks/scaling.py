@@ -52,6 +52,14 @@ def one_sweep(N):
         if res.returncode:
             raise RuntimeError(res.stderr[-3000:])
         disk = sum(f.stat().st_size for f in Path(d).rglob("*") if f.is_file())
+        # `jaxfin.load` of the finished directory, in a process of its own (its own peak RSS).
+        probe = ("import time, jaxfin; t0 = time.perf_counter(); v = jaxfin.load(%r); "
+                 "print('LOAD', time.perf_counter() - t0, v.n_samples)" % d)
+        lres = subprocess.run(["/usr/bin/time", "-v", sys.executable, "-c", probe], capture_output=True, text=True)
+        if lres.returncode:
+            raise RuntimeError(lres.stderr[-3000:])
+        load_s = float(re.search(r"LOAD ([\d.e+-]+)", lres.stdout).group(1))
+        load_rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", lres.stderr).group(1)) / 1024.0
     rss_kib = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", res.stderr).group(1))
     m = re.search(r"computed (\d+) samples in ([\d.]+) s \(([\d.e+]+) samples/s, (\d+) device\(s\)", res.stdout)
     after = re.search(r"; ([\d.e+]+) samples/s after the first microbatch's ([\d.]+) s", res.stdout)
@@ -61,7 +69,7 @@ def one_sweep(N):
                 wall_s=wall, sweep_s=float(m.group(2)), files_s=wall - float(m.group(2)),
                 first_microbatch_s=float(after.group(2)) if after else float("nan"),
                 samples_per_s=rate, samples_per_s_per_device=rate / n_dev, peak_rss_mib=rss_kib / 1024.0,
-                disk_mib=disk / 2**20, stdout=res.stdout.strip().splitlines())
+                disk_mib=disk / 2**20, load_s=load_s, load_peak_rss_mib=load_rss, stdout=res.stdout.strip().splitlines())
 
 
 def main(argv=None):
@@ -79,7 +87,7 @@ def main(argv=None):
             rows.append(one_sweep(N))
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "stdout"}), flush=True)
         C.print_table(rows, ["N", "platform", "devices", "samples_per_s_per_device", "first_microbatch_s", "sweep_s",
-                             "files_s", "wall_s", "peak_rss_mib", "disk_mib"])
+                             "files_s", "wall_s", "peak_rss_mib", "disk_mib", "load_s", "load_peak_rss_mib"])
         print("wrote", C.write_json("scaling_sweep", dict(rows=rows), False))
         return
     T, n_save, rep = (0.5, 51, 1) if a.smoke else (10.0, 1001, 1)
