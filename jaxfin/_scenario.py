@@ -19,7 +19,7 @@ from ._closed_loop import ClosedLoop, Maneuver, Solution, make_solution
 from ._control import CGTController
 from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
 from ._params import check_fields, default, field
-from ._solver import AbstractSolver, RosenbrockSolver
+from ._solver import AbstractSolver, DiffraxSolver, RosenbrockSolver
 
 
 class SimulationOptions(eqx.Module):
@@ -56,6 +56,20 @@ class SimulationOptions(eqx.Module):
     def ts(self) -> np.ndarray:
         """The save grid, uniform on [0, T] (concrete numpy: solvers size their work by it)."""
         return np.linspace(0.0, self.T, self.n_save)
+
+
+# The certificates' re-simulation (`jaxfin worst-case`, `jaxfin codesign`): an independent
+# solver (diffrax Kvaerno5, not the default RODAS4) at tight tolerances. Converged: on the
+# co-design example's validation samples it agrees with rtol 1e-10 / atol 1e-12 to 7e-11
+# relative in ISE θ and in peak |u| (the default RODAS4 to 1e-7).
+TIGHT = {"rtol": 1e-8, "atol": 1e-10}
+
+
+def tight_options(options: SimulationOptions) -> SimulationOptions:
+    """`options` (same T, save grid and step budget) with the certificates' solver:
+    `DiffraxSolver()` (Kvaerno5) at the `TIGHT` tolerances."""
+    return SimulationOptions(T=options.T, n_save=options.n_save, max_steps=options.max_steps, solver=DiffraxSolver(),
+                             **TIGHT)
 
 
 class Scenario(eqx.Module):

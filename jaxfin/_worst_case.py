@@ -34,7 +34,7 @@ from ._ensemble import run_points
 from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import worst_case_figure
 from ._modal import spr_certificate
-from ._solver import DiffraxSolver
+from ._scenario import TIGHT, tight_options
 from ._online import T_THETA_6S
 from ._sensitivity import FinValues, check_metrics, fin_gradients, load_study, run_key
 from ._sweep import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE, evaluate_params
@@ -44,9 +44,6 @@ from ._validate import check_int, check_range
 SMALLER_IS_WORSE = ("mu_star", "spr_margin", "theta_6s_deg", "theta_final_deg")
 # Metrics that need only the modal model and its SPR certificate (no time integration).
 CERTIFICATE_METRICS = ("mu_star", "spr_margin")
-# The certificate's re-simulation: an independent solver (diffrax Kvaerno5) at tight
-# tolerances (the default solver's step buffer is sized for its default tolerances).
-TIGHT = {"rtol": 1e-8, "atol": 1e-10}
 
 
 def uncertainty_box(spec: UncertainSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +244,7 @@ def worst_case(
     sign = 1.0 if direction == "max" else -1.0
     k = int(np.nanargmax(sign * mv)) if np.isfinite(mv).any() else 0
     # The certificate: the best point (and the nominal, for the figure) at tight tolerances.
-    tight = dataclasses.replace(scenario, options=dataclasses.replace(scenario.options, **TIGHT, solver=DiffraxSolver()))
+    tight = dataclasses.replace(scenario, options=tight_options(scenario.options))
     best = {n: float(lo[i] + res["z"][i] * (hi[i] - lo[i])) for i, n in enumerate(names)}
     nominal = dict(zip(names, spec.nominal))
     both = {n: jnp.array([best[n], nominal[n]]) for n in names}

@@ -12,6 +12,7 @@ array arguments and never recompile. The solving checks share one test function,
 xdist cannot split them over two workers.
 """
 
+import json
 from pathlib import Path
 
 import equinox as eqx
@@ -33,7 +34,10 @@ from jaxfin._codesign import (
     parse_design,
     run_codesign,
 )
-from jaxfin._codesign.problem import static_voltage
+from jaxfin._codesign.baseline import EQUAL_TOL, compare, random_search
+from jaxfin._codesign.certificate import tight_batch
+from jaxfin._codesign.problem import Q_NAMES, static_voltage, to_design
+from jaxfin._codesign.report import report as _report
 from jaxfin._io import load_scenario
 
 from . import reference as ref
@@ -185,3 +189,121 @@ def test_static_voltage_matches_the_cantilever_formula(alpha, h_p, h_b):
     th = np.radians(3.0)
     M = (th * L * (1.0 - p_a * L / (3.0 * EI)) - m_a0 * L**2 / (3.0 * EI)) * 2.0 * EI / L**2
     np.testing.assert_allclose(float(static_voltage(sc)), -M / c, rtol=1e-9)
+
+
+# -- the certificate and the random-search baseline (issue 21 item 5) -------------------------
+
+def _certificate_catches_what_the_default_solver_misses(tmp_path, capsys):
+    """A field limit between the default solver's value and the tight Kvaerno5 value of the
+    returned design: the optimizer's own validation numbers say it holds, the certificate
+    says it does not, so the run is not feasible (exit 1) and names the constraint. At 0.5°
+    and α ∈ [5°, 10°] the field is the transient's peak |u| (the static voltage is smaller),
+    which the solvers compute with different errors; learning_rate = 1e-9 keeps the design
+    at the start (to ~1e-9 in box units, far below the gap between the two values)."""
+    text = EXAMPLE.read_text().replace("theta_cmd_deg = 3.0", "theta_cmd_deg = 0.5")
+    text = text.replace('zeta = { dist = "uniform", rel_low = -0.2, rel_high = 0.2 }\n', "")
+    text = text.replace("alpha_deg = { dist = \"uniform\", low = -10.0, high = 10.0 }",
+                        "alpha_deg = { dist = \"uniform\", low = 5.0, high = 10.0 }")
+    text = text.replace("spr_margin_min = 0.03", "spr_margin_min = 0.0").replace("steps = 150", "steps = 1")
+    text = text.replace("learning_rate = 0.05", "learning_rate = 1e-9\nbaseline = false")
+    cfg_path = tmp_path / "certify.toml"
+    cfg_path.write_text(text)
+    sc, extras = load_scenario(cfg_path, extra_tables=("design", "codesign", "uncertain"))
+    d = Codesigner(sc, parse_design(extras["design"], sc), codesign_config_from_dict(extras["codesign"]), extras["uncertain"])
+    val, z0 = d.val_batch(), d.z0()
+    h_p = float(sc.beam.h_p)
+    fields = []
+    for batch in (val, tight_batch(val)):
+        ev = d.evaluate(z0, batch, d.cfg.n_samples)
+        Q = np.asarray(ev.Q)
+        peak, u_s = Q[:, Q_NAMES.index("peak_voltage")], Q[:, Q_NAMES.index("u_static")]
+        assert np.max(peak) > np.max(np.abs(u_s))  # the transient sets the worst field here
+        fields.append(float(np.max(peak)) / h_p)
+    f_default, f_tight = fields
+    assert f_tight > f_default * (1 + 1e-6), fields  # the precondition: a gap to put the limit in
+    limit = 0.5 * (f_default + f_tight)
+    cfg_path.write_text(text.replace("field_max = 2.0e6", f"field_max = {limit!r}"))
+    rc = main(["codesign", "--config", str(cfg_path), "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    data = json.loads((tmp_path / "out" / "codesign.json").read_text())
+    cons, cert = data["constraints"]["field"], data["certificate"]
+    assert cons["satisfied"] and np.isclose(cons["value"], f_default, rtol=1e-7)  # the default solver: holds
+    c = cert["design"]["constraints"]["field"]
+    assert not c["satisfied"] and np.isclose(c["value"], f_tight, rtol=1e-7)  # Kvaerno5: violated
+    np.testing.assert_allclose(c["relative_difference"], (f_tight - f_default) / f_default, rtol=1e-2)
+    assert cert["certified"] is False and data["feasible"] is False and "field" in data["limiting"]
+    assert cert["solver"] == "kvaerno5" and cert["rtol"] <= 1e-8 and cert["n_samples"] == d.cfg.n_val
+    assert rc == 1 and "NOT certified" in out and "VIOLATED" in out.split("certificate (")[1], out
+    # codesign.json: the certificate's fields and types.
+    for entry in (cert["design"], cert["initial"]):
+        assert isinstance(entry["objective"], float) and isinstance(entry["objective_optimizer"], float)
+        assert isinstance(entry["feasible"], bool) and entry["failures"]["n"] == d.cfg.n_val
+        for v in entry["constraints"].values():
+            assert {"value", "limit", "unit", "sense", "satisfied", "value_optimizer", "relative_difference"} <= set(v)
+    assert isinstance(cert["beats_initial"], bool) and data["baseline"] is None
+
+
+def _baseline_budget_choice_and_reproducibility():
+    """The random search: m = steps·(d + 1) + 2 designs on the N training samples (the
+    optimizer's solves), each design's training terms from the batched program equal to
+    the per-design forward evaluation, the choice rule replayed in a Python loop, and the
+    same seed giving the same answer."""
+    d = _example(steps=2)
+    d.set_constraints(0.45)
+    train, val = d.train_batch(), d.val_batch()
+    seen = []
+    batched = d.evaluate_candidates
+
+    def counting(Z, batch, chunk):
+        seen.append(np.asarray(Z))
+        return batched(Z, batch, chunk)
+
+    d.evaluate_candidates = counting
+    b = random_search(d, train, val, d.cfg.n_samples, objective_val=1.0, feasible_val=True, optimizer_s=0.0)
+    N, steps, n_d = d.cfg.n_samples, 2, 3
+    assert b["budget"]["optimizer"] == b["budget"]["baseline"] == N * (steps * (n_d + 1) + 2) == 40
+    (Z,) = seen
+    assert Z.shape == (steps * (n_d + 1) + 2, n_d) and np.all((Z >= 0) & (Z <= 1)) and len(np.unique(Z, axis=0)) == len(Z)
+    # Independent of the batched program: one forward evaluation per design, the rule in a loop.
+    keys, Fs = [], []
+    for z in Z:
+        F, cons, _, fail = _report(d.evaluate(z, train, N), d)
+        viol = max(max(c["normalized"] + d.cfg.backoff, 0.0) for c in cons.values())
+        keys.append((fail["n_failed"] > 0, viol > 0, viol, F))  # usable first, then feasible, then the objective
+        Fs.append(F)
+    best = min(range(len(Z)), key=lambda k: keys[k])
+    x = np.asarray(to_design(jnp.asarray(Z[best]), d.spec, d.box))
+    np.testing.assert_allclose([b["design"][v.key] for v in d.dvars], x, rtol=1e-12)
+    np.testing.assert_allclose(b["objective_train"], Fs[best], rtol=1e-10)
+    assert b["n_train_feasible"] == sum(not k[0] and not k[1] for k in keys)
+    F_val, _, feas_val, _ = _report(d.evaluate(Z[best], val, N), d)
+    assert b["objective_val"] == F_val and b["feasible"] == feas_val
+    assert b["comparison"]["result"] in ("optimizer better", "baseline better", "equal", "neither feasible")
+    assert isinstance(b["objective_val"], float) and isinstance(b["feasible"], bool)
+    # Reproducible (the same stream), and the seed matters.
+    d.evaluate_candidates = batched
+    again = random_search(d, train, val, N, objective_val=1.0, feasible_val=True, optimizer_s=0.0)
+    assert again["design"] == b["design"] and again["objective_val"] == b["objective_val"]
+    d1 = _example(steps=2, seed=1)
+    d1.set_constraints(0.45)
+    other = random_search(d1, d1.train_batch(), d1.val_batch(), N, objective_val=1.0, feasible_val=True, optimizer_s=0.0)
+    assert other["design"] != b["design"] and other["seed"] == 1
+
+
+@pytest.mark.xdist_group("ensemble")  # shares the tight and the batched programs with the examples' runs
+def test_codesign_certificate_and_baseline(tmp_path, capsys):
+    traces = dict(TRACES)
+    _certificate_catches_what_the_default_solver_misses(tmp_path, capsys)
+    _baseline_budget_choice_and_reproducibility()
+    assert TRACES["candidates"] - traces["candidates"] <= 1 and TRACES["step"] - traces["step"] <= 1
+
+
+def test_baseline_comparison_rule():
+    """Feasibility first, then the objective (minimize: sign +1), equal within EQUAL_TOL."""
+    assert compare(1.0, 1.0, True, 1.5, True) == ("optimizer better", 0.5)
+    assert compare(1.0, 1.0, True, 0.5, True) == ("baseline better", -0.5)
+    assert compare(-1.0, 1.0, True, 1.5, True) == ("baseline better", -0.5)  # maximize
+    assert compare(1.0, 1.0, False, 1.5, True)[0] == "baseline better"
+    assert compare(1.0, 1.0, True, 0.5, False)[0] == "optimizer better"
+    assert compare(1.0, 1.0, False, 0.5, False)[0] == "neither feasible"
+    assert compare(1.0, 1.0, True, 1.0 + 0.5 * EQUAL_TOL, True)[0] == "equal"

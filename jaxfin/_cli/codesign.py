@@ -49,6 +49,24 @@ def report(run) -> str:
     verdict = "feasible on every validation sample" if run.feasible else "NOT feasible on the validation set"
     lines.append(f"{verdict}; limiting: {', '.join(run.limiting) or 'none'}; failed samples {f['n_failed']}/{f['n']}, "
                  f"uncertifiable {f['n_uncertifiable']}")
+    c = run.certificate
+    if c is not None:
+        d, i = c["design"], c["initial"]
+        rel = [d["objective_relative_difference"]] + [v["relative_difference"] for v in d["constraints"].values()]
+        lines.append(f"certificate ({c['solver']}, rtol {c['rtol']:g}, atol {c['atol']:g}, {c['n_samples']} validation samples): "
+                     f"{'certified' if c['certified'] else 'NOT certified'}; objective {i['objective']:.5g} -> "
+                     f"{d['objective']:.5g} ({'beats' if c['beats_initial'] else 'does not beat'} the initial design); "
+                     f"largest relative difference from the optimizer's numbers {max(abs(r) for r in rel):.1e}")
+        lines.append("  " + "; ".join(f"{n} {v['value']:.5g} {v['unit']} ({'holds' if v['satisfied'] else 'VIOLATED'})"
+                                      for n, v in d["constraints"].items()))
+    b = run.baseline
+    if b is not None:
+        cmp = b["comparison"]
+        design = ", ".join(f"{k.split('.')[-1]} {v:.4g}" for k, v in b["design"].items())
+        lines.append(f"baseline (random search, {b['budget']['baseline']} solves = the optimizer's budget, "
+                     f"{b['budget']['designs']} designs): {design}; validation {b['objective_val']:.5g} "
+                     f"({'feasible' if b['feasible'] else 'NOT feasible'}); {cmp['result']} "
+                     f"(baseline {cmp['relative_difference']:+.1%} vs the optimizer)")
     return "\n".join(lines)
 
 

@@ -146,6 +146,10 @@ class CodesignConfig(eqx.Module):
       state: no recompilation), `steps`.
     - `n_samples` (training), `n_val` (validation), `seed`.
     - `T` [s], `n_traj` (points of the coarse θ, u grid of the figure): None: `[simulation]`'s T.
+    - `certify`: re-simulate the returned and the initial design on every validation sample
+      with diffrax Kvaerno5 at tight tolerances (`jaxfin._scenario.TIGHT`) and report it
+      (`certificate`; `feasible` needs it); `baseline`: a uniform random search in the box
+      with the optimizer's number of closed-loop solves (`baseline`). False: skip (quick runs).
     """
 
     objective: str = eqx.field(default="ise_theta", static=True)
@@ -171,6 +175,8 @@ class CodesignConfig(eqx.Module):
     seed: int = eqx.field(default=0, static=True)
     T: float | None = eqx.field(default=None, static=True)
     n_traj: int = eqx.field(default=101, static=True)
+    certify: bool = eqx.field(default=True, static=True)
+    baseline: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         for name, options in (("objective", OBJECTIVES), ("direction", DIRECTIONS), ("statistic", STATISTICS),
@@ -207,13 +213,14 @@ class CodesignConfig(eqx.Module):
 _KEYS = tuple(CodesignConfig.__dataclass_fields__)
 _INT_KEYS = ("dual_every", "steps", "n_samples", "n_val", "seed", "n_traj")
 _STR_KEYS = ("objective", "direction", "statistic", "optimizer")
+_BOOL_KEYS = ("certify", "baseline")
 
 
 def codesign_config_from_dict(table: dict, **overrides) -> CodesignConfig:
     """Validate a `[codesign]` table (unknown keys and wrong types are errors naming the key)."""
     data = dict(table)
     data.update({k: v for k, v in overrides.items() if v is not None})
-    data = check_table("codesign", data, _KEYS, ints=_INT_KEYS, strs=_STR_KEYS)
+    data = check_table("codesign", data, _KEYS, ints=_INT_KEYS, strs=_STR_KEYS, bools=_BOOL_KEYS)
     return CodesignConfig(**data)
 
 

@@ -39,7 +39,7 @@ from .problem import (
 
 # Traces of the step and of the forward evaluation (a Python side effect runs only while
 # tracing): a test asserts that nothing recompiles between steps or between runs.
-TRACES = {"step": 0, "forward": 0}
+TRACES = {"step": 0, "forward": 0, "candidates": 0}
 
 
 def value_and_jacfwd(f, z):
@@ -99,6 +99,32 @@ def _forward(z, batch, box: Box, spec: Spec) -> Evaluation:
     TRACES["forward"] += 1
     Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
     return Evaluation(Q=Q, ok=ok, certifiable=cert, theta=theta, u=u)
+
+
+class CandidateTerms(NamedTuple):
+    """The training terms of a batch of designs (leading axis: designs), as the step's."""
+
+    objective: jax.Array  # (m,) ensemble objective, user units
+    values: jax.Array  # (m, n_c) constraint values, their units
+    g: jax.Array  # (m, n_c) normalized violations plus the back-off (≤ 0: holds with the slack)
+    n_failed: jax.Array  # (m,) samples whose solve failed or was not finite
+
+
+@eqx.filter_jit
+def _forward_candidates(Z, batch, box: Box, lim: Limits, spec: Spec) -> CandidateTerms:
+    """The objective and constraints of m designs Z (m, d) over one ensemble: one forward solve
+    per (design, sample), every pair in one batched program (vmap over designs of vmap over
+    samples)."""
+    TRACES["candidates"] += 1
+    zeros = jnp.zeros(len(spec.constraints))
+
+    def one(z):
+        Q, (ok, _, _, _) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
+        Q = jnp.where(ok[:, None], Q, 0.0)
+        t = augmented_lagrangian(Q, ok, zeros, 1.0, 1.0, spec, lim)  # only its objective, values and g
+        return CandidateTerms(objective=t.objective, values=t.values, g=t.g, n_failed=jnp.sum(~ok))
+
+    return jax.vmap(one)(Z)
 
 
 @functools.lru_cache(maxsize=None)
@@ -176,6 +202,18 @@ class Codesigner:
 
     def forward(self, z, batch) -> Evaluation:
         return _forward(jnp.asarray(z, dtype=jnp.float64), batch, self.box, self.spec.without_constraints())
+
+    def evaluate_candidates(self, Z, batch, chunk: int) -> CandidateTerms:
+        """`CandidateTerms` of the designs Z (m, d) on `batch` (after `set_constraints`), in
+        chunks of `chunk` designs (the padded last chunk repeats its final design): one
+        compilation for any m."""
+        Z = np.asarray(Z, dtype=np.float64)
+        m = Z.shape[0]
+        outs = []
+        for start in range(0, m, chunk):
+            idx = np.minimum(np.arange(start, start + chunk), m - 1)
+            outs.append(_forward_candidates(jnp.asarray(Z[idx]), batch, self.box, self.limits, self.spec))
+        return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:m], *outs)
 
     def evaluate(self, z, batch, chunk: int) -> Evaluation:
         """Forward evaluation in chunks of `chunk` samples (the padded last chunk repeats

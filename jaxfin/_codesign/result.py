@@ -48,15 +48,22 @@ class CodesignRun:
       the validation set (the certificate); `constraints_train`, `constraints_initial`
       (validation, at the start) alike.
     - `feasible`: every constraint holds on every validation sample, every sample solved and
-      is SPR-certifiable; `feasible_train` the same on the training set; `limiting`: the
+      is SPR-certifiable, and (unless `certify = false`) the same under the certificate's tight
+      Kvaerno5 re-simulation; `feasible_train` the same on the training set; `limiting`: the
       constraints active on the training set (within 2 % of the back-off boundary) or
-      violated on the validation set.
+      violated on the validation set (by either solver).
     - `failures`: per-set counts (and indices) of failed and uncertifiable samples.
     - `history`: one entry per step, at the design before that step's update: `design`,
       `objective`, `constraints` {name: value}, `max_violation` (normalized, back-off
       included: > 0 means the training set does not keep the slack), `lagrangian`,
       `multipliers`, `rho`, `learning_rate`, `n_failed`. `timing`: {step_s, first_step_incl_compile_s,
       total_s, step_traces}. `trajectories`: for the figure only.
+    - `certificate` (`certificate.certify`; None with `certify = false`): solver, rtol, atol,
+      `certified`, `beats_initial`, and for `design` and `initial` the tight run's objective
+      and constraints {value, limit, unit, sense, satisfied, value_optimizer,
+      relative_difference}, `feasible`, `failures`. `baseline` (`baseline.random_search`; None
+      with `baseline = false`): budget, design, its training and validation objective,
+      constraints, `feasible`, and the `comparison` with the optimizer's design.
     """
 
     config: dict[str, Any]
@@ -76,6 +83,8 @@ class CodesignRun:
     history: list[dict]
     timing: dict[str, float]
     trajectories: CodesignTrajectories
+    certificate: dict | None = None
+    baseline: dict | None = None
 
     def to_dict(self) -> dict:
         """The contents of `codesign.json` (no trajectories)."""
@@ -96,4 +105,6 @@ class CodesignRun:
             "failures": self.failures,
             "history": self.history,
             "timing": self.timing,
+            "certificate": self.certificate,
+            "baseline": self.baseline,
         }

@@ -13,6 +13,8 @@ import numpy as np
 from .._progress import Progress
 from .._scenario import Scenario
 from .._tune.ensemble import stack_scenarios
+from .baseline import random_search
+from .certificate import certify
 from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
@@ -21,33 +23,12 @@ from .config import (
     codesign_config_from_dict,
     parse_design,
 )
-from .optimizer import TRACES, Codesigner, Evaluation
-from .problem import Q_NAMES, constraint_value, normalized, objective_value, to_design
+from .optimizer import TRACES, Codesigner
+from .problem import Q_NAMES, objective_value, to_design
+from .report import report as _report
 from .result import CodesignRun, CodesignTrajectories
 
 ACTIVE_TOL = 0.02  # a constraint within 2 % (normalized) of its training boundary is reported as limiting
-
-
-def _report(ev: Evaluation, designer: Codesigner) -> tuple[float, dict, bool, dict]:
-    """Objective, constraints {name: {value, limit, unit, sense, satisfied}}, feasibility
-    and failures of one evaluated ensemble (the same functions as the step)."""
-    Q, ok, cert = jnp.asarray(ev.Q), jnp.asarray(ev.ok), np.asarray(ev.certifiable)
-    Qm = jnp.where(ok[:, None], Q, 0.0)
-    F = float(objective_value(Qm, ok, designer.spec))
-    cons = {}
-    for c in designer.constraints:
-        v = float(constraint_value(Qm, ok, c.name, c.sense))
-        gn = float(normalized(v, c.limit, c.scale, c.sense))
-        sat = gn <= 0.0 and bool(np.all(np.asarray(ok)))
-        if c.name == "spr_margin":
-            sat = sat and bool(cert.all())
-        cons[c.name] = {"value": v, "limit": c.limit, "unit": c.unit, "sense": c.sense, "satisfied": sat,
-                        "normalized": gn, "scale": c.scale, "doc": c.doc}
-    okn = np.asarray(ok)
-    failures = {"n": int(okn.size), "n_failed": int((~okn).sum()), "failed_samples": np.flatnonzero(~okn).tolist(),
-                "n_uncertifiable": int((~cert).sum()), "uncertifiable_samples": np.flatnonzero(~cert).tolist()}
-    feasible = all(c["satisfied"] for c in cons.values()) and failures["n_failed"] == 0
-    return F, cons, feasible, failures
 
 
 class _Bar:
@@ -158,6 +139,15 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     # Limiting: active on the training set (within ACTIVE_TOL of its back-off boundary) or
     # violated on the validation set.
     limiting = [n for n in cons_v if cons_tr[n]["normalized"] + cfg.backoff > -ACTIVE_TOL or not cons_v[n]["satisfied"]]
+    t_optimizer = time.perf_counter() - t_start
+    # The certificate (tight Kvaerno5 re-simulation on every validation sample) and the
+    # random-search baseline with the optimizer's number of solves (certificate.py, baseline.py).
+    certificate = baseline = None
+    if cfg.certify:
+        certificate = certify(designer, z_best, z0, val, chunk, design_val=(F_v, cons_v), initial_val=(F_v0, cons_v0))
+        limiting += [n for n, c in certificate["design"]["constraints"].items() if not c["satisfied"] and n not in limiting]
+    if cfg.baseline:
+        baseline = random_search(designer, train, val, chunk, objective_val=F_v, feasible_val=feas_v, optimizer_s=t_optimizer)
 
     nominal = stack_scenarios([designer.base] * chunk)
     nom0 = designer.evaluate(z0, nominal, chunk)
@@ -188,7 +178,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         constraints=cons_v,
         constraints_train=cons_tr,
         constraints_initial=cons_v0,
-        feasible=feas_v,
+        feasible=feas_v and (certificate is None or certificate["certified"]),
         feasible_train=feas_tr,
         limiting=limiting,
         failures={"train": fail_tr, "val": fail_v},
@@ -196,6 +186,8 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         timing={"step_s": t_step, "first_step_incl_compile_s": t_compile,
                 "total_s": time.perf_counter() - t_start, "step_traces": TRACES["step"] - traces0},
         trajectories=trajectories,
+        certificate=certificate,
+        baseline=baseline,
     )
 
 
