@@ -158,6 +158,15 @@ def check_load_round_trip(out: Path, argv: list[str]):
         data = strict_json(out / "codesign.json")
         assert r.kind == "codesign" and r.data["design"] == data["design"] and r.data["feasible"] is True
         assert len(r.to_pandas()) == len(data["history"])
+        # Feasible means certified by the tight Kvaerno5 run; the baseline had the same budget.
+        cert, base = data["certificate"], data["baseline"]
+        assert cert["certified"] is True and base["budget"]["baseline"] == base["budget"]["optimizer"]
+        if "--config" in argv and Path(argv[argv.index("--config") + 1]).name in CODESIGN_ANSWERS:
+            # The README's claims, from the run: the paper's design is a feasible competitor
+            # (under the tight run too), the co-design beats it, the random search does not.
+            assert cert["initial"]["feasible"] and data["constraints_initial"]["field"]["satisfied"]
+            assert cert["beats_initial"] and data["objective"]["final_val"] < data["objective"]["initial_val"]
+            assert base["comparison"]["result"] in ("optimizer better", "equal"), base["comparison"]
     elif command in ("sensitivity", "worst-case"):
         name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
         data = strict_json(out / name)
@@ -173,6 +182,8 @@ def check_load_round_trip(out: Path, argv: list[str]):
 
 
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case", "codesign")
+# The README's co-design answer ("Co-design: the best fin at 1 and 2 kV/mm").
+CODESIGN_ANSWERS = ("codesign_1kv.toml", "codesign_2kv.toml")
 
 
 def group_of(argv) -> str:
