@@ -32,7 +32,9 @@ rate) on L per iteration, projected back onto the box; every
 `dual_every` steps λ_j ← max(0, λ_j + ρ g_j), and ρ ← min(ρ·rho_growth, rho_max) when the
 worst violation did not halve since the last multiplier update. The returned design is the
 best training-feasible iterate (else the least violating one); it is then re-evaluated on
-the validation set, which is the certificate reported (`feasible`).
+the validation set and, with the initial design, re-simulated there by diffrax Kvaerno5 at
+tight tolerances (`certificate`); `feasible` needs both. A uniform random search with the
+optimizer's number of closed-loop solves is reported beside it (`baseline`).
 
 **Derivatives.** Forward mode, as the tuner: for each sample one `jax.jvp` per design
 variable, batched with `vmap`, through the FE assembly, the Cholesky-reduced `eigh`, the
@@ -51,8 +53,10 @@ failed or SPR-uncertifiable validation samples are listed and make `feasible` fa
 
 Modules: `config` (`DesignVar`, `CodesignConfig`, parsers, defaults), `problem`
 (design ↔ scenario, per-sample quantities, objective, constraints, the Lagrangian),
-`optimizer` (`Codesigner`: the compiled step and evaluation), `run` (`run_codesign`,
-`codesign`), `result` (`CodesignRun`), `outputs` (files of `jaxfin codesign`; imported
+`optimizer` (`Codesigner`: the compiled step and evaluations), `report` (objective,
+constraints and feasibility of an evaluated ensemble), `certificate` (the tight Kvaerno5
+re-simulation), `baseline` (the random search), `run` (`run_codesign`, `codesign`),
+`result` (`CodesignRun`), `outputs` (files of `jaxfin codesign`; imported
 only by the CLI, as it loads matplotlib).
 """
 
