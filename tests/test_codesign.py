@@ -2,10 +2,12 @@
 and of each constraint against central differences; the constraint handling drives a
 violated SPR constraint to its known boundary (μ* from scipy's eigensolution of the
 reference FE model); the static voltage of the field constraint against the cantilever
-formula; bad [design] / [codesign] input is refused before tracing.
+formula; bad [design] / [codesign] input is refused before tracing; the Kvaerno5 certificate
+catches a limit that the default solver's numbers miss; the random-search baseline spends the
+optimizer's budget, chooses by its rule (replayed in a loop) and is reproducible.
 
 Kept cheap: every check that solves uses the structure of examples/codesign_field.toml
-(n_elements = 2, T = 3 s, 2 samples, the same design keys, scales and constraints), so the
+(n_elements = 2, T = 8 s, 4 samples, the same design keys, scales and constraints), so the
 step and the forward evaluation compile once for this file and for the example's run in
 tests/test_examples.py (same xdist group); bounds, limits, starts and multipliers are
 array arguments and never recompile. The solving checks share one test function, so that
