@@ -56,8 +56,10 @@ Modules: `config` (`DesignVar`, `CodesignConfig`, parsers, defaults), `problem`
 `optimizer` (`Codesigner`: the compiled step and evaluations), `report` (objective,
 constraints and feasibility of an evaluated ensemble), `certificate` (the tight Kvaerno5
 re-simulation), `baseline` (the random search), `run` (`run_codesign`, `codesign`),
-`result` (`CodesignRun`), `outputs` (files of `jaxfin codesign`; imported
-only by the CLI, as it loads matplotlib).
+`result` (`CodesignRun`), `pareto` (the Pareto study over one limit,
+warm-started from the tightest limit to the loosest: `ParetoConfig`, `run_pareto`,
+`pareto`, `ParetoRun`), `outputs` and `pareto_outputs` (files of `jaxfin codesign` and of
+its `--pareto` study; imported only by the CLI, as they load matplotlib).
 """
 
 from .config import (
@@ -86,3 +88,15 @@ from .problem import (
 )
 from .result import CodesignRun as CodesignRun, CodesignTrajectories as CodesignTrajectories
 from .run import codesign as codesign, run_codesign as run_codesign
+from .pareto import (
+    LIMITS as LIMITS,
+    ParetoConfig as ParetoConfig,
+    ParetoPoint as ParetoPoint,
+    ParetoRun as ParetoRun,
+    pareto_config_from_dict as pareto_config_from_dict,
+    parse_pareto_flag as parse_pareto_flag,
+    run_pareto as run_pareto,
+)
+# The function shadows the submodule as an attribute: `from jaxfin._codesign.pareto import …` still reaches
+# the module (sys.modules["jaxfin._codesign.pareto"]).
+from .pareto import pareto as pareto
