@@ -43,7 +43,10 @@ CODESIGN = {"objective": "ise_theta", "statistic": "mean", "n_samples": 1, "n_va
             "spr_margin_min": MARGIN, "field_max": E_MAX, "backoff": 0.0,
             # tuned for 1 %: a cosine from 0.05 to 5e-4 (the default lr_final 0.1 leaves the
             # iterates oscillating by ~0.005 in box coordinates, ~1 % of μ), multipliers every 10 steps.
-            "steps": 200, "learning_rate": 0.05, "lr_final": 0.01, "dual_every": 10}
+            "steps": 200, "learning_rate": 0.05, "lr_final": 0.01, "dual_every": 10,
+            # the optimum against the grid only: no Kvaerno5 certificate nor random search (each
+            # would compile its own program for this structure)
+            "certify": False, "baseline": False}
 # One sample: ζ drawn within 1e-12 of the nominal (the sweep's stream needs a distribution).
 UNCERTAIN = {"zeta": {"dist": "uniform", "rel_low": -1e-12, "rel_high": 1e-12}}
 M_A0, P_A = ref.aero_default(ALPHA)
