@@ -6,9 +6,10 @@ evaluated on the validation set like the optimizer's design.
 **The budget** is counted in closed-loop solves on the training set. The optimizer spends
 N·(steps·(d + 1) + 2) of them: the initial evaluation (N), `steps` forward-mode passes over N
 samples whose d tangents ride on the primal solve (one `jax.jvp` per design variable, the
-primal shared), each counted as d + 1 solves, and the last iterate's evaluation (N). (A JVP
-pass costs about as much as d + 1 solves on this machine; the wall-clock times of both are
-reported too.) The validation evaluations are not counted: both get the same one. The random
+primal shared), each counted as d + 1 solves, and the last iterate's evaluation (N). This is
+generous to the baseline: on this machine a step's pass (4 samples, 3 tangents) costs about
+1.8 forward evaluations of the same samples, not 4 (docs/codesign.md); the wall-clock times of
+both are reported too. The validation evaluations are not counted: both get the same one. The random
 search gets m = steps·(d + 1) + 2 designs, each solved on the N training samples, m·N solves
 in all, in one batched program (`Codesigner.evaluate_candidates`: vmap over designs of vmap
 over samples, `CANDIDATE_CHUNK` designs per call). Its stream is the jax PRNG key of the
