@@ -19,10 +19,13 @@ def add_parser(sub):
         "max(peak |u|, static voltage holding the command)/h_p <= field_max [V/m] and optional mass / "
         "first-frequency limits, by an augmented Lagrangian "
         "with projected Adam steps and forward-mode derivatives through the FEM, the eigenproblem and the closed "
-        "loop. The result is re-evaluated on a held-out validation ensemble. Writes codesign.json (design, "
-        "initial, objective, constraints {value, limit, satisfied}, feasible, history) and codesign.png; exits 1 "
-        "when the returned design is not feasible on every validation sample. A [pareto] table (or --pareto) "
-        "makes it a Pareto study over one limit. "
+        "loop. The result is re-evaluated on a held-out validation ensemble and certified by a tight Kvaerno5 "
+        "re-simulation of every validation sample; a uniform random search with the same number of closed-loop "
+        "solves is reported beside it ([codesign] certify = false, baseline = false: skip them). Writes "
+        "codesign.json (design, initial, objective, constraints {value, limit, satisfied}, feasible, history, "
+        "certificate, baseline) and codesign.png; exits 1 "
+        "when the returned design is not feasible (and certified) on every validation sample. A [pareto] table (or "
+        "--pareto) makes it a Pareto study over one limit. "
         "Without --config: the paper's case at a 3 deg command, h_p in [0.1, 1] mm, h_b in [0.3, 0.8] mm, "
         "mu in [0.05, 2] 1/s, minimizing the mean ISE of theta under a 2 kV/mm field limit "
         "(jaxfin._codesign.DEFAULT_DESIGN, DEFAULT_CODESIGN).",
@@ -78,6 +81,24 @@ def report(run) -> str:
     verdict = "feasible on every validation sample" if run.feasible else "NOT feasible on the validation set"
     lines.append(f"{verdict}; limiting: {', '.join(run.limiting) or 'none'}; failed samples {f['n_failed']}/{f['n']}, "
                  f"uncertifiable {f['n_uncertifiable']}")
+    c = run.certificate
+    if c is not None:
+        d, i = c["design"], c["initial"]
+        rel = [d["objective_relative_difference"]] + [v["relative_difference"] for v in d["constraints"].values()]
+        lines.append(f"certificate ({c['solver']}, rtol {c['rtol']:g}, atol {c['atol']:g}, {c['n_samples']} validation samples): "
+                     f"{'certified' if c['certified'] else 'NOT certified'}; objective {i['objective']:.5g} -> "
+                     f"{d['objective']:.5g} ({'beats' if c['beats_initial'] else 'does not beat'} the initial design); "
+                     f"largest relative difference from the optimizer's numbers {max(abs(r) for r in rel):.1e}")
+        lines.append("  " + "; ".join(f"{n} {v['value']:.5g} {v['unit']} ({'holds' if v['satisfied'] else 'VIOLATED'})"
+                                      for n, v in d["constraints"].items()))
+    b = run.baseline
+    if b is not None:
+        cmp = b["comparison"]
+        design = ", ".join(f"{k.split('.')[-1]} {v:.4g}" for k, v in b["design"].items())
+        lines.append(f"baseline (random search, {b['budget']['baseline']} solves = the optimizer's budget, "
+                     f"{b['budget']['designs']} designs): {design}; validation {b['objective_val']:.5g} "
+                     f"({'feasible' if b['feasible'] else 'NOT feasible'}); {cmp['result']} "
+                     f"(baseline {cmp['relative_difference']:+.1%} vs the optimizer)")
     return "\n".join(lines)
 
 

@@ -327,7 +327,9 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
     values = pcfg.values()
     steps_later = pcfg.steps if pcfg.steps is not None else cfg.steps
     # Every point's configuration, validated before anything is traced.
-    cfgs = [dataclasses.replace(cfg, **{pcfg.limit: float(v)}, steps=cfg.steps if k == 0 else steps_later)
+    # Each point is certified by the Kvaerno5 re-simulation (unless certify = false); the
+    # random-search baseline is a single run's comparison, skipped in a study.
+    cfgs = [dataclasses.replace(cfg, **{pcfg.limit: float(v)}, steps=cfg.steps if k == 0 else steps_later, baseline=False)
             for k, v in enumerate(values)]
     # The ensembles and the checks of the design against [uncertain], once, before tracing.
     Codesigner(base, dvars, cfgs[0], uncertain)
