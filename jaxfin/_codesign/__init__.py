@@ -43,9 +43,12 @@ statistics (mean, quantile, worst-sample max/min) are then differentiated in rev
 with respect to the per-sample quantities and contracted with the sample Jacobians. The
 max over samples, the min over modes in μ* and the max over nodes in peak |u| use their
 exact subgradients (the arg-max's derivative; JAX splits it equally at exact ties).
-`eigh`'s derivative is exact for distinct eigenvalues; a beam clamped at one end with a
-tip inertia has simple eigenvalues (a Sturm–Liouville problem): over the designable ranges
-the smallest relative gap of ω_i² is 0.40 (docs/codesign.md), so modes do not cross here.
+The eigenproblem is `jaxfin._modal.eigh`, jax's derivative where eigenvalues are distinct
+and a finite one (the degenerate-perturbation choice) at a repeated eigenvalue; a beam
+clamped at one end with a tip inertia has simple eigenvalues (a Sturm–Liouville problem):
+over the designable ranges the smallest relative gap of ω_i² is 0.40 (docs/codesign.md), so
+modes do not cross here, and `tests/test_eigh.py` makes two modes of a synthetic FE model
+cross to check the guard.
 
 **Failures.** A sample whose solve fails or whose values/derivatives are not finite is
 masked out of the step (`where` on values and tangents) and counted per step; at the end,
