@@ -87,7 +87,7 @@ def _metric(mu, sc):
     s = eqx.tree_at(lambda s: s.controller.mu, sc, mu)
     sol = jaxfin.simulate(s)
     e = (sol.theta - sol.theta_cmd) ** 2
-    return jnp.sum(0.5 * (e[1:] + e[:-1]) * jnp.diff(sol.t))
+    return jnp.sum(0.5 * (e[1:] + e[:-1]) * jnp.diff(sol.t)), sol.num_steps
 
 
 def _stack(scs):
@@ -98,12 +98,18 @@ def test_gradient_matches_finite_differences_under_vmap():
     # An ensemble loss, as tuning uses it. Under vmap, finished samples keep running masked:
     # they must not put nan into reverse mode (samples differ in their step counts).
     batched = _stack([_perturbed(i, T=0.2, n_save=21) for i in range(3)])
-    loss = lambda mu: jnp.sum(jax.vmap(lambda s: _metric(mu, s))(batched))  # noqa: E731
+
+    def loss(mu):
+        J, n_steps = jax.vmap(lambda s: _metric(mu, s))(batched)
+        return jnp.sum(J), n_steps
+
+    # One compiled program gives the gradient and the loss values of the central differences.
+    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
     mu = jnp.asarray(0.5)
-    g = jax.jit(jax.grad(loss))(mu)
-    f = jax.jit(loss)
+    (_, n_steps), g = value_and_grad(mu)
+    assert len(set(np.asarray(n_steps).tolist())) > 1, n_steps  # some samples run masked
     eps = 1e-4
-    fd = (f(mu + eps) - f(mu - eps)) / (2 * eps)
+    fd = (value_and_grad(mu + eps)[0][0] - value_and_grad(mu - eps)[0][0]) / (2 * eps)
     assert jnp.isfinite(g)
     assert float(jnp.abs(g - fd)) <= 1e-4 * float(jnp.abs(fd)) + 1e-12
 
