@@ -40,16 +40,15 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAXFIN_TEST_XLA_CACHE
 import jaxfin  # noqa: E402,F401
 
 
-# Node-id prefixes of the longest single tests (`pytest --durations`, 2 workers).
+# Node-id prefixes of the longest single tests (≥ 20 s each in `pytest -n 2 --durations`).
 LONG_FIRST = (
     "tests/test_distributed.py::test_tuning_across_processes",
     "tests/test_distributed.py::test_sweep_across_processes",
     "tests/test_solver.py::test_gradient_matches_finite_differences_under_vmap",
     "tests/test_closed_loop.py::test_gradient_of_metric_matches_finite_differences",
     "tests/test_tune.py::test_tuning_end_to_end",
-    "tests/test_sensitivity.py::test_fin_gradients_vs_finite_differences",
-    "tests/test_sensitivity.py::test_cli_short_form",
-    "tests/test_sweep.py::test_device_count_invariance",
+    "tests/test_modifications.py::test_sigma_and_e_modification_keep_nu_bounded",
+    "tests/test_worst_case.py::test_fin_worst_mu_star_vs_grid",
 )
 
 
