@@ -35,7 +35,8 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAXFIN_TEST_XLA_CACHE"])
+if os.environ.get("JAXFIN_TEST_XLA_CACHE"):  # absent in a worker on another machine (--tx ssh=…)
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAXFIN_TEST_XLA_CACHE"])
 
 import jaxfin  # noqa: E402,F401
 
