@@ -1,18 +1,19 @@
-"""Test-session settings: float64, strict rank promotion, and two ways of compiling each
-program once per run of `pytest -n 2` instead of once per xdist worker.
+"""Test-session settings: float64, strict rank promotion, and the scheduling of `pytest -n 2`,
+so that a program is compiled (and a module fixture computed) once per run, not once per
+xdist worker.
 
 - **A persistent compilation cache of this run only** (a fresh temporary folder made by the
   controlling process and removed when it exits, never carried between runs; its path passes
   to the xdist workers as `JAXFIN_TEST_XLA_CACHE`): a program that one worker compiled (≥ 1 s
   to compile, JAX's default threshold) is loaded by the other when it needs it. The
-  subprocesses the tests start do not use it (JAX's cache key does not tell one process with
-  two devices from two processes with one each; tests/test_distributed.py runs both side by
-  side); those that share programs have caches of their own (tests/test_distributed.py,
+  subprocesses the tests start do not use it (JAX's cache key leaves out
+  `--xla_force_host_platform_device_count`: it may not tell one process with two devices from
+  two processes with one each, and tests/test_distributed.py runs both side by side); those that share programs have caches of their own (tests/test_distributed.py,
   tests/test_reliability.py).
 - **Work units of shared programs** (`--dist loadgroup`, pyproject.toml): the tests of a
   module that use one of its module-scoped fixtures run on one worker (the fixture is
-  computed once), and so do the cases of a parametrized test (they share compiled
-  programs: their parameters are array values). An explicit `xdist_group` mark wins.
+  computed once), and so do the cases of a parametrized test (cases that differ in array
+  values only share compiled programs). An explicit `xdist_group` mark wins.
 - **Long tests first**: xdist hands out the work units with most tests first, then the single
   tests in collection order; the single tests of `LONG_FIRST` (the longest of a profile, tens
   of seconds each) are moved to the front of that order, so that no long test starts last
