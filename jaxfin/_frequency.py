@@ -9,7 +9,6 @@ frequency grid, the margins' root finding and the files are concrete NumPy.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from pathlib import Path
@@ -23,7 +22,7 @@ from jaxtyping import Array, Bool, Complex, Float
 from ._beam import FEModel
 from ._control import CGTController
 from ._distributions import UncertainSpec, apply_parameters, parameters_valid, sample_parameters
-from ._io import atomic_write_bytes, npz_bytes
+from ._io import atomic_write_bytes, mat_bytes, npz_bytes
 from ._modal import ModalModel, spr_certificate
 from ._scenario import Scenario
 from ._state_space import StateSpace
@@ -375,10 +374,10 @@ def state_space_arrays(sys: StateSpace) -> dict[str, np.ndarray]:
 
 def write_state_space(path: str | os.PathLike, sys: StateSpace) -> None:
     """Write `sys` as `.npz` (`np.load`) or `.mat` (MATLAB / `scipy.io.loadmat`: A, B, C, D
-    and the names as cell arrays of strings), chosen by the suffix; atomically.
+    and the names as cell arrays of strings; written with numpy, `jaxfin._io.mat_bytes`), chosen
+    by the suffix; atomically.
 
-    **Raises:** `ValueError` for another suffix; `ImportError` (one line) for `.mat` without
-    scipy.
+    **Raises:** `ValueError` for another suffix.
     """
     path = Path(path)
     arrays = state_space_arrays(sys)
@@ -387,12 +386,5 @@ def write_state_space(path: str | os.PathLike, sys: StateSpace) -> None:
         return
     if path.suffix != ".mat":
         raise ValueError(f"state-space file {str(path)!r}: the suffix must be .npz or .mat, got {path.suffix!r}")
-    # scipy is optional (the `[matlab]` extra): imported only when a .mat file is asked for.
-    try:
-        import scipy.io
-    except ImportError:
-        raise ImportError('.mat export needs scipy, an optional dependency: pip install scipy (or pip install "jaxfin[matlab]")') from None
-    mat = {k: (v if v.dtype.kind == "f" else np.array(list(v), dtype=object)) for k, v in arrays.items()}
-    buf = io.BytesIO()
-    scipy.io.savemat(buf, mat, oned_as="column")
-    atomic_write_bytes(path, buf.getvalue())
+    mat = {k: (v if v.dtype.kind == "f" else [str(x) for x in v]) for k, v in arrays.items()}
+    atomic_write_bytes(path, mat_bytes(mat))

@@ -249,9 +249,14 @@ def test_state_space_files_round_trip(paper, tmp_path, monkeypatch):
     assert list(npz["inputs"]) == ["u", "m_a"] and list(npz["input_units"]) == ["V", "N*m"]
     with pytest.raises(ValueError, match=r"suffix must be \.npz or \.mat, got '\.csv'"):
         jaxfin.write_state_space(tmp_path / "ss.csv", ss)
+    # The .mat writer is numpy only (scipy is a test dependency, the independent reader above):
+    # with scipy hidden it writes the same bytes.
     monkeypatch.setitem(sys.modules, "scipy.io", None)
-    with pytest.raises(ImportError, match="pip install scipy"):
-        jaxfin.write_state_space(tmp_path / "x.mat", ss)
+    monkeypatch.setitem(sys.modules, "scipy", None)
+    jaxfin.write_state_space(tmp_path / "x.mat", ss)
+    assert (tmp_path / "x.mat").read_bytes() == (tmp_path / "ss.mat").read_bytes()
+    monkeypatch.undo()
+    assert [str(x[0][0]) for x in mat["input_units"]] == ["V", "N*m"] and mat["A"].shape == np.asarray(ss.A).shape
     monkeypatch.setitem(sys.modules, "control", None)
     with pytest.raises(ImportError, match="pip install control"):
         ss.to_control()

@@ -59,7 +59,7 @@ def add_parser(sub):
                    help="write bode.png (|G|, ∠G of θ/u and y/u), spr.png (Re{G_y(jω)}, shaded where SPR fails) and "
                    "frequency_response.csv/.npz")
     p.add_argument("--shapes", action="store_true", help="write mode_shapes.png and mode_shapes.npz (from the FE eigenvectors)")
-    p.add_argument("--mat", action="store_true", help="also write state_space.mat (MATLAB; needs scipy)")
+    p.add_argument("--mat", action="store_true", help="also write state_space.mat (MATLAB level-5 MAT-file)")
     p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
                    help="with --bode and a sweep file: bands over the first N samples of its [uncertain] table "
                    "(the samples `jaxfin sweep` draws with the same --seed)")

@@ -9,6 +9,7 @@ from .files import (
     import_pandas as import_pandas,
     json_bytes as json_bytes,
     json_float as json_float,
+    mat_bytes as mat_bytes,
     npz_bytes as npz_bytes,
     prepare_out_dir as prepare_out_dir,
     read_job_marker as read_job_marker,

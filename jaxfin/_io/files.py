@@ -87,6 +87,44 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+# MAT-file level 5 (MATLAB's "MAT-File Format", R2024a, ch. 1), the subset jaxfin writes:
+# real double matrices and cell arrays of char row vectors, uncompressed, little-endian.
+_MI_INT8, _MI_INT32, _MI_UINT16, _MI_UINT32, _MI_DOUBLE, _MI_MATRIX = 1, 5, 4, 6, 9, 14
+_MX_CELL, _MX_CHAR, _MX_DOUBLE = 1, 4, 6
+
+
+def _mat_element(mi_type: int, payload: bytes) -> bytes:
+    """One data element: an 8-byte tag (type, byte count), the payload, zero padding to 8 bytes."""
+    return np.array([mi_type, len(payload)], "<u4").tobytes() + payload + b"\0" * (-len(payload) % 8)
+
+
+def _mat_matrix(name: str, value) -> bytes:
+    """A miMATRIX element: a 2-D float array as mxDOUBLE, a str as a 1×n mxCHAR (UTF-16 code
+    units), a list/tuple of str as an n×1 mxCELL of those."""
+    if isinstance(value, str):
+        cls, dims = _MX_CHAR, (1, len(value))
+        data = _mat_element(_MI_UINT16, np.frombuffer(value.encode("utf-16-le"), "<u2").tobytes())
+    elif isinstance(value, (list, tuple)):
+        cls, dims = _MX_CELL, (len(value), 1)
+        data = b"".join(_mat_matrix("", str(v)) for v in value)
+    else:
+        a = np.atleast_2d(np.asarray(value, dtype="<f8"))
+        cls, dims = _MX_DOUBLE, a.shape
+        data = _mat_element(_MI_DOUBLE, a.tobytes(order="F"))  # column-major
+    body = (_mat_element(_MI_UINT32, np.array([cls, 0], "<u4").tobytes())
+            + _mat_element(_MI_INT32, np.array(dims, "<i4").tobytes())
+            + _mat_element(_MI_INT8, name.encode("ascii")) + data)
+    return _mat_element(_MI_MATRIX, body)
+
+
+def mat_bytes(variables: dict[str, Any]) -> bytes:
+    """A MAT-file (level 5) of `variables`: 2-D float arrays, strings or sequences of strings
+    (cell arrays), readable by MATLAB, Octave and `scipy.io.loadmat`; numpy only."""
+    text = f"MATLAB 5.0 MAT-file, written by jaxfin {__version__}".encode("ascii").ljust(116, b" ")
+    header = text + b"\0" * 8 + np.array([0x0100], "<u2").tobytes() + b"IM"
+    return header + b"".join(_mat_matrix(k, v) for k, v in variables.items())
+
+
 def _csv_cell(v) -> str:
     if isinstance(v, (np.bool_, bool)):
         return "True" if v else "False"
