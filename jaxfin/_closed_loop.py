@@ -17,7 +17,7 @@ from ._control import CGTController, ControlSignals
 from ._schedule import check_schedule, piecewise_linear
 from ._modal import ModalModel
 from ._small import msum
-from ._solver.base import outcome_word
+from ._solver.base import Outcome
 from ._validate import as_float
 
 
@@ -181,7 +181,7 @@ class ClosedLoop(eqx.Module):
         return self.assemble(eta, eta_dot, u, dm, z_dot)
 
 
-class Solution(eqx.Module):
+class Solution(Outcome):
     """A closed-loop trajectory on the save grid (fixed shapes, no flags).
 
     **Fields:**
@@ -221,20 +221,6 @@ class Solution(eqx.Module):
     alpha_deg: Float[Array, " n_t"] = None
     t_stop: Float[Array, ""] = None
     y_stop: Float[Array, " n_state"] = None
-
-    @property
-    def ok(self):
-        return self.result == diffrax.RESULTS.successful
-
-    @property
-    def diverged(self):
-        """Whether the closed loop diverged (a signal crossed the bound at `t_stop`)."""
-        return self.result == diffrax.RESULTS.event_occurred
-
-    @property
-    def outcome(self) -> str:
-        """The outcome's word: "ok", "diverged", "step_size_collapsed", "max_steps_reached", …"""
-        return outcome_word(self.result)
 
     @property
     def theta_atan(self):

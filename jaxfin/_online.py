@@ -34,7 +34,7 @@ from ._closed_loop import ClosedLoop, Solution, make_solution
 from ._metrics import Metrics
 from ._scenario import Scenario
 from ._solver import AbstractObserver
-from ._solver.base import outcome_word
+from ._solver.base import Outcome
 from ._solver.loop import SaveGrid
 from ._solver.rodas4 import _msum
 from ._solver.rosenbrock import points_per_step
@@ -287,7 +287,7 @@ def _lagrange(i, s):
     return out
 
 
-class OnlineResult(eqx.Module):
+class OnlineResult(Outcome):
     """`simulate_metrics`' output.
 
     **Fields:** `metrics` (`Metrics`), `t` (n_traj,) [s], `theta` [rad] and `u` [V] on it,
@@ -306,18 +306,6 @@ class OnlineResult(eqx.Module):
     t_stop: Float[Array, ""] = None
     y_stop: Float[Array, " n_state"] = None
     peak_nu: Float[Array, "3"] | None = None  # max |ν̂ᵢ| (simulate_with_metrics only)
-
-    @property
-    def ok(self):
-        return self.result == diffrax.RESULTS.successful
-
-    @property
-    def diverged(self):
-        return self.result == diffrax.RESULTS.event_occurred
-
-    @property
-    def outcome(self) -> str:
-        return outcome_word(self.result)
 
 
 def forward_mode(scenario: Scenario) -> Scenario:

@@ -47,6 +47,28 @@ def outcome_word(result: diffrax.RESULTS):
     return str(word) if word.ndim == 0 else word.astype(str)
 
 
+class Outcome(eqx.Module):
+    """The outcome properties of a run result with a `result` field (`Solution`,
+    `OnlineResult`): `ok`, `diverged` (a divergence bound was crossed at `t_stop`) and
+    `outcome`, the stable word of `outcome_word`."""
+
+    result: eqx.AbstractVar[diffrax.RESULTS]
+
+    @property
+    def ok(self):
+        return self.result == diffrax.RESULTS.successful
+
+    @property
+    def diverged(self):
+        """Whether the closed loop diverged (a signal crossed the bound at `t_stop`)."""
+        return self.result == diffrax.RESULTS.event_occurred
+
+    @property
+    def outcome(self) -> str:
+        """The outcome's word: "ok", "diverged", "step_size_collapsed", "max_steps_reached", …"""
+        return outcome_word(self.result)
+
+
 class RawSolution(eqx.Module):
     """**Fields:** `ys` (n_t, n_state) states at `ts`; `result` the solver outcome;
     `num_steps` accepted steps; `num_rejected` rejected steps; `t_stop` [s], `y_stop` where
