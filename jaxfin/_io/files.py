@@ -23,8 +23,9 @@ import os
 import tempfile
 import warnings
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Iterator
 
 import numpy as np
 
@@ -171,15 +172,17 @@ def _file_mode() -> int:
     return 0o666 & ~umask & 0o777 if umask & 0o022 else 0o644
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write via a temporary file, fsync and rename, then fsync the folder (the rename
-    itself is durable): readers see the old or the new file. Mode 0644 (see `_file_mode`)."""
+@contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[BinaryIO]:
+    """A binary file written in pieces through a temporary file, fsynced and renamed into
+    place, then the folder fsynced (the rename itself is durable): readers see the old or the
+    complete new file; on an exception the temporary is removed. Mode 0644 (`_file_mode`)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, _file_mode())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with os.fdopen(fd, "w+b") as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -195,6 +198,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             os.close(dfd)
     except OSError:
         pass
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically and durably (`atomic_file`)."""
+    with atomic_file(path) as f:
+        f.write(data)
 
 
 def write_json(path: str | os.PathLike, obj: Any, *, sort_keys: bool = False) -> None:

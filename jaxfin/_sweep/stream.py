@@ -26,10 +26,8 @@ import collections
 import io
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Mapping
-from contextlib import contextmanager
 from functools import cached_property
 from pathlib import Path
 from typing import Iterator
@@ -37,7 +35,7 @@ from typing import Iterator
 import numpy as np
 
 from .._io import csv_bytes, import_pandas as _pandas
-from .._io.files import _file_mode
+from .._io.files import atomic_file
 from .._metrics import SCALAR_METRICS
 from .._params import UNCERTAIN
 from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, RunStats, _envelope_quantiles, _summary, flag_cells, table_columns, table_frame
@@ -290,24 +288,6 @@ class SweepView:
 
 # ---------------------------------------------------------------------------------------
 # Writing the final files chunk by chunk.
-
-
-@contextmanager
-def atomic_file(path: Path):
-    """A binary file written in pieces through one temporary file, fsynced and renamed into
-    place (readers see the old file or the complete new one, as `_io.atomic_write_bytes`)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _file_mode())
-        with os.fdopen(fd, "w+b") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _chunk_tables(view: SweepView) -> Iterator[dict[str, np.ndarray]]:
