@@ -225,7 +225,8 @@ class MetricsObserver(AbstractObserver):
             iae_y=st.iae_y + quad(lambda n: jnp.abs(n.y_tilde)),
             ise_u=st.ise_u + quad(lambda n: n.u**2),
             time_saturated=st.time_saturated + quad(lambda n: n.sat),
-            peak_voltage=jnp.maximum(st.peak_voltage, peak(lambda n: jnp.abs(n.u))),
+            peak_voltage=jnp.maximum(st.peak_voltage, jnp.maximum(peak(lambda n: jnp.abs(n.u)),
+                                                                   _peak_between_nodes(cl, step, [n.u for n in nodes]))),
             frac_max=jnp.maximum(st.frac_max, peak(lambda n: n.frac)),
             peak_modal=jnp.maximum(st.peak_modal, peak(lambda n: n.eta_abs)),
             outside_end=out[4],
@@ -278,6 +279,41 @@ class MetricsObserver(AbstractObserver):
         return eqx.tree_at(lambda q: q.settled, m, settled & done)
 
 
+def _peak_between_nodes(cl: ClosedLoop, step, u_nodes):
+    """max |u| inside the step between the nodes: two steps of successive parabolic
+    interpolation of |u(s)| from the best interior node and its neighbours, each vertex
+    evaluated exactly (the controller on the dense state). The nodes alone sample |u| every
+    ~h/4 and miss a sharp peak by ~|u''|(h/4)²/8 (issue: 1.3 V at a 34-µs peak)."""
+    a = jnp.abs(jnp.stack(u_nodes))
+    s_n = jnp.asarray(_NODES, dtype=a.dtype)
+    j = jnp.clip(jnp.argmax(a), 1, 3)
+    xs = [s_n[j - 1], s_n[j], s_n[j + 1]]
+    fs = [a[j - 1], a[j], a[j + 1]]
+    h = step.t1 - step.t0
+    best = fs[1]
+    for _ in range(2):
+        (x0, x1, x2), (f0, f1, f2) = xs, fs
+        num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
+        den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+        concave = (den != 0.0) & (f1 >= f0) & (f1 >= f2)
+        xv = jnp.clip(x1 - 0.5 * num / jnp.where(den != 0.0, den, 1.0), x0, x2)
+        xv = jnp.where(concave, xv, x1)
+        t_v = jnp.minimum(step.t0 + xv * h, step.t1_left)
+        fv = jnp.abs(cl.signals(t_v, step.at(xv)).u)
+        best = jnp.maximum(best, fv)
+        # Keep the bracket around the better of (x1, xv).
+        left = xv < x1
+        better = fv > f1
+        nx0 = jnp.where(better, jnp.where(left, x0, x1), jnp.where(left, xv, x0))
+        nf0 = jnp.where(better, jnp.where(left, f0, f1), jnp.where(left, fv, f0))
+        nx1 = jnp.where(better, xv, x1)
+        nf1 = jnp.where(better, fv, f1)
+        nx2 = jnp.where(better, jnp.where(left, x1, x2), jnp.where(left, x2, xv))
+        nf2 = jnp.where(better, jnp.where(left, f1, f2), jnp.where(left, f2, fv))
+        xs, fs = [nx0, nx1, nx2], [nf0, nf1, nf2]
+    return best
+
+
 def _lagrange(i, s):
     """The i-th Lagrange basis polynomial of the Lobatto nodes, at s."""
     out = 1.0
@@ -312,6 +348,13 @@ def forward_mode(scenario: Scenario) -> Scenario:
     """The scenario with its solver in forward mode (`AbstractSolver.forward_mode`): what sweeps
     (no derivatives) and forward-mode derivatives (`jvp`, `jacfwd`) run."""
     return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
+
+
+def no_derivatives(scenario: Scenario) -> Scenario:
+    """The scenario with its solver set up for runs that are never differentiated
+    (`AbstractSolver.no_derivatives`): `RosenbrockSolver`'s batch rule hands a `vmap` of
+    solves whole to the batch-first lane loop. What the sweep and the single runs use."""
+    return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.no_derivatives())
 
 
 def _metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> MetricsObserver:

@@ -18,7 +18,8 @@ import jaxfin
 from jaxfin._io import scenario_from_dict
 from jaxfin._metrics import SCALAR_METRICS, compute_metrics
 from jaxfin._online import forward_mode, simulate_metrics
-from jaxfin._solver.rodas4 import _linearize, _linearize_blackbox, rodas4_step
+from jaxfin._solver import batch
+from jaxfin._solver.rodas4 import linearize_blackbox, one_lane, rodas4_step
 
 FWD = jaxfin.RosenbrockSolver(adjoint="forward")
 _sim_metrics = jax.jit(simulate_metrics, static_argnums=1)
@@ -141,9 +142,16 @@ def test_reduced_linearization_equals_blackbox(name, table):
     key = jax.random.PRNGKey(3)
     scale = jnp.concatenate([jnp.full(2 * cl.n_modes, 1e-4), jnp.full(cl.controller.n_state, 0.3)])
     y = cl.init() + scale * jax.random.normal(key, cl.init().shape)
-    a, b = _linearize(cl, 0.7, y), _linearize_blackbox(cl, 0.7, y)
-    for f in a.__dataclass_fields__:
-        x, r = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+    cl1 = one_lane(cl)
+    lin = batch.linearize(cl1, batch.plant_arrays(cl1), jnp.asarray([0.7]), y[None])
+    J = lin.dinputs[0]  # ∂(u, Δm_a, ż)/∂(t, θ, θ̇, z)
+    nz = J.shape[0] - 2
+    a = dict(f0=lin.f0[0], f_t=lin.f_t[0], P_theta=lin.P_theta[0], P_thetad=lin.P_thetad[0],
+             P_z=jnp.stack([c[0] for c in lin.P_z]) if nz else jnp.zeros((0, cl.n_modes)),
+             z_theta=J[2:, 1], z_thetad=J[2:, 2], Z_z=J[2:, 3:].T)
+    b = linearize_blackbox(cl, 0.7, y)
+    for f in a:
+        x, r = np.asarray(a[f]), np.asarray(getattr(b, f))
         np.testing.assert_allclose(x, r, rtol=1e-10, atol=1e-10 * (np.max(np.abs(r)) + 1e-300), err_msg=f"{name}: {f}")
 
 
@@ -167,7 +175,6 @@ def test_forward_mode_gradient_matches_central_differences():
 def test_rodas4_observed_order_is_four():
     """Fixed steps on the paper's closed loop over [0.75, 1.5] s: error ∝ h⁴."""
     cl = jaxfin.Scenario.paper(-10.0).closed_loop()
-    f = lambda t, y: cl(t, y)  # noqa: E731
     ref = jaxfin.simulate(_tight(jaxfin.Scenario.paper(-10.0, T=1.5, n_save=3)))
     state = lambda k: jnp.concatenate([ref.eta[k], ref.eta_dot[k], ref.nu[k], ref.x_m[k][None]])  # noqa: E731
     y0, y_ref = state(1), np.asarray(state(2))
@@ -175,7 +182,7 @@ def test_rodas4_observed_order_is_four():
     @jax.jit
     def integrate(h):
         n = jnp.round(0.75 / h).astype(int)
-        return jax.lax.fori_loop(0, n, lambda i, y: rodas4_step(f, cl, 0.75 + i * h, h, y)[0], y0)
+        return jax.lax.fori_loop(0, n, lambda i, y: rodas4_step(cl, 0.75 + i * h, h, y)[0], y0)
 
     theta = lambda y: float(np.dot(np.asarray(y)[: cl.n_modes], np.asarray(cl.plant.c0)))  # noqa: E731
     errs = [abs(theta(integrate(0.75 / n)) - theta(y_ref)) for n in (3, 6, 12)]

@@ -29,6 +29,8 @@ from jaxfin._tune.config import with_tuning_options
 from jaxfin._tune.loss import sample_terms
 from jaxfin._tune.params import params_for_gains
 
+from . import reference as R
+
 T = 0.005  # [s]
 N_SAVE = 6  # a 1-ms save grid: the old maximum over it is far too low
 MU, GAMMA = 0.386, 3.8e7
@@ -120,3 +122,21 @@ def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tm
     r = jaxfin.sweep(str(sweep_cfg), n_samples=1, out=tmp_path / "sw", batch_size=1, progress=False)
     assert float(r.metrics["peak_voltage"][0]) == pytest.approx(ref, rel=1e-3)
     assert math.isnan(float(r.metrics["theta_6s_deg"][0]))
+
+
+def test_peak_voltage_meets_the_standard_at_the_default_tolerances(tmp_path):
+    """The issue's "angle" case (n = 5 elements, α = 0, μ = 0.45, Γ = 6e7) at the DEFAULT
+    tolerances: its |u| peaks at ≈ 34 µs, and `jaxfin simulate`'s peak must meet the accuracy
+    standard (1e-5·max|u| + 1e-3 V) against the independent numpy model's dense Radau solve
+    (tests/reference.py, rtol 1e-10). Before u was under error control (and the peak located
+    between the Lobatto nodes) it was 1.3 V off."""
+    path = tmp_path / "angle_default.toml"
+    path.write_text('[beam]\nn_elements = 5\n[aero]\nalpha_deg = 0.0\n[controller]\nreference = "angle"\n'
+                    "mu = 0.45\nGamma = 6e7\n[simulation]\nT = 0.002\n")
+    sc = jaxfin.load_scenario(path)
+    got = run_case(sc, warn=False).metrics["peak_voltage"]
+    m_a0, p_a = R.aero_default(0.0)
+    ref = R.closed_loop_metrics(R.params(n_elements=5), m_a0, p_a, dict(reference="angle", mu=0.45, Gamma=6e7),
+                                0.002, rtol=1e-10, atol=1e-13)["peak_voltage"]
+    assert 1300.0 < ref < 1340.0, ref  # the spike, not the end of the horizon
+    assert abs(got - ref) <= 1e-5 * ref + 1e-3, (got, ref)

@@ -95,9 +95,12 @@ class AbstractSolver(eqx.Module):
     supports_observers: ClassVar[bool] = False
 
     def forward_mode(self) -> "AbstractSolver":
-        """This solver set up for forward-mode derivatives (`jax.jvp`, `jax.jacfwd`) and for
-        runs that need no derivative at all (cheapest loop)."""
+        """This solver set up for forward-mode derivatives (`jax.jvp`, `jax.jacfwd`)."""
         return self
+
+    def no_derivatives(self) -> "AbstractSolver":
+        """This solver set up for runs that are never differentiated (the cheapest batched loop)."""
+        return self.forward_mode()
 
     @abc.abstractmethod
     def solve(

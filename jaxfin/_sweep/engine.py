@@ -20,13 +20,15 @@ from .. import _distributed as _dist
 from .._distributions import UncertainSpec, _draw_one, apply_parameters, nominal_parameters, parameters_valid
 from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
 from .._modal import spr_certificate
-from .._online import forward_mode, simulate_metrics
+from .._online import forward_mode, no_derivatives, simulate_metrics
 from .._scenario import Scenario
 from .status import DIVERGED, INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, UNSTABLE
 
-# Samples vmapped per device: large enough that the per-sample cost has flattened out
-# (benchmarks/README.md), small enough that a microbatch is a few MiB.
-DEFAULT_BATCH_SIZE = 64
+# Samples per device call (the microbatch Q): they run on min(Q, RosenbrockSolver.n_lanes)
+# lanes of the batch-first loop. CPU: 256 = the default chunk, on 256 lanes (benchmarks/README.md,
+# "Microbatch and lanes": 5.8 ms per sample against 8.2 for the previous engine at 64, single
+# thread side by side; 64 lanes refilling from a queue of 256 measured 11.0).
+DEFAULT_BATCH_SIZE = 256
 # The default microbatch per device by platform (`jax.Device.platform`). CPU: the measured
 # optimum (benchmarks/README.md, "Microbatch size"). GPU/TPU: enough lanes to fill the device
 # (an H100 runs ~2·10⁵ threads; one lane is one solver loop); not measured here (no GPU).
@@ -37,7 +39,7 @@ BATCH_SIZE_BY_PLATFORM = {"cpu": DEFAULT_BATCH_SIZE, "gpu": 2048, "cuda": 2048, 
 # The batched computation.
 
 
-def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
+def evaluate_params(scenario: Scenario, params: dict, n_traj: int, *, derivatives: bool = True) -> dict:
     """Everything kept of one parameter point (the per-sample unit of every ensemble).
 
     `params` maps uncertain-parameter names (`_distributions.PARAMETERS`) to scalars; the
@@ -60,7 +62,10 @@ def evaluate_params(scenario: Scenario, params: dict, n_traj: int) -> dict:
     safe = {n: jnp.where(runnable, params[n], nominal[n]) for n in names}
     nominal_plant = apply_parameters(scenario, nominal).modal()
     plant = jax.tree.map(lambda a, b: jnp.where(runnable, a, b), plant, nominal_plant)
-    run = simulate_metrics(forward_mode(apply_parameters(scenario, safe)), n_traj, plant=plant)
+    # The sweep's samples are never differentiated: `no_derivatives` hands the vmapped batch whole
+    # to the batch-first lane loop; the studies that differentiate keep the forward-mode loop.
+    mode = forward_mode if derivatives else no_derivatives
+    run = simulate_metrics(mode(apply_parameters(scenario, safe)), n_traj, plant=plant)
     metrics = {k: jnp.asarray(getattr(run.metrics, k), dtype=jnp.float64) for k in SCALAR_METRICS}
     theta_c, u_c = run.theta, run.u
     # NaN settling/rise times mean "never reached" (`Metrics`), not a numerical failure.
@@ -100,7 +105,7 @@ def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index
     drawn = _draw_one(spec, key, jnp.maximum(index, 0))
     is_nominal = index < 0
     params = {n: jnp.where(is_nominal, nominal[n], drawn[n]) for n in spec.names}
-    return evaluate_params(scenario, params, n_traj)
+    return evaluate_params(scenario, params, n_traj, derivatives=False)
 
 
 @eqx.filter_jit
