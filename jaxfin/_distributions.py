@@ -12,6 +12,26 @@ nominal** value x₀ that the scenario's other tables give:
 | `"lognormal"`   | `median` (optional), `sigma`   | `rel_median`                     | X = median·exp(σ·Z); median defaults to x₀; σ is the std of ln X (≈ the relative std for small σ) |
 | `"truncnormal"` | `mean`, `std`, `low`, `high`   | `rel_mean`, `rel_std`, `rel_low`, `rel_high` | a normal restricted to [low, high]; a missing bound is ±∞; mean defaults to x₀ |
 
+**Correlated normals.** An `[uncertain.correlation]` table makes some `normal` entries jointly
+normal: `names` (two or more of the table's `normal` parameters) and `matrix`, their
+correlation matrix (symmetric, unit diagonal, positive definite). Sample i draws the
+standard normals z of those parameters from their own streams (below) and uses
+x = mean + std·(C z), C the Cholesky factor of the matrix, so the marginals are the
+entries' normals and corr(x_j, x_k) = matrix[j][k]. `jaxfin calibrate` writes one into
+`posterior.toml`. The sweep, tuning and co-design ensembles accept it (they draw through
+`sample_parameters`); the sensitivity and worst-case studies, which assume independent
+inputs, refuse it with a one-line error.
+
+```toml
+[uncertain]
+E_b = { dist = "normal", mean = 7.1e10, std = 1.2e9 }
+d31 = { dist = "normal", mean = 1.75e-10, std = 4e-12 }
+
+[uncertain.correlation]
+names = ["E_b", "d31"]
+matrix = [[1.0, -0.8], [-0.8, 1.0]]
+```
+
 Relative keys are fractions of |x₀|: a location `rel_low = r` means x₀ + r·|x₀| (so
 `rel_low = -0.2, rel_high = 0.2` is x₀ ± 20 %, also for a negative x₀ such as α = −10°),
 and `rel_std = s` means std = s·|x₀|. A key and its `rel_` twin are exclusive. Examples:
@@ -177,12 +197,26 @@ class UncertainSpec(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     dists: tuple[Distribution, ...] = eqx.field(static=True)
     nominal: tuple[float, ...] = eqx.field(static=True)
+    # `[uncertain.correlation]`: the jointly normal parameters (in `names` order) and their
+    # correlation matrix (row tuples); empty: independent.
+    correlated: tuple[str, ...] = eqx.field(static=True, default=())
+    correlation: tuple[tuple[float, ...], ...] = eqx.field(static=True, default=())
 
     def __getitem__(self, name: str) -> Distribution:
         return self.dists[self.names.index(name)]
 
     def describe(self) -> dict:
-        return {n: {**d.describe(), "nominal": x0} for n, d, x0 in zip(self.names, self.dists, self.nominal)}
+        out = {n: {**d.describe(), "nominal": x0} for n, d, x0 in zip(self.names, self.dists, self.nominal)}
+        for j, n in enumerate(self.correlated):  # each correlated entry names its partners
+            out[n]["correlation"] = {m: self.correlation[j][k] for k, m in enumerate(self.correlated) if m != n}
+        return out
+
+    def require_independent(self, study: str) -> None:
+        """Refuse a correlated spec in a study that assumes independent inputs (one line)."""
+        if self.correlated:
+            raise ValueError(f"{study} assumes independent inputs, but [uncertain.correlation] correlates "
+                             f"{', '.join(self.correlated)}: remove the correlation table (or study it with jaxfin sweep, "
+                             "which draws correlated samples)")
 
 
 def _scalar_nominal(scenario, name: str):
@@ -241,8 +275,10 @@ def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: s
                 f"valid keys for dist = {kind!r}: {', '.join(allowed[1:])}"
             )
     vals: dict[str, float] = {}
+    typed: dict[str, str] = {}  # the key as typed (`std` or `rel_std`), for the messages
     for key in base:
         absolute, relative = key in entry, f"rel_{key}" in entry
+        typed[key] = f"rel_{key}" if relative else key
         if absolute and relative:
             raise ValueError(f"{where}: give either {key!r} or 'rel_{key}', not both")
         if absolute:
@@ -265,6 +301,9 @@ def parse_distribution(name: str, entry: Any, nominal: float | None, *, where: s
             vals[key] = nominal
     for key in ("std", "sigma"):
         if key in vals and not vals[key] > 0:
+            if typed[key] != key:  # name what was typed, then what it means
+                raise ValueError(f"{where}.{typed[key]} = {entry[typed[key]]!r} is invalid: must be > 0 "
+                                 f"({key} = {typed[key]}·|x₀| = {vals[key]:.6g})")
             raise ValueError(f"{where}.{key} = {vals[key]:.6g} is invalid: must be > 0")
     if kind == "uniform":
         lo, hi = vals["low"], vals["high"]
@@ -318,6 +357,10 @@ def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> Uncer
         raise TypeError(f"[uncertain] in {source} must be a table, got {table!r}")
     if not table:
         raise ValueError(f"[uncertain] in {source} is empty: give at least one uncertain parameter, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
+    table = dict(table)
+    corr = table.pop("correlation", None)
+    if not table:
+        raise ValueError(f"[uncertain] in {source} has only a correlation table: give the distributions of its parameters")
     for name in table:
         if name not in UNCERTAIN:
             raise ValueError(
@@ -328,12 +371,57 @@ def parse_uncertain(table: Any, scenario, *, source: str = "uncertain") -> Uncer
     nominal = tuple(_scalar_nominal(scenario, n) for n in names)
     dists = tuple(parse_distribution(n, table[n], x0) for n, x0 in zip(names, nominal))
     nominal = tuple(float("nan") if x0 is None else x0 for x0 in nominal)
-    return UncertainSpec(names=names, dists=dists, nominal=nominal)
+    correlated, matrix = ((), ()) if corr is None else _parse_correlation(corr, names, dists, source)
+    return UncertainSpec(names=names, dists=dists, nominal=nominal, correlated=correlated, correlation=matrix)
+
+
+def _parse_correlation(corr: Any, names: tuple[str, ...], dists, source: str):
+    """Validate `[uncertain.correlation]` {names, matrix}; **returns** (names in `PARAMETERS`
+    order, the matrix in that order as row tuples)."""
+    import numpy as np
+
+    where = f"uncertain.correlation in {source}"
+    if not isinstance(corr, dict) or set(corr) != {"names", "matrix"}:
+        raise ValueError(f"{where} = {corr!r} is invalid: must be a table with exactly the keys names and matrix")
+    cn, mat = corr["names"], corr["matrix"]
+    if not isinstance(cn, list) or len(cn) < 2 or not all(isinstance(n, str) for n in cn) or len(set(cn)) != len(cn):
+        raise ValueError(f"{where}: names = {cn!r} must list two or more distinct parameter names")
+    for n in cn:
+        if n not in names:
+            raise ValueError(f"{where}: {n!r} has no entry in [uncertain]{did_you_mean(n, names)}; give it a normal distribution")
+        if dists[names.index(n)].kind != "normal":
+            raise ValueError(f"{where}: {n!r} is {dists[names.index(n)].kind!r}: only normal entries can be correlated")
+    try:
+        m = np.asarray(mat, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: matrix = {mat!r} must be a square list of lists of numbers") from None
+    k = len(cn)
+    if m.shape != (k, k) or not np.all(np.isfinite(m)):
+        raise ValueError(f"{where}: matrix must be {k}×{k} finite numbers (one row per name), got shape {m.shape}")
+    if not np.allclose(m, m.T, rtol=0, atol=1e-12) or not np.allclose(np.diag(m), 1.0, rtol=0, atol=1e-12):
+        raise ValueError(f"{where}: matrix = {m.tolist()} must be symmetric with a unit diagonal (a correlation matrix)")
+    try:
+        np.linalg.cholesky(m)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{where}: matrix = {m.tolist()} is not positive definite "
+                         f"(eigenvalues {np.round(np.linalg.eigvalsh(m), 6).tolist()})") from None
+    order = sorted(range(k), key=lambda i: names.index(cn[i]))
+    m = m[np.ix_(order, order)]
+    return tuple(cn[i] for i in order), tuple(tuple(float(v) for v in row) for row in m)
 
 
 def _draw_one(spec: UncertainSpec, key, index) -> dict[str, Array]:
     k = jax.random.fold_in(key, index)
-    return {n: d.sample(jax.random.fold_in(k, UNCERTAIN[n].uncertain)) for n, d in zip(spec.names, spec.dists)}
+    out = {n: d.sample(jax.random.fold_in(k, UNCERTAIN[n].uncertain)) for n, d in zip(spec.names, spec.dists)}
+    if spec.correlated:
+        # Jointly normal (`[uncertain.correlation]`): each entry's own standard normal z_j (its
+        # stream, as drawn above: x_j = mean_j + std_j·z_j), then x = mean + std·(C z), C C^T = R.
+        ds = [spec[n] for n in spec.correlated]
+        z = jnp.stack([(out[n] - d.loc) / d.scale for n, d in zip(spec.correlated, ds)])
+        c = jnp.linalg.cholesky(jnp.asarray(spec.correlation, dtype=jnp.float64))
+        zc = c @ z
+        out.update({n: d.loc + d.scale * zc[j] for j, (n, d) in enumerate(zip(spec.correlated, ds))})
+    return out
 
 
 def sample_parameters(spec: UncertainSpec, key, indices: Int[Array, " n"]) -> dict[str, Float[Array, " n"]]:

@@ -84,6 +84,9 @@ def test_apply_parameters_alpha_recomputes_aero():
         ({"p_a": {"dist": "normal"}}, ValueError, r"dist = 'normal' needs 'std' or 'rel_std'"),
         ({"p_a": {"dist": "normal", "std": -1.0}}, ValueError, r"uncertain.p_a.std = -1 is invalid: must be > 0"),
         ({"p_a": {"dist": "normal", "std": "big"}}, TypeError, r"uncertain.p_a.std = 'big' has type str"),
+        # Issue 28 item 20: the key that was typed (rel_std), then what it means.
+        ({"E_b": {"dist": "normal", "rel_std": -0.1}}, ValueError,
+         r"uncertain.E_b.rel_std = -0.1 is invalid: must be > 0 \(std = rel_std·\|x₀\| = -7e\+09\)"),
         ({"p_a": {"dist": "normal", "std": float("nan")}}, ValueError, r"must be finite"),
         ({"J_f": {"dist": "lognormal", "median": -1.0, "sigma": 0.1}}, ValueError, r"median > 0"),
         ({"E_b": {"dist": "truncnormal", "rel_std": 0.01, "rel_low": 0.5}}, ValueError, r"more than 8 std"),

@@ -1,0 +1,273 @@
+"""`run_calibration`: the multi-start fit, the noise estimate, the Gauss–Newton covariance and
+the identifiability analysis; `calibrate(...)`: the one-call API."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._online import forward_mode
+from .._tune.ensemble import stack_scenarios
+from .config import SIGNALS, Calibration, parse_calibration, read_calibration
+from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
+from .result import CalibrationRun
+from .sobol import sobol
+
+Z_95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
+STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable direction, in its standard errors
+COMBINATION_MIN = 0.1  # a parameter takes part in a direction where |v_j| ≥ this (unit vector)
+_COMPILED: set = set()
+
+
+def _logit(z):
+    z = np.clip(z, 1e-9, 1 - 1e-9)
+    return np.log(z) - np.log1p(-z)
+
+
+def build(cal: Calibration, sigma: dict[str, float]) -> tuple[Spec, Arrays]:
+    """The static spec and the data arrays of `cal`, with the noise stds `sigma` per signal."""
+    exps = cal.experiments
+    T = float(cal.base.options.T)
+    metrics = tuple(sorted({k for e in exps for k in e.targets}))
+    has_data = any(e.data for e in exps)
+    spec = Spec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=metrics,
+                has_data=has_data, has_targets=bool(metrics), final_only=bool(metrics) and set(metrics) <= set(FINAL_VALUES),
+                rtol=cal.config.rtol, atol=cal.config.atol,
+                max_steps=cal.config.max_steps)
+    try:
+        batch = stack_scenarios([forward_mode(e.scenario) for e in exps])
+    except ValueError:
+        raise ValueError("the experiments' scenarios differ in structure (a schedule of another length, a maneuver in "
+                         "one only, ...): every experiment must share the scenario's structure (one compiled program)") from None
+    m = max([1] + [len(e.t) for e in exps])
+    E, K = len(exps), len(metrics)
+    ts, y, w = np.full((E, m), T), np.zeros((E, 3, m)), np.zeros((E, 3, m))
+    tv, tw = np.zeros((E, K)), np.zeros((E, K))
+    for i, e in enumerate(exps):
+        n = len(e.t)
+        ts[i, :n] = e.t
+        for s, vals in e.data.items():
+            j = SIGNALS.index(s)
+            y[i, j, :n] = vals
+            w[i, j, :n] = 1.0 / sigma[s]
+        for k, (v, sd) in e.targets.items():
+            tv[i, metrics.index(k)], tw[i, metrics.index(k)] = v, 1.0 / sd
+    pm = np.array([p.mean if p else 0.0 for p in cal.priors])
+    pw = np.array([1.0 / p.std if p else 0.0 for p in cal.priors])
+    box = Box(low=jnp.asarray([v.low for v in cal.params]), high=jnp.asarray([v.high for v in cal.params]))
+    f = lambda a: jnp.asarray(a, dtype=jnp.float64)
+    return spec, Arrays(batch=batch, ts=f(ts), y=f(y), w=f(w), tv=f(tv), tw=f(tw), pm=f(pm), pw=f(pw), box=box)
+
+
+def starts(cal: Calibration, n: int) -> np.ndarray:
+    """(n, p) box coordinates z of the starts: the initial values, then Sobol points 1, 2, …"""
+    z0 = np.array([v.to_unit(v.init) for v in cal.params])
+    if n == 1:
+        return z0[None]
+    return np.vstack([z0[None], sobol(n - 1, len(cal.params), skip=1)])
+
+
+def unpack(r, arrays: Arrays):
+    """The model's values from the weighted residuals: the (E, 3, m) table of θ, θ̇, u at the
+    measurement times (NaN where nothing was measured) and the (E, K) target metrics (NaN
+    where no target): y + r/w (the residuals are (model − data)·w)."""
+    r = np.asarray(r)
+    w, tw = np.asarray(arrays.w), np.asarray(arrays.tw)
+    nd, nt = w.size, tw.size
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tab = np.where(w > 0, np.asarray(arrays.y) + r[:nd].reshape(w.shape) / w, np.nan)
+        mv = np.where(tw > 0, np.asarray(arrays.tv) + r[nd:nd + nt].reshape(tw.shape) / tw, np.nan)
+    return tab, mv
+
+
+def _fit_starts(spec, arrays, zs):
+    out = []
+    for z in zs:
+        fit = solve(jnp.asarray(_logit(z)), arrays, spec)
+        out.append(jax.device_get(fit))
+    return out
+
+
+def _initial_sigma(cal: Calibration) -> dict[str, float]:
+    """The first round's σ per signal with noise = "estimate": 1 % of the signal's spread (only
+    the relative weighting of the first round depends on it)."""
+    out = {}
+    for s in SIGNALS:
+        vals = np.concatenate([e.data[s] for e in cal.experiments if s in e.data] or [np.zeros(0)])
+        if vals.size:
+            out[s] = max(0.01 * float(np.std(vals)), 1e-12 + 1e-6 * float(np.max(np.abs(vals))))
+    return out
+
+
+def _signal_rss(cal: Calibration, tab, sigma) -> dict[str, tuple[float, int]]:
+    """Σ (model − data)² and the count per signal (unweighted, in the signal's unit)."""
+    out = {}
+    for s in SIGNALS:
+        rss, n = 0.0, 0
+        for i, e in enumerate(cal.experiments):
+            if s in e.data:
+                d = np.asarray(tab[i, SIGNALS.index(s), : len(e.t)]) - e.data[s]
+                rss += float(d @ d)
+                n += len(e.t)
+        if n:
+            out[s] = (rss, n)
+    return out
+
+
+def covariance(J_x: np.ndarray, scale: np.ndarray, threshold: float):
+    """The Gauss–Newton analysis at the optimum (docs/calibration.md): J_x (N, p) the
+    Jacobian of the weighted residuals in the parameters' units, `scale` (p,) |x̂| (box width
+    where x̂ = 0). **Returns** (cov (p, p) from the pseudo-inverse over the identifiable
+    directions, singular values (p,) of J_s = J_x·diag(scale), V (p, p) their right singular
+    vectors (columns), mask of the identifiable directions)."""
+    Js = J_x * scale[None, :]
+    _, s, vt = np.linalg.svd(Js, full_matrices=False)
+    V = vt.T
+    keep = s >= max(threshold, 1e-10 * (s[0] if s.size else 0.0))
+    inv = np.zeros_like(s)
+    inv[keep] = 1.0 / s[keep] ** 2
+    cov_s = (V * inv[None, :]) @ V.T
+    return cov_s * np.outer(scale, scale), s, V, keep
+
+
+def name_combination(names, v, s, threshold) -> dict:
+    """A direction of small singular value, in words: which parameters, with which weights."""
+    idx = [j for j in np.argsort(-np.abs(v)) if abs(v[j]) >= COMBINATION_MIN]
+    sign = 1.0 if v[idx[0]] > 0 else -1.0
+    parts = {names[j]: float(sign * v[j]) for j in idx}
+    expr = " ".join(f"{'+' if c >= 0 else '-'} {abs(c):.2f}·ln {n}" for n, c in parts.items()).lstrip("+ ")
+    if len(idx) == 1:
+        text = (f"{names[idx[0]]} is not identifiable from this data: changing it by a factor e barely changes the fit "
+                f"(singular value {s:.3g} < {threshold:g}); fix it or add data that depend on it")
+    else:
+        who = ", ".join(names[j] for j in idx[:-1]) + f" and {names[idx[-1]]}"
+        text = (f"{who} are not separately identifiable from this data: the combination {expr} moves the fit by "
+                f"{s:.3g} (< {threshold:g}) per unit, so they enter (almost) only through the other combinations: fix one "
+                "of them or add data that separate them")
+    return {"parameters": [names[j] for j in idx], "direction": parts, "singular_value": float(s),
+            "std_log": float(1.0 / s) if s > 0 else math.inf, "text": text}
+
+
+def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
+    """Fit, estimate the noise (if asked), and analyse the optimum. **Returns** a `CalibrationRun`."""
+    log = log or (lambda *a: None)
+    t_start = time.perf_counter()
+    cfg = cal.config
+    names = [v.key.split(".")[-1] for v in cal.params]
+    # "estimate" with no time series (targets only): nothing to estimate, the targets carry their std.
+    estimate_noise = cfg.noise == "estimate" and any(e.data for e in cal.experiments)
+    sigma = _initial_sigma(cal) if cfg.noise == "estimate" else dict(cfg.noise)
+    spec, arrays = build(cal, sigma)
+    structure = (spec, arrays.ts.shape, len(cal.experiments), float(cal.base.options.T), cal.base.beam.n_elements)
+    if structure not in _COMPILED:
+        _COMPILED.add(structure)
+        log("compiling the calibration's Levenberg–Marquardt program (forward-mode Jacobians through the closed loop; "
+            "first run of this structure) …")
+    zs = starts(cal, cfg.n_starts)
+    fits = _fit_starts(spec, arrays, zs)
+    cost = lambda f: 0.5 * float(np.sum(np.asarray(f.r) ** 2))
+    best = min(range(len(fits)), key=lambda i: cost(fits[i]))
+    per_start = [{"start": {n: float(x) for n, x in zip(names, np.asarray(to_x(jnp.asarray(_logit(z)), spec, arrays.box)))},
+                  "estimate": {n: float(x) for n, x in zip(names, np.asarray(f.x))}, "cost": cost(f),
+                  "steps": int(f.steps), "converged": bool(f.ok)} for z, f in zip(zs, fits)]
+    fit = fits[best]
+    noise_rounds = []
+    if estimate_noise:
+        # σ_s² = RSS_s / (n_s − p·n_s/N_data): the residual variance per signal, its degrees of
+        # freedom shared in proportion to the signal's count; refit from the last estimate.
+        n_data = sum(len(e.t) * len(e.data) for e in cal.experiments)
+        p = len(names)
+        for k in range(cfg.noise_iterations):
+            tab, _ = unpack(fit.r, arrays)
+            stats = _signal_rss(cal, tab, sigma)
+            new = {s: math.sqrt(rss / max(n - p * n / n_data, 1.0)) for s, (rss, n) in stats.items()}
+            change = max(abs(new[s] / sigma[s] - 1.0) for s in new)
+            sigma = {**sigma, **new}
+            noise_rounds.append({"round": k + 1, "sigma": dict(new), "relative_change": change})
+            _, arrays = build(cal, sigma)
+            fit = jax.device_get(solve(jnp.asarray(fit.w), arrays, spec))
+            if change < 1e-3:
+                break
+    r0 = np.asarray(fits[0].r0)  # the first start is the initial values
+    x_hat = np.asarray(fit.x)
+    J_x = np.asarray(fit.J) / np.asarray(dx_dw(jnp.asarray(fit.w), spec, arrays.box))[None, :]
+    z_hat = np.array([v.to_unit(float(x)) for v, x in zip(cal.params, x_hat)])
+    at_bound = [n for n, z in zip(names, z_hat) if z < 1e-6 or z > 1 - 1e-6]
+    scale = np.where(x_hat != 0, np.abs(x_hat), np.array([v.high - v.low for v in cal.params]))
+    cov, s, V, keep = covariance(J_x, scale, cfg.identifiability)
+    # Stationary along the identifiable directions: the Gauss–Newton step along v_k is
+    # (u_kᵀr)/s_k, i.e. |u_kᵀr| standard errors of that combination (u_k the left singular
+    # vectors of J_s); along a non-identifiable direction the optimizer may wander without
+    # changing the fit, and its tolerance on the step is never met (docs/calibration.md).
+    U = np.linalg.svd(J_x * scale[None, :], full_matrices=False)[0]
+    gn_step = float(np.max(np.abs(U[:, keep].T @ np.asarray(fit.r)), initial=0.0))
+    stationary = gn_step <= STATIONARY
+    weak = [name_combination(names, V[:, i], s[i], cfg.identifiability) for i in range(len(s)) if not keep[i]]
+    unmeaningful = {n for c in weak for n in c["parameters"]} | set(at_bound)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(std, std)
+    ok_j = np.array([n not in unmeaningful for n in names])
+    corr = np.where(np.outer(ok_j, ok_j), corr, np.nan)
+    np.fill_diagonal(corr, 1.0)
+    tab, mv = unpack(fit.r, arrays)
+    stats = _signal_rss(cal, tab, sigma)
+    rms = {s_: math.sqrt(rss / n) for s_, (rss, n) in stats.items()}
+    targets = {e.name: {k: {"value": v, "std": sd, "model": float(mv[i, spec.metrics.index(k)]),
+                            "residual": (float(mv[i, spec.metrics.index(k)]) - v) / sd}
+                        for k, (v, sd) in e.targets.items()} for i, e in enumerate(cal.experiments) if e.targets}
+    n_res = int(np.sum(np.asarray(arrays.w) > 0) + np.sum(np.asarray(arrays.tw) > 0) + np.sum(np.asarray(arrays.pw) > 0))
+    failed = bool(np.any(np.asarray(fit.r) == FAILED_RESIDUAL))
+    units = {n: v.unit for n, v in zip(names, cal.params)}
+    est = {n: float(x) for n, x in zip(names, x_hat)}
+    se = {n: (float(std[j]) if ok_j[j] else None) for j, n in enumerate(names)}
+    ci = {n: ([float(x_hat[j] - Z_95 * std[j]), float(x_hat[j] + Z_95 * std[j])] if ok_j[j] else None)
+          for j, n in enumerate(names)}
+    tab0, _ = unpack(fits[0].r0, arrays if not estimate_noise else build(cal, _initial_sigma(cal))[1])
+    trajectories = {"t": [np.asarray(e.t) for e in cal.experiments], "model": [np.asarray(tab[i]) for i in range(len(cal.experiments))],
+                    "initial": [np.asarray(tab0[i]) for i in range(len(cal.experiments))]}
+    return CalibrationRun(
+        parameters={n: {"key": v.key, "unit": v.unit, "low": v.low, "high": v.high, "scale": v.scale, "init": v.init,
+                        "prior": None if p is None else {"mean": p.mean, "std": p.std}}
+                    for n, v, p in zip(names, cal.params, cal.priors)},
+        estimate=est, std_error=se, ci95=ci,
+        correlation={a: {b: (None if not np.isfinite(corr[i, j]) else float(corr[i, j])) for j, b in enumerate(names)}
+                     for i, a in enumerate(names)},
+        covariance=[[float(c) for c in row] for row in cov],
+        singular_values=[float(v) for v in s],
+        singular_vectors=[[float(c) for c in V[:, i]] for i in range(len(s))],
+        identifiability_threshold=cfg.identifiability,
+        not_identifiable=weak, at_bound=at_bound,
+        cost={"initial": 0.5 * float(r0 @ r0), "final": 0.5 * float(np.asarray(fit.r) @ np.asarray(fit.r))},
+        n_residuals=n_res, residual_rms=rms, noise={"mode": "estimate" if estimate_noise else ("given" if sigma else "none"), "sigma": sigma,
+                                                      "rounds": noise_rounds},
+        targets=targets, converged=(bool(fit.ok) or stationary) and not failed, gn_step=gn_step, lm_converged=bool(fit.ok), failed_solve=failed, n_starts=cfg.n_starts,
+        best_start=best, starts=per_start, units=units,
+        experiments=[{"name": e.name, "data": e.source, "signals": list(e.data), "n": len(e.t), "overrides": e.overrides,
+                      "targets": list(e.targets)} for e in cal.experiments],
+        timing={"total_s": time.perf_counter() - t_start},
+        source=cal.source, config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        trajectories=trajectories, data=[{"t": e.t, **e.data} for e in cal.experiments], calibration=cal,
+    )
+
+
+def calibrate(config, *, log=None, **overrides) -> CalibrationRun:
+    """Calibrate from Python. `config`: the path of a calibration TOML file (as `jaxfin
+    calibrate --config` reads it) or its parsed dict (data paths then relative to the working
+    directory). `overrides`: `[calibrate]` settings (`n_starts`, `noise`, ...). Bad input
+    raises `ValueError`/`TypeError`/`OSError` naming the key, before anything is traced.
+    **Returns** a `CalibrationRun` (`to_dict()` is `calibrate.json`)."""
+    if isinstance(config, (str, os.PathLike)):
+        cal = read_calibration(config, **overrides)
+    elif isinstance(config, dict):
+        cal = parse_calibration(config, **overrides)
+    elif isinstance(config, Calibration):
+        cal = config
+    else:
+        raise TypeError(f"calibrate: config = {config!r}: must be a TOML path, a dict or a Calibration")
+    return run_calibration(cal, log=log)
