@@ -27,6 +27,7 @@ from ._solver import AbstractSolver as AbstractSolver, DiffraxSolver as DiffraxS
 from ._solver import RosenbrockSolver as RosenbrockSolver, StructuredRodas4 as StructuredRodas4
 from ._tune import TuneConfig as TuneConfig, Tuner as Tuner, TuningRun as TuningRun, run_tuning as run_tuning
 from ._codesign import CodesignRun as CodesignRun, ParetoRun as ParetoRun, codesign as codesign, pareto as pareto
+from ._calibrate import CalibrationRun as CalibrationRun, calibrate as calibrate
 from ._validate import IgnoredTablesWarning as IgnoredTablesWarning, JaxfinWarning as JaxfinWarning
 from ._distributions import (
     UncertainSpec as UncertainSpec,

@@ -30,7 +30,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ._progress import Progress
+from ._progress import Progress, compile_notice
 from ._sweep.engine import DeviceBatches, pad_with_last
 from ._sweep.store import _chunk_path, _read_chunk, _write_chunk
 from ._validate import check_int
@@ -108,7 +108,8 @@ def run_points(
             if arrays is not None:
                 bar.skip(index.size)
             else:
-                arrays = {"index": index, **runner.run({p: v[index] for p, v in points.items()})}
+                with compile_notice(f"the {label or 'ensemble'} runs"):  # the first batch compiles
+                    arrays = {"index": index, **runner.run({p: v[index] for p, v in points.items()})}
                 if path is not None and jax.process_index() == 0:
                     path.parent.mkdir(parents=True, exist_ok=True)
                     _write_chunk(path, arrays, run_key)

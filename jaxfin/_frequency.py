@@ -26,6 +26,7 @@ from ._io import atomic_write_bytes, mat_bytes, npz_bytes
 from ._modal import ModalModel, spr_certificate
 from ._scenario import Scenario
 from ._state_space import StateSpace
+from ._validate import is_tracer
 
 # ------------------------------------------------------------------ grid and responses
 
@@ -208,7 +209,7 @@ class Margins(eqx.Module):
     wcp_all: np.ndarray
 
 
-def _bisect(f, lo: np.ndarray, hi: np.ndarray, iters: int = 80) -> np.ndarray:
+def _bisect(f, lo: np.ndarray, hi: np.ndarray, iters: int = 60) -> np.ndarray:
     """Vectorized bisection of f on brackets [lo, hi] with a sign change (log-spaced midpoints)."""
     flo = f(lo)
     for _ in range(iters):
@@ -220,15 +221,34 @@ def _bisect(f, lo: np.ndarray, hi: np.ndarray, iters: int = 80) -> np.ndarray:
     return np.sqrt(lo * hi)
 
 
-def stability_margins(loop: StateSpace, w: np.ndarray | None = None) -> Margins:
-    """Margins of the SISO loop L(s) = `loop` (negative feedback), python-control's `margin`
-    semantics (see `Margins`). Crossovers are bracketed on the grid `w` [rad/s] (default: a
-    `frequency_grid`-like grid over the loop's poles) and refined by bisection to machine
+def _loop_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, w: np.ndarray, delay: float) -> np.ndarray:
+    """(C (jωI − A)⁻¹ B + D)[0, 0] · e^{−jωτ} at each ω of `w` (NumPy, batched LU solves)."""
+    w = np.atleast_1d(np.asarray(w, dtype=float))
+    eye = np.eye(A.shape[0])
+    out = np.empty(w.shape, dtype=complex)
+    for i in range(0, w.size, 2048):  # chunks: (2048, n, n) complex matrices at a time
+        wk = w[i:i + 2048]
+        M = 1j * wk[:, None, None] * eye[None] - A[None]
+        x = np.linalg.solve(M, np.broadcast_to(B[:, :1], (wk.size, *B[:, :1].shape)))
+        out[i:i + 2048] = (x[:, :, 0] @ C[0]) + D[0, 0]
+    return out * np.exp(-1j * w * delay)
+
+
+def stability_margins(loop: StateSpace, w: np.ndarray | None = None, *, delay: float = 0.0) -> Margins:
+    """Margins of the SISO loop L(s) = `loop`(s)·e^{−sτ}, τ = `delay` [s] ≥ 0 (negative
+    feedback), python-control's `margin` semantics (see `Margins`). The delay is exact on the
+    jω axis (|e^{−jωτ}| = 1, phase −ωτ), not a Padé approximant. Crossovers are bracketed on
+    the grid `w` [rad/s] (default: a `frequency_grid`-like grid over the loop's poles, plus,
+    with a delay, points every π/(8τ) rad/s so that the delay's phase moves by at most 22.5°
+    between two of them, up to 4000 such points: 500 turns of the delay) and refined by bisection to machine
     precision; a crossover between two grid points that cancel out (two crossings in one
     interval) is missed, as in any frequency-data method. Concrete values (not jittable).
     """
     if len(loop.inputs) != 1 or len(loop.outputs) != 1:
         raise ValueError(f"stability_margins needs a SISO loop, got {len(loop.outputs)} outputs x {len(loop.inputs)} inputs")
+    delay = float(delay)
+    if not (math.isfinite(delay) and delay >= 0):
+        raise ValueError(f"stability_margins: delay = {delay:g} s is invalid: must be finite and >= 0")
     A, B, C, D = (np.asarray(x, dtype=float) for x in (loop.A, loop.B, loop.C, loop.D))
     if w is None:
         lam = np.linalg.eigvals(A)
@@ -239,12 +259,13 @@ def stability_margins(loop: StateSpace, w: np.ndarray | None = None) -> Margins:
         x = np.linspace(-6.0, 6.0, 41)
         w = np.concatenate([np.logspace(np.log10(lo), np.log10(hi), int(100 * np.log10(hi / lo)) + 1),
                             (wn[:, None] * (1 + np.minimum(zeta, 1 / 12)[:, None] * x)).ravel()])
+        if delay > 0:
+            step = math.pi / (8.0 * delay)
+            w = np.concatenate([w, step * np.arange(1, min(4000, int(hi / step)) + 1)])
         w = np.unique(w[w > 0])
-    eye = np.eye(A.shape[0])
 
     def L(x):
-        x = np.atleast_1d(np.asarray(x, dtype=float))
-        return np.array([(C @ np.linalg.solve(1j * xi * eye - A, B) + D)[0, 0] for xi in x])
+        return _loop_response(A, B, C, D, x, delay)
 
     G = L(w)
     # Gain crossovers: |L| − 1 changes sign.
@@ -272,34 +293,115 @@ def stability_margins(loop: StateSpace, w: np.ndarray | None = None) -> Margins:
     return Margins(gm=gm, pm=pm, wcg=wcg, wcp=wcp, gm_all=gm_all, pm_all=pm_all, wcg_all=w180, wcp_all=wc)
 
 
+def _series(first: StateSpace, then: StateSpace, *, outputs: tuple[str, ...], output_units: tuple[str, ...]) -> StateSpace:
+    """The SISO cascade v → `first` → `then` → z: ẋ₁ = A₁x₁ + B₁v, ẋ₂ = A₂x₂ + B₂(C₁x₁ + D₁v),
+    z = D₂C₁x₁ + C₂x₂ + D₂D₁v (states: `first`'s, then `then`'s)."""
+    n1, n2 = first.A.shape[0], then.A.shape[0]
+    A = jnp.block([[first.A, jnp.zeros((n1, n2))], [then.B @ first.C, then.A]])
+    B = jnp.concatenate([first.B, then.B @ first.D])
+    C = jnp.concatenate([then.D @ first.C, then.C], axis=1)
+    return StateSpace(A=A, B=B, C=C, D=then.D @ first.D, states=first.states + then.states, inputs=first.inputs,
+                      outputs=outputs, input_units=first.input_units, output_units=output_units, mu=first.mu)
+
+
+def pade_delay(tau, *, order: int = 1, name: str = "w") -> StateSpace:
+    """A state-space Padé approximant of e^{−sτ} (τ = `tau` [s] > 0), SISO, of `order` ≥ 1.
+
+    `order` = 1 is the simulator's model of the measurement delay (`Measurement`):
+    (τ/2)ẇ = x − w, D[x] = 2w − x, i.e. (1 − sτ/2)/(1 + sτ/2). Higher orders use the
+    coefficients of the diagonal [n/n] approximant, c_k = (2n − k)! n! / ((2n)! k! (n − k)!)
+    (−sτ)^k in the numerator and (sτ)^k in the denominator, in controllable canonical form.
+    Jittable in `tau` for a fixed `order`.
+    """
+    if not (isinstance(order, int) and not isinstance(order, bool) and order >= 1):
+        raise ValueError(f"pade_delay: order = {order!r} is invalid: must be an integer >= 1")
+    tau = jnp.asarray(tau, dtype=jnp.float64)
+    n = order
+    c = np.array([math.factorial(2 * n - k) * math.factorial(n) / (math.factorial(2 * n) * math.factorial(k)
+                                                                 * math.factorial(n - k)) for k in range(n + 1)])
+    # den(s) = Σ c_k τ^k s^k, num(s) = Σ c_k (−τ)^k s^k; monic in s^n: divide by c_n τ^n.
+    k = jnp.arange(n + 1)
+    den = jnp.asarray(c) * tau ** k
+    num = jnp.asarray(c) * (-tau) ** k
+    a = den[:n] / den[n]  # s^n + a_{n−1}s^{n−1} + … + a_0
+    b = num / den[n]
+    d = b[n]
+    if n == 1:  # the simulator's own realization (Measurement): (τ/2)ẇ = x − w, D[x] = 2w − x
+        return StateSpace(A=(-2.0 / tau)[None, None], B=(2.0 / tau)[None, None], C=jnp.full((1, 1), 2.0),
+                          D=-jnp.ones((1, 1)), states=(name,), inputs=("x",), outputs=("x_delayed",),
+                          input_units=("-",), output_units=("-",))
+    A = jnp.zeros((n, n)).at[n - 1, :].set(-a)
+    if n > 1:
+        A = A.at[jnp.arange(n - 1), jnp.arange(1, n)].set(1.0)
+    B = jnp.zeros((n, 1)).at[n - 1, 0].set(1.0)
+    C = (b[:n] - d * a)[None, :]
+    return StateSpace(A=A, B=B, C=C, D=d[None, None], states=tuple(f"{name}{i + 1}" for i in range(n)),
+                      inputs=("x",), outputs=("x_delayed",), input_units=("-",), output_units=("-",))
+
+
 class FrozenLoop(eqx.Module):
     """The loop of the adaptive controller with its gains frozen (a linear diagnostic).
 
     With ν̂ held fixed, u = ν̂ᵀΦ + ν_pᵀΦ (eq 34) feeds y back through ∂u/∂ỹ = −∂u/∂y = k,
     k = ν̂₁ + Φ₀ᵀΓ_pΦ₀ at ỹ = 0 (Φ₀ = (0, x_m, u_m) at the reference model's steady state; the
     paper's Γ_p = 0 gives k = ν̂₁). Breaking the loop at the plant input gives
-    L(s) = k·G_y(s)·A(s) in negative feedback, with G_y = y/u of the plant and A(s) = 1/(τ_a s + 1)
-    the amplifier lag when the controller has one. Saturation, the dead-zone, the measurement
-    noise and delay and the adaptation itself are left out: the adaptive loop is nonlinear and
+
+        L(s) = k·G_y(s)·A(s)·e^{−sτ}   in negative feedback,
+
+    with G_y = y/u of the plant, A(s) = 1/(τ_a s + 1) the amplifier lag when the controller
+    has one, and e^{−sτ} the measurement delay τ on θ and θ̇ when it has one (y = θ̇ + μθ is
+    linear, so delaying both delays y). The margins and `response` use the delay exactly on
+    the jω axis; the state space `loop` has it in the simulator's first-order Padé form (the
+    system `jaxfin simulate` integrates). Saturation, the dead-zone, the measurement noise and
+    the adaptation itself are left out (`left_out`): the adaptive loop is nonlinear and
     time-varying, so these margins describe the linear loop that remains once ν̂ has
     converged, not a guarantee for the adaptive one.
 
-    **Fields:** `loop` (a SISO `StateSpace`, input `e` [V], output `u_fb` [V]); `gain` k
-    [V·s/rad]; `nu_hat` (3,) the frozen gains.
+    **Fields:** `rational` (a SISO `StateSpace` k·G_y·A, input `e` [V], output `u_fb` [V]:
+    the loop without the delay); `loop` (the same with the delay's Padé states `w`, what the
+    simulation integrates; equal to `rational` without a delay); `delay` τ [s] (0: none);
+    `amp_tau` τ_a [s] (0: no lag); `gain` k [V·s/rad]; `nu_hat` (3,) the frozen gains.
     """
 
+    rational: StateSpace
     loop: StateSpace
+    delay: Float[Array, ""]
+    amp_tau: Float[Array, ""]
     gain: Float[Array, ""]
     nu_hat: Float[Array, " 3"]
 
-    def margins(self, w: np.ndarray | None = None) -> Margins:
-        """`stability_margins` of `loop`."""
-        return stability_margins(self.loop, w)
+    @property
+    def included(self) -> tuple[str, ...]:
+        """The modelled elements in L besides k·G_y, in words (concrete values)."""
+        out = []
+        if float(self.amp_tau) > 0:
+            out.append(f"amplifier lag τ_a = {float(self.amp_tau):g} s")
+        if float(self.delay) > 0:
+            out.append(f"measurement delay τ = {float(self.delay):g} s (exact e^(−jωτ) in the margins and figure; "
+                       "first-order Padé in the state space)")
+        return tuple(out)
+
+    @property
+    def left_out(self) -> tuple[str, ...]:
+        """What the linear loop cannot hold (the adaptive loop's nonlinear parts)."""
+        return ("saturation", "dead-zone", "measurement noise", "the adaptation of ν̂ (frozen)")
+
+    def response(self, w) -> np.ndarray:
+        """L(jω) at `w` [rad/s], the delay exact: k·G_y(jω)·A(jω)·e^{−jωτ} (NumPy, concrete)."""
+        A, B, C, D = (np.asarray(x, dtype=float) for x in (self.rational.A, self.rational.B, self.rational.C,
+                                                           self.rational.D))
+        return _loop_response(A, B, C, D, np.asarray(w, dtype=float), float(self.delay))
+
+    def margins(self, w: np.ndarray | None = None, *, delay: bool = True) -> Margins:
+        """`stability_margins` of L with the delay exact (`delay=False`: of k·G_y·A alone,
+        the loop as if there were no measurement delay)."""
+        return stability_margins(self.rational, w, delay=float(self.delay) if delay else 0.0)
 
 
 def frozen_loop(modal: ModalModel, controller: CGTController, nu_hat) -> FrozenLoop:
-    """The loop of `controller` with ν̂ = `nu_hat` (3,) frozen, around the plant `modal`
-    (see `FrozenLoop`). Jittable."""
+    """The loop of `controller` with ν̂ = `nu_hat` (3,) frozen, around the plant `modal`,
+    with the controller's amplifier lag and measurement delay (see `FrozenLoop`). Jittable
+    (the delay's Padé states follow `Measurement.delay_states`, a static switch)."""
     nu_hat = jnp.asarray(nu_hat, dtype=jnp.float64)
     if nu_hat.shape != (3,):
         raise ValueError(f"nu_hat has shape {nu_hat.shape}: must be (3,) (ν̂₁, ν̂₂, ν̂₃)")
@@ -320,9 +422,18 @@ def frozen_loop(modal: ModalModel, controller: CGTController, nu_hat) -> FrozenL
         B = jnp.concatenate([jnp.zeros((n, 1)), jnp.ones((1, 1)) / tau])
         C = jnp.concatenate([C, jnp.zeros((1, 1))], axis=1)
         states = states + ("u_a",)
-    loop = StateSpace(A=A, B=B, C=C, D=jnp.zeros((1, 1)), states=states, inputs=("e",), outputs=("u_fb",),
-                      input_units=("V",), output_units=("V",))
-    return FrozenLoop(loop=loop, gain=k, nu_hat=nu_hat)
+    rational = StateSpace(A=A, B=B, C=C, D=jnp.zeros((1, 1)), states=states, inputs=("e",), outputs=("u_fb",),
+                          input_units=("V",), output_units=("V",), mu=plant.mu)
+    meas = controller.measurement
+    delay = jnp.zeros(()) if meas is None else jnp.asarray(meas.delay, dtype=jnp.float64)
+    loop = rational
+    if meas is not None and meas.delay_states and (is_tracer(delay) or float(delay) > 0):
+        # The simulator's Padé(1) on the measured y (Measurement: (τ/2)ẇ = y − w, D[y] = 2w − y),
+        # after the gain k (a scalar: it commutes).
+        loop = _series(rational, pade_delay(delay, order=1, name="w_delay"), outputs=("u_fb",), output_units=("V",))
+    amp_tau = controller.amp_tau if controller.amp_lag else jnp.zeros(())
+    return FrozenLoop(rational=rational, loop=loop, delay=delay, amp_tau=jnp.asarray(amp_tau, dtype=jnp.float64),
+                      gain=k, nu_hat=nu_hat)
 
 
 # ------------------------------------------------------------------ mode shapes
@@ -369,12 +480,14 @@ def state_space_arrays(sys: StateSpace) -> dict[str, np.ndarray]:
     out = {k: np.asarray(getattr(sys, k), dtype=float) for k in ("A", "B", "C", "D")}
     for k in ("states", "inputs", "outputs", "input_units", "output_units"):
         out[k] = np.asarray(getattr(sys, k), dtype=str)
+    if sys.mu is not None:  # y = θ̇ + μθ depends on it [1/s]
+        out["mu"] = np.asarray(sys.mu, dtype=float).reshape(1, 1)
     return out
 
 
 def write_state_space(path: str | os.PathLike, sys: StateSpace) -> None:
-    """Write `sys` as `.npz` (`np.load`) or `.mat` (MATLAB / `scipy.io.loadmat`: A, B, C, D
-    and the names as cell arrays of strings; written with numpy, `jaxfin._io.mat_bytes`), chosen
+    """Write `sys` as `.npz` (`np.load`) or `.mat` (MATLAB / `scipy.io.loadmat`: A, B, C, D,
+    `mu` [1/s] (1×1) when the system records it, and the names as cell arrays of strings; written with numpy, `jaxfin._io.mat_bytes`), chosen
     by the suffix; atomically.
 
     **Raises:** `ValueError` for another suffix.

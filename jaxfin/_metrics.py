@@ -75,6 +75,8 @@ UNITS = {
     "ise_ref": "rad²·s", "ise_y": "rad²/s", "iae_y": "rad", "ise_u": "V²·s", "time_saturated": "s",
 }
 # The same, with the SPR certificate's μ* and margin [1/s]: every metric a study or figure names.
+# The metrics of the modal model's SPR certificate alone (eq 28: no time integration).
+CERTIFICATE_METRICS = ("mu_star", "spr_margin")
 METRIC_UNITS = {**UNITS, "mu_star": "1/s", "spr_margin": "1/s"}
 
 

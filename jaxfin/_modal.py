@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float
 from ._aero import AeroPoint
 from ._beam import FEModel
 from ._state_space import StateSpace
-from ._validate import is_tracer, warn
+from ._validate import check_range, is_tracer, warn
 
 _Modes = Float[Array, " 2n"]
 
@@ -133,8 +133,12 @@ class ModalModel(eqx.Module):
         has an eigenvalue with a non-negative real part.
 
         **Returns:** a `StateSpace` with inputs (`u` [V], `m_a` [N·m]) and outputs (`theta`
-        [rad], `theta_dot` [rad/s], `y` [rad/s], `w_tip` [m]).
+        [rad], `theta_dot` [rad/s], `y` [rad/s], `w_tip` [m]), and `mu` recorded (y depends on it).
+
+        **Raises:** `ValueError` for a concrete μ ≤ 0 or non-finite (the range the scenario
+        file and `CGTController` accept, `controller.mu` > 0).
         """
+        check_range("mu", mu, low=0.0)  # skipped for a tracer
         mu = jnp.asarray(mu, dtype=jnp.float64)
         n = self.omega_sq.shape[0]
         zero, eye = jnp.zeros((n, n)), jnp.eye(n)
@@ -153,7 +157,7 @@ class ModalModel(eqx.Module):
             A=A, B=B, C=C, D=jnp.zeros((4, 2)),
             states=tuple(f"eta{i + 1}" for i in range(n)) + tuple(f"eta_dot{i + 1}" for i in range(n)),
             inputs=("u", "m_a"), outputs=("theta", "theta_dot", "y", "w_tip"),
-            input_units=("V", "N*m"), output_units=("rad", "rad/s", "rad/s", "m"),
+            input_units=("V", "N*m"), output_units=("rad", "rad/s", "rad/s", "m"), mu=mu,
         )
 
 

@@ -4,8 +4,10 @@ Each `Param` gives a parameter's Python field path in a `Scenario` (what the cor
 messages name), its TOML table and key (what a scenario file says), its unit, default, valid
 range or choices, and its roles: `uncertain` (it can be drawn in a sweep's `[uncertain]`
 table; the number is its fixed random-stream index, append-only), `tunable` (the tuner
-can adapt it) and `designable` (a structural or gain parameter that `jaxfin codesign` may
-move, named in a `[design]` table). Everything else is derived from this table:
+can adapt it), `designable` (a structural or gain parameter that `jaxfin codesign` may
+move, named in a `[design]` table) and `calibratable` (a physical parameter that `jaxfin
+calibrate` may estimate from measurements, named in `[calibrate.parameters]`; every one is
+also uncertain, so that the fitted distribution can be written as an `[uncertain]` table). Everything else is derived from this table:
 
 - the range and choice checks of the modules' `__check_init__` (`check_fields`) and their
   defaults (`field`);
@@ -13,7 +15,8 @@ move, named in a `[design]` table). Everything else is derived from this table:
 - the TOML schema, reader and writer (`jaxfin._io.scenario_file`), which also rewrites a core
   message's field path into the file's table and key (`toml_name`);
 - the sweep's parameter list and its mapping into a scenario (`jaxfin._distributions`);
-- the tuner's parameter list (`TUNABLE`) and the co-design's (`DESIGNABLE`).
+- the tuner's parameter list (`TUNABLE`), the co-design's (`DESIGNABLE`) and the
+  calibration's (`CALIBRATABLE`).
 
 Adding a parameter means one `Param` here and the physics that uses it. Units are SI
 except where the TOML key says `_deg` (`scale` converts the file's value to the field's).
@@ -46,9 +49,14 @@ class Param(NamedTuple):
     - `tunable`: the tuner can adapt it.
     - `designable`: a `[design]` table may optimize it (`jaxfin codesign`; a scalar: a
       matrix gain Γ is designed as Γ·I).
+    - `calibratable`: a `[calibrate.parameters]` table may estimate it (`jaxfin calibrate`; a
+      physical parameter with an `uncertain` index, never a controller gain or an option).
     - `scale`: field value = `scale` × file value (π/180 for the `_deg` keys).
     - `mm_hint`: for a length [m], the value at or above which it is most likely millimetres
       typed as metres (a plausibility warning that says so; None: no such check).
+    - `unit_hint`: `(threshold, unit, factor)`: a value below `threshold` (in the field's unit)
+      is most likely typed in `unit` = `factor` × the field's unit (E_b = 70 meant 70 GPa:
+      `(1e6, "GPa", 1e9)`); a plausibility warning that says so (None: no such check).
     """
 
     path: str
@@ -68,6 +76,8 @@ class Param(NamedTuple):
     scale: float = 1.0
     mm_hint: float | None = None
     designable: bool = False
+    unit_hint: tuple[float, str, float] | None = None
+    calibratable: bool = False
 
     @property
     def name(self) -> str:
@@ -90,26 +100,30 @@ _P = Param
 
 PARAMS: tuple[Param, ...] = (
     # [beam] (docs/model.md §1): the paper's Section IV values.
-    _P("beam.rho_b", "beam.rho_b", "kg/m³", 8300.0, "substrate density", low=0.0, uncertain=6),
-    _P("beam.rho_p", "beam.rho_p", "kg/m³", 7500.0, "piezo density", low=0.0, uncertain=7),
-    _P("beam.E_b", "beam.E_b", "Pa", 70e9, "substrate Young's modulus", low=0.0, uncertain=4),
-    _P("beam.E_p", "beam.E_p", "Pa", 63e9, "piezo Young's modulus", low=0.0, uncertain=5),
-    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11, mm_hint=1.0, designable=True),
-    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10, mm_hint=0.25, designable=True),
-    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8, mm_hint=5e-3, designable=True),
-    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9, mm_hint=1e-3, designable=True),
-    _P("beam.d31", "beam.d31", "m/V", 1.8e-10, "piezoelectric strain constant", low=0.0, uncertain=12),
+    _P("beam.rho_b", "beam.rho_b", "kg/m³", 8300.0, "substrate density", low=0.0, uncertain=6,
+       unit_hint=(100.0, "g/cm³", 1e3), calibratable=True),
+    _P("beam.rho_p", "beam.rho_p", "kg/m³", 7500.0, "piezo density", low=0.0, uncertain=7,
+       unit_hint=(100.0, "g/cm³", 1e3), calibratable=True),
+    _P("beam.E_b", "beam.E_b", "Pa", 70e9, "substrate Young's modulus", low=0.0, uncertain=4,
+       unit_hint=(1e6, "GPa", 1e9), calibratable=True),
+    _P("beam.E_p", "beam.E_p", "Pa", 63e9, "piezo Young's modulus", low=0.0, uncertain=5,
+       unit_hint=(1e6, "GPa", 1e9), calibratable=True),
+    _P("beam.L", "beam.L", "m", 0.140, "beam length", low=0.0, uncertain=11, mm_hint=1.0, designable=True, calibratable=True),
+    _P("beam.b", "beam.b", "m", 0.025, "beam width", low=0.0, uncertain=10, mm_hint=0.25, designable=True, calibratable=True),
+    _P("beam.h_b", "beam.h_b", "m", 0.5e-3, "substrate thickness", low=0.0, uncertain=8, mm_hint=5e-3, designable=True, calibratable=True),
+    _P("beam.h_p", "beam.h_p", "m", 0.127e-3, "piezo thickness", low=0.0, uncertain=9, mm_hint=1e-3, designable=True, calibratable=True),
+    _P("beam.d31", "beam.d31", "m/V", 1.8e-10, "piezoelectric strain constant", low=0.0, uncertain=12, calibratable=True),
     _P("beam.J_f", "beam.J_f", "kg·m²", 2.0e-4, "fin inertia about the hinge (inferred, docs/model.md §1)",
-       low=0.0, low_open=False, uncertain=13, designable=True),
+       low=0.0, low_open=False, uncertain=13, designable=True, calibratable=True),
     _P("beam.zeta", "beam.zeta", "-", 0.005, "modal damping ratio, scalar or one per mode (eq 19)",
-       kind="number|list", low=0.0, high=1.0, uncertain=0),
+       kind="number|list", low=0.0, high=1.0, uncertain=0, calibratable=True),
     _P("beam.field_max", "beam.field_max", "V/m", math.inf,
        "piezo drive-field limit on peak(abs u)/h_p (inf: none; co-design, docs/model.md §1)", low=0.0, allow_inf=True),
     _P("beam.n_elements", "beam.n_elements", "-", 5, "number of finite elements (static)", kind="int", low=1, high=200),
     # [aero] (docs/model.md §3)
     _P("alpha_deg", "aero.alpha_deg", "deg", -10.0, "angle of attack α (the paper's case: −10°)", uncertain=3),
-    _P("aero.m_a0", "aero.m_a0", "N·m", None, "moment at θ = 0 (default: the polynomial at α)", uncertain=2),
-    _P("aero.p_a", "aero.p_a", "N·m/rad", None, "moment slope in θ (default: the polynomial at α)", uncertain=1),
+    _P("aero.m_a0", "aero.m_a0", "N·m", None, "moment at θ = 0 (default: the polynomial at α)", uncertain=2, calibratable=True),
+    _P("aero.p_a", "aero.p_a", "N·m/rad", None, "moment slope in θ (default: the polynomial at α)", uncertain=1, calibratable=True),
     _P("aero_poly.p_coeffs", "aero.p_coeffs", "N·m/rad/deg^k", None, "p_a(α) polynomial, increasing powers", kind="list"),
     _P("aero_poly.m_coeffs", "aero.m_coeffs", "N·m/deg^k", None, "m_a0(α) polynomial, increasing powers", kind="list"),
     _P("maneuver", "aero.alpha_schedule_deg", "s, deg", None, "α(t) piecewise linear [[t_s, alpha_deg], ...]", kind="pairs"),
@@ -172,6 +186,9 @@ UNCERTAIN: dict[str, Param] = {
 TUNABLE: dict[str, Param] = {p.name: p for p in PARAMS if p.tunable}
 # The co-design's variables by their TOML key (`beam.h_p`, `controller.mu`, ...).
 DESIGNABLE: dict[str, Param] = {p.toml: p for p in PARAMS if p.designable}
+# The calibration's parameters by their TOML key (`beam.E_b`, `aero.p_a`, ...).
+CALIBRATABLE: dict[str, Param] = {p.toml: p for p in PARAMS if p.calibratable}
+assert all(p.uncertain is not None for p in CALIBRATABLE.values())  # the posterior is an [uncertain] table
 # The declarations of each module's fields, by the module's path (what `check_fields` walks).
 _BY_OWNER: dict[str, tuple[Param, ...]] = {}
 for _p in PARAMS:

@@ -13,10 +13,15 @@ with Progress(total=10_000, label="sweep", unit="samples") as bar:
   `sweep: 5000/100000 samples (5 %), 480 samples/s, ETA 0:03:18, elapsed 0:00:10`.
 - `mode="off"`: nothing.
 
-After the first counted update the run announces what it will cost (`announce`): the
-measured rate and the estimated total time (the sweep replaces this line by its own
-estimate, which also gives the disk use and leaves compilation out). Work found already
-done (finished chunks on `--resume`) is given as `initial` and never counts toward the rate.
+After the second counted update the run announces what it will cost (`announce`): the rate
+measured from the first update on, so the first unit, which pays for the compilation, does
+not count, and the estimated time for the rest (the sweep replaces this line by its own
+estimate, which also gives the disk use). Work found already done (finished chunks on
+`--resume`) is given as `initial` and never counts toward the rate.
+
+`compile_notice` is the other half: a block that compiles (the first run of a program)
+says so once on stderr, `jaxfin: compiling the closed loop (first run) …`, when it is still
+running after a few seconds, so that a long silent wait is explained.
 
 tqdm (a runtime dependency) draws the bar: it handles terminal widths, notebooks and
 redraw throttling, which a hand-written bar did not.
@@ -24,7 +29,9 @@ redraw throttling, which a hand-written bar did not.
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import threading
 import time
 
 from tqdm import tqdm
@@ -132,14 +139,17 @@ class Progress:
 
     def update(self, n: int = 1) -> None:
         first = self.done == self.initial
+        second = self._first is not None and self._first[1] == self.done  # the first update after the first
         self.done += n
         if first:
             self._first = (time.perf_counter(), self.done)
         if self._bar is not None:
             self._bar.update(n)
-        if first and self.announce and self.done < self.total:
-            self.write(f"{self.label}: {self.rate:.3g} {self.unit}/s over the first {n} {self.unit}; estimated "
-                       f"{fmt_time(self.eta)} for the remaining {self.total - self.done}")
+        if second and self.announce and self.done < self.total:
+            # The rate from the first update on: the first unit (compilation) is left out.
+            self.write(f"{self.label}: {self.rate:.3g} {self.unit}/s after the first {self._first[1] - self.initial} "
+                       f"{self.unit} (compilation left out); estimated {fmt_time(self.eta)} for the remaining "
+                       f"{self.total - self.done}")
         if self.mode == "log" and not first:  # one update gives no rate yet (it may hold a compilation)
             now = time.perf_counter()
             step = max(1, int(self.total * self.log_fraction))
@@ -168,3 +178,40 @@ class Progress:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# What `compile_notice` has announced in this process (each said once).
+_ANNOUNCED: set[str] = set()
+COMPILE_NOTICE_AFTER_S = 3.0
+
+
+@contextlib.contextmanager
+def compile_notice(what: str = "the closed loop", *, after_s: float = COMPILE_NOTICE_AFTER_S, stream=None,
+                   enabled: bool = True):
+    """Around a block whose first run compiles: when it is still running after `after_s`
+    seconds, one line on `stream` (stderr), `jaxfin: compiling WHAT (first run) …`, once per
+    `what` in a process (a cached program returns sooner and says nothing). A timer thread
+    writes the line, so the block itself is not touched.
+
+    ```python
+    with compile_notice("the closed loop"):
+        run = run_case(scenario)
+    ```
+    """
+    if not enabled or what in _ANNOUNCED:
+        yield
+        return
+    out = sys.stderr if stream is None else stream
+
+    def say():
+        _ANNOUNCED.add(what)
+        out.write(f"jaxfin: compiling {what} (first run) …\n")
+        out.flush()
+
+    timer = threading.Timer(after_s, say)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()

@@ -188,10 +188,10 @@ def _load_tune(p: Path) -> TuneOutput:
 
 @dataclass
 class StudyOutput:
-    """A sensitivity, worst-case or co-design study as written (`sensitivity.json` /
-    `worst_case.json` / `codesign.json` / a Pareto study's `pareto.json`, nulls read as
-    NaN). **Fields:** `kind` ("sensitivity", "worst-case", "codesign" or
-    "codesign-pareto"), `data` (the JSON; a Pareto study's points are also in
+    """A sensitivity, worst-case, co-design or calibration study as written (`sensitivity.json` /
+    `worst_case.json` / `codesign.json` / a Pareto study's `pareto.json` / `calibrate.json`,
+    nulls read as NaN). **Fields:** `kind` ("sensitivity", "worst-case", "codesign",
+    "codesign-pareto" or "calibrate"), `data` (the JSON; a Pareto study's points are also in
     `point_K/codesign.json`, `jaxfin.load(DIR / "point_K")`)."""
 
     kind: str
@@ -208,6 +208,10 @@ class StudyOutput:
         Sensitivity: one row per (metric, parameter): `S1`, its 95 % CI `S1_lo`, `S1_hi`,
         `ST`, `ST_lo`, `ST_hi`, `dgsm` and `st_bound` (the DGSM upper bound on ST).
 
+        Calibration: one row per parameter: `unit`, `estimate`, `std_error`, `ci95_low`,
+        `ci95_high` (NaN where not identifiable or on a bound), `identifiable`, `at_bound`,
+        the box `low`, `high`, `init`.
+
         Worst case: one row per parameter: `unit`, `value` (the worst point), the box `low`,
         `high`, `at_bound` ("low"/"high" where the point is on the box's face, else "") and
         `mc_value` (the plain Monte Carlo's worst point); with the study's `metric`, `direction`, `metric_value` (the tight
@@ -223,6 +227,14 @@ class StudyOutput:
                                   "feasible_train": p["feasible_train"], "limiting": ";".join(p["limiting"]),
                                   **{n: c["value"] for n, c in p["constraints"].items()}, **p["design"]}
                                  for p in d["points"]])
+        if self.kind == "calibrate":
+            bad = {n for c in d["not_identifiable"] for n in c["parameters"]}
+            return pd.DataFrame([{"param": n, "unit": d["units"][n], "estimate": _num(x), "std_error": _num(d["std_error"][n]),
+                                  "ci95_low": _num(d["ci95"][n][0] if isinstance(d["ci95"][n], list) else None),
+                                  "ci95_high": _num(d["ci95"][n][1] if isinstance(d["ci95"][n], list) else None),
+                                  "identifiable": n not in bad, "at_bound": n in d["at_bound"],
+                                  "low": d["parameters"][n]["low"], "high": d["parameters"][n]["high"],
+                                  "init": d["parameters"][n]["init"]} for n, x in d["estimate"].items()])
         if self.kind == "sensitivity":
             rows = []
             for m, per in d["indices"].items():
@@ -271,16 +283,17 @@ _LOADERS = {
     "sensitivity": lambda p: _load_study(p, "sensitivity", "sensitivity.json"),
     "worst-case": lambda p: _load_study(p, "worst-case", "worst_case.json"),
     "codesign": lambda p: _load_study(p, "codesign", "codesign.json"),
+    "calibrate": lambda p: _load_study(p, "calibrate", "calibrate.json"),
     "codesign --pareto": lambda p: _load_study(p, "codesign-pareto", "pareto.json"),  # the marker's command
 }
 # Directories without a marker: the file that identifies each kind.
-_SIGNATURES = (("pareto.json", "codesign --pareto"), ("codesign.json", "codesign"), ("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
+_SIGNATURES = (("calibrate.json", "calibrate"), ("pareto.json", "codesign --pareto"), ("codesign.json", "codesign"), ("sensitivity.json", "sensitivity"), ("worst_case.json", "worst-case"), ("manifest.json", "sweep"), ("tune.json", "tune"), ("compare.json", "compare"),
                ("metrics.json", "simulate"), ("summary.json", "reproduce"))
 
 
 def load(path: str | os.PathLike):
     """Read a jaxfin output directory (reproduce, simulate, compare, sweep, tune,
-    sensitivity, worst-case, codesign or a codesign Pareto study).
+    sensitivity, worst-case, codesign, a codesign Pareto study or calibrate).
 
     **Returns:** `SimulateOutput`, `CaseTable` (reproduce, compare), `TuneOutput` or
     `jaxfin.SweepView` (a sweep, read lazily) or `StudyOutput`; each has `.to_pandas()` (pandas optional).

@@ -21,9 +21,10 @@ from ._io import scenario_to_dict, write_csv, write_json, write_npz, write_scena
 from ._io.scenario_file import _check_keys, _check_type
 from ._metrics import metrics_to_dict
 from ._modal import SPRCertificate, warn_if_unsafe
-from ._online import forward_mode, simulate_with_metrics
+from ._online import no_derivatives, simulate_with_metrics
 from ._plot.case import plot_case
 from ._plot.compare import plot_compare
+from ._progress import compile_notice
 from ._scenario import Scenario
 from ._solver.base import outcome_word
 from ._solver.loop import H_FLOOR
@@ -117,8 +118,9 @@ def run_case(sc: Scenario, *, warn: bool = True) -> CaseRun:
     if warn:
         warn_if_unsafe(cert)
     t0 = time.perf_counter()
-    sol, online = simulate_with_metrics(forward_mode(sc))
-    sol.theta.block_until_ready()
+    with compile_notice("the closed loop"):  # the first run of a structure compiles (seconds to a minute)
+        sol, online = simulate_with_metrics(no_derivatives(sc))
+        sol.theta.block_until_ready()
     wall = time.perf_counter() - t0
     return CaseRun(scenario=sc, solution=sol, metrics=metrics_to_dict(online.metrics), cert=cert, wall_s=wall,
                    peak_nu=np.asarray(online.peak_nu))

@@ -20,6 +20,7 @@ from ._control import CGTController
 from ._modal import ModalModel, SPRCertificate, modal_model, spr_certificate
 from ._params import check_fields, default, field
 from ._solver import AbstractSolver, DiffraxSolver, RosenbrockSolver
+from ._state_space import StateSpace
 
 
 class SimulationOptions(eqx.Module):
@@ -111,6 +112,11 @@ class Scenario(eqx.Module):
 
     def spr(self) -> SPRCertificate:
         return spr_certificate(self.modal(), self.controller.mu)
+
+    def state_space(self) -> StateSpace:
+        """The plant as a linear system with the controller's μ (`ModalModel.state_space`,
+        docs/model.md §11): `self.modal().state_space(self.controller.mu)`."""
+        return self.modal().state_space(self.controller.mu)
 
     def closed_loop(self, plant: ModalModel | None = None) -> ClosedLoop:
         """The closed loop; `plant` is this scenario's `modal()` when already computed."""

@@ -43,7 +43,7 @@ from ._plot.studies import sensitivity_figure
 from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
 from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
-from ._validate import check_int, did_you_mean
+from ._validate import check_int, did_you_mean, warn
 
 LEVEL = 0.95
 
@@ -268,6 +268,22 @@ def _num(v) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def warn_wide_intervals(indices: dict, n_base: int) -> None:
+    """One warning line when a 95 % CI is wider than the indices' range [0, 1] (too few base
+    samples: the estimate says nothing), naming the widest and how many there are."""
+    wide = []
+    for m, per in indices.items():
+        for p, e in per.items():
+            for k in ("S1", "ST"):
+                lo, hi = e[f"{k}_ci"]
+                if lo is not None and hi is not None and hi - lo > 1.0:
+                    wide.append((hi - lo, m, p, k, lo, hi))
+    if wide:
+        w, m, p, k, lo, hi = max(wide)
+        warn(f"{len(wide)} Sobol index interval(s) are wider than the indices' range [0, 1], e.g. {k} of {p} for {m}: "
+             f"95 % CI [{lo:.3g}, {hi:.3g}]: N = {n_base} base samples is too few to estimate them; raise --n-base")
+
+
 def sensitivity(
     config: str | os.PathLike | Scenario,
     uncertain: dict | UncertainSpec | None = None,
@@ -296,6 +312,7 @@ def sensitivity(
     before any compilation.
     """
     scenario, spec = load_study(config, uncertain)
+    spec.require_independent('the sensitivity study (Sobol indices)')
     metrics = check_metrics(metrics)
     check_int("n_base", n_base, low=2, high=2**24)
     check_int("seed", seed, low=0, high=2**63 - 1)
@@ -333,6 +350,7 @@ def sensitivity(
             for i, n in enumerate(names)
         }
     counts = {w: int(np.sum(status == i)) for i, w in enumerate(STATUS)}
+    warn_wide_intervals(indices, n_base)
     result = SensitivityResult(n_base=n_base, n_runs=int(x.shape[0]), n_gradient_runs=n_base if gradients else 0,
                                names=names, metrics=metrics, indices=indices, dropped=dropped,
                                status_counts=counts, variance=variance)

@@ -23,6 +23,8 @@ class StateSpace(eqx.Module):
     - `A` (n_x, n_x) [1/s], `B` (n_x, n_v), `C` (n_z, n_x), `D` (n_z, n_v).
     - `states`, `inputs`, `outputs`: names (static tuples of str).
     - `input_units`, `output_units`: the unit of each input and output (static).
+    - `mu`: the output weight μ [1/s] of y = θ̇ + μθ (eq 26) when an output depends on it
+      (the plant's `y`, the frozen loop), else None. Written into the `.npz` / `.mat` files.
     """
 
     A: Float[Array, "nx nx"]
@@ -34,6 +36,7 @@ class StateSpace(eqx.Module):
     outputs: tuple[str, ...] = eqx.field(static=True)
     input_units: tuple[str, ...] = eqx.field(static=True)
     output_units: tuple[str, ...] = eqx.field(static=True)
+    mu: Float[Array, ""] | None = None
 
     def __check_init__(self):
         nx, nv, nz = len(self.states), len(self.inputs), len(self.outputs)
@@ -58,7 +61,7 @@ class StateSpace(eqx.Module):
         return StateSpace(  # `...`: a batched system (leading sample axes) selects the same way
             A=self.A, B=self.B[..., ii], C=self.C[..., io, :], D=self.D[..., io, :][..., ii], states=self.states, inputs=inputs,
             outputs=outputs, input_units=tuple(self.input_units[i] for i in ii),
-            output_units=tuple(self.output_units[i] for i in io),
+            output_units=tuple(self.output_units[i] for i in io), mu=self.mu,
         )
 
     def to_control(self):

@@ -30,8 +30,23 @@ def warn(msg: str) -> None:
     warnings.warn(msg, JaxfinWarning, stacklevel=3)
 
 
+FIELD_HINT_V_PER_M = 1e4  # a drive-field limit below this is implausible in V/m (PZT: ~1e6-2e6 V/m)
+
+
+def check_field_unit(where: str, v) -> None:
+    """Warn when a field limit [V/m] looks typed in kV/mm (issue 28 item 4): below
+    `FIELD_HINT_V_PER_M`, "entered in kV/mm? 2 kV/mm is 2e6 V/m"."""
+    if v is not None and math.isfinite(float(v)) and 0 < float(v) < FIELD_HINT_V_PER_M:
+        v = float(v)
+        warn(f"{where} = {v:g} V/m is implausible for a piezo drive-field limit (< {FIELD_HINT_V_PER_M:g} V/m; a PZT layer "
+             f"takes about 1e6-2e6 V/m): entered in kV/mm? {v:g} kV/mm is {v * 1e6:g} V/m")
+
+
 def did_you_mean(word: str, options) -> str:
-    """' (did you mean 'x'?)' for the closest of `options` to a mistyped `word`, or ''."""
+    """' (did you mean 'x'?)' for the closest of `options` to a mistyped `word`, or ''. A
+    statistic that is a quantile by another name ("median") points to the quantile."""
+    if str(word).lower() == "median" and "quantile" in options:
+        return " (did you mean 'quantile' with quantile = 0.5? the median is the 0.5 quantile)"
     close = difflib.get_close_matches(str(word), list(options), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""
 

@@ -11,9 +11,10 @@ gradient is not finite (a failed run) stays where it is. The best finite value m
 path is the result; the best of the K starting points is kept for comparison. One search
 costs K·(steps + 1) evaluations (`n_evals`), each with its gradient.
 
-**The certificates** (`worst_case`, the fin): the best point is re-simulated at tight
-tolerances (`TIGHT`) and reported with its status and SPR margin; a plain Monte Carlo over
-the same box with `n_evals` runs gives `mc_best`, which the search should beat.
+**The certificates** (`worst_case`, the fin): a plain Monte Carlo over the same box with
+`n_evals` runs gives `mc_best`, which the search should beat; the worse of the search's best
+point and the Monte Carlo's is re-simulated at tight tolerances (`TIGHT`) and reported
+(`found_by` says which found it) with its status and SPR margin.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ from ._distributions import UncertainSpec, apply_parameters, parameters_valid
 from ._ensemble import run_points
 from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import worst_case_figure
+from ._progress import compile_notice
+from ._metrics import CERTIFICATE_METRICS
 from ._modal import spr_certificate
 from ._scenario import TIGHT, tight_options
 from ._online import T_THETA_6S
@@ -42,8 +45,6 @@ from ._validate import check_int, check_range
 
 # Metrics whose small values are the bad ones; every other metric is worst when largest.
 SMALLER_IS_WORSE = ("mu_star", "spr_margin", "theta_6s_deg", "theta_final_deg")
-# Metrics that need only the modal model and its SPR certificate (no time integration).
-CERTIFICATE_METRICS = ("mu_star", "spr_margin")
 
 
 def uncertainty_box(spec: UncertainSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -78,8 +79,9 @@ def projected_ascent(value_and_grad: Callable, z0: np.ndarray, *, steps: int, le
     `value_and_grad(z (K, d)) -> (values (K,), grads (K, d))` in z-coordinates, batched.
 
     **Returns:** {"z" (d,), "value": the best finite value met, "start_z", "start_value":
-    the best of the K starting points, "path_best" (K,), "n_evals", "n_failed" (evaluations
-    with a non-finite value or gradient)}; value None-like NaN when nothing finished.
+    the best of the K starting points, "path_best" (K,), "history" (steps + 1, K): the value
+    at each start's point at each step (NaN where it failed), "n_evals", "n_failed"
+    (evaluations with a non-finite value or gradient)}; value None-like NaN when nothing finished.
     """
     z = np.asarray(z0, dtype=np.float64)
     sign = 1.0 if maximize else -1.0
@@ -87,9 +89,11 @@ def projected_ascent(value_and_grad: Callable, z0: np.ndarray, *, steps: int, le
     best_v, best_z = np.full(z.shape[0], -np.inf), z.copy()
     start = None
     n_failed = 0
+    history = []
     for s in range(steps + 1):
         v, g = value_and_grad(z)
         v, g = np.asarray(v, dtype=np.float64), np.asarray(g, dtype=np.float64)
+        history.append(np.where(np.isfinite(v), v, np.nan))
         ok = np.isfinite(v) & np.all(np.isfinite(g), axis=1)
         n_failed += int((~ok).sum())
         score = np.where(np.isfinite(v), sign * v, -np.inf)
@@ -105,7 +109,8 @@ def projected_ascent(value_and_grad: Callable, z0: np.ndarray, *, steps: int, le
         z = np.where(ok[:, None], np.asarray(z_new), z)
     k, k0 = int(np.argmax(best_v)), int(np.argmax(start[1]))
     return {"z": best_z[k], "value": sign * best_v[k], "start_z": start[0][k0], "start_value": sign * start[1][k0],
-            "path_best": sign * best_v, "n_evals": int(z.shape[0] * (steps + 1)), "n_failed": n_failed}
+            "path_best": sign * best_v, "history": np.stack(history), "n_evals": int(z.shape[0] * (steps + 1)),
+            "n_failed": n_failed}
 
 
 def search_box(f: Callable, lo, hi, *, starts: int = 8, steps: int = 50, seed: int = 0, maximize: bool = True,
@@ -139,11 +144,16 @@ class CertificateGradients(eqx.Module):
 
 class WorstCaseResult(eqx.Module):
     """**Fields:** `metric`, `direction` ("max"/"min"); `value` (tight re-simulation),
-    `value_search` (the search's own value), `params` {name: SI value}; `status`,
-    `spr_margin` [1/s] of the tight re-simulation; `start_value` (best of the K starts);
-    `mc_best`, `mc_params` (a plain Monte Carlo over the box with `n_evals` runs);
-    `n_evals`; `n_failed`; `box` {name: [lo, hi]}; `t`, `theta`, `u`, `nominal_theta`,
-    `nominal_u` (the worst and the nominal trajectories on a coarse grid)."""
+    `params` {name: SI value}, `status`, `spr_margin` [1/s]: the worst point found by either
+    the search or the Monte Carlo (the worse of their own values, then re-simulated at tight
+    tolerances), `found_by` ("search" or "monte carlo") which of the two found it;
+    `value_search` (the search's own value), `search_params` (the search's point),
+    `start_value` (best of the K starts); `mc_best`, `mc_params` (a plain Monte Carlo over the
+    box with `n_evals` runs); `n_evals`; `n_failed`; `box` {name: [lo, hi]}; `history` (steps + 1, K) the
+    metric at each start's point along the search; `mu` [1/s] the controller's μ;
+    `damping`, `nominal_damping` (2n,) the modal damping rates 2ζᵢωᵢ [1/s] at the worst point
+    and the nominal (whose minimum is μ*); `t`, `theta`, `u`, `nominal_theta`, `nominal_u`
+    (the worst and the nominal trajectories on a coarse grid)."""
 
     metric: str
     direction: str
@@ -163,18 +173,26 @@ class WorstCaseResult(eqx.Module):
     u: np.ndarray
     nominal_theta: np.ndarray
     nominal_u: np.ndarray
+    found_by: str = "search"
+    search_params: dict = eqx.field(default_factory=dict)
+    history: np.ndarray = eqx.field(default_factory=lambda: np.zeros((0, 0)))
+    mu: float = math.nan
+    damping: np.ndarray = eqx.field(default_factory=lambda: np.zeros(0))
+    nominal_damping: np.ndarray = eqx.field(default_factory=lambda: np.zeros(0))
 
     @property
     def beats_mc(self) -> bool:
+        """The search's own value is at least as bad as the Monte Carlo's best."""
         s = 1.0 if self.direction == "max" else -1.0
         return bool(np.isfinite(self.value_search) and not s * self.mc_best > s * self.value_search)
 
     def to_json(self) -> dict:
         f = lambda v: float(v) if math.isfinite(float(v)) else None
-        return {"metric": self.metric, "direction": self.direction, "value": f(self.value),
+        return {"metric": self.metric, "direction": self.direction, "value": f(self.value), "found_by": self.found_by,
                 "params": {k: float(v) for k, v in self.params.items()}, "mc_best": f(self.mc_best),
                 "n_evals": self.n_evals, "status": self.status, "spr_margin": f(self.spr_margin),
                 "value_search": f(self.value_search), "start_value": f(self.start_value), "beats_mc": self.beats_mc,
+                "search_params": {k: float(v) for k, v in self.search_params.items()},
                 "mc_params": {k: float(v) for k, v in self.mc_params.items()}, "n_failed": self.n_failed,
                 "box": {k: [float(a), float(b)] for k, (a, b) in self.box.items()},
                 "certificate": {"solver": "kvaerno5", **TIGHT}}  # the [simulation] solver name
@@ -205,6 +223,7 @@ def worst_case(
     `out`: write `worst_case.json`, `worst_case.png` there (and the Monte Carlo's chunks).
     """
     scenario, spec = load_study(config, uncertain)
+    spec.require_independent('the worst-case search (a box of the inputs)')
     (metric,) = check_metrics((metric,))
     if metric == "theta_6s_deg" and scenario.options.T < T_THETA_6S:
         raise ValueError(f"metric 'theta_6s_deg' is not reached: the horizon T = {scenario.options.T:g} s is shorter "
@@ -243,27 +262,43 @@ def worst_case(
     mv = np.where(mc["status"] <= SPR_VIOLATED, mc["values"][:, 0], np.nan)
     sign = 1.0 if direction == "max" else -1.0
     k = int(np.nanargmax(sign * mv)) if np.isfinite(mv).any() else 0
-    # The certificate: the best point (and the nominal, for the figure) at tight tolerances.
+    # The worst point found by either: the Monte Carlo's when its value is strictly worse than
+    # the search's own (or the search found nothing finite). The certificate: that point (and
+    # the nominal, for the figure) re-simulated at tight tolerances.
     tight = dataclasses.replace(scenario, options=tight_options(scenario.options))
     best = {n: float(lo[i] + res["z"][i] * (hi[i] - lo[i])) for i, n in enumerate(names)}
+    mc_params = {n: float(to_x(zm[k : k + 1])[n][0]) for n in names}
+    v_search = float(res["value"])
+    mc_wins = bool(np.isfinite(mv[k]) and (not np.isfinite(v_search) or sign * mv[k] > sign * v_search))
+    worst = mc_params if mc_wins else best
     nominal = dict(zip(names, spec.nominal))
-    both = {n: jnp.array([best[n], nominal[n]]) for n in names}
-    r = jax.tree.map(np.asarray, _tight_eval(tight, both))
+    points = {n: jnp.array([worst[n], nominal[n]]) for n in names}
+    with compile_notice("the tight-tolerance re-simulation (kvaerno5)"):
+        r = jax.tree.map(np.asarray, _tight_eval(tight, points))
     value = float(r["metrics"][metric][0]) if metric in r["metrics"] else float(
         np.where(r["status"][0] <= SPR_VIOLATED, r[metric][0], np.nan))
+    damping = np.asarray(_damping(scenario, points))
     result = WorstCaseResult(
-        metric=metric, direction=direction, value=value, value_search=float(res["value"]), params=best,
+        metric=metric, direction=direction, value=value, value_search=v_search, params=worst,
         status=STATUS[int(r["status"][0])], spr_margin=float(r["spr_margin"][0]), start_value=float(res["start_value"]),
-        mc_best=float(mv[k]), mc_params={n: float(to_x(zm[k : k + 1])[n][0]) for n in names}, n_evals=n,
-        n_failed=res["n_failed"], box={n: (float(lo[i]), float(hi[i])) for i, n in enumerate(names)},
+        mc_best=float(mv[k]), mc_params=mc_params, n_evals=n, n_failed=res["n_failed"],
+        box={n: (float(lo[j]), float(hi[j])) for j, n in enumerate(names)},
         t=np.linspace(0.0, float(scenario.options.T), r["theta"].shape[1]), theta=r["theta"][0], u=r["u"][0],
-        nominal_theta=r["theta"][1], nominal_u=r["u"][1],
+        nominal_theta=r["theta"][1], nominal_u=r["u"][1], found_by="monte carlo" if mc_wins else "search",
+        search_params=best, history=np.asarray(res["history"]), mu=float(scenario.controller.mu), damping=damping[0],
+        nominal_damping=damping[1],
     )
     if out is not None:
         out = ensure_writable_dir(out)
         write_json(out / "worst_case.json", result.to_json())
         write_figure(out / "worst_case.png", worst_case_figure(result))
     return result
+
+
+@eqx.filter_jit
+def _damping(scenario, params):
+    """2ζᵢωᵢ [1/s] of each point's modal model (the terms whose minimum is μ*, eq 28)."""
+    return jax.vmap(lambda p: apply_parameters(scenario, p).modal().damping)(params)
 
 
 @eqx.filter_jit

@@ -38,7 +38,8 @@ def render() -> str:
         "Defaults are in the field's unit (the `_deg` keys are degrees in the file, radians in",
         "the field). *Uncertain*: usable in a sweep's `[uncertain]` table (the number is its",
         "fixed random-stream index); *tunable*: adapted by `jaxfin tune`; *designable*: may be",
-        "named in a `[design]` table of `jaxfin codesign`.",
+        "named in a `[design]` table of `jaxfin codesign`; *calibratable*: may be estimated from",
+        "measurements in a `[calibrate.parameters]` table of `jaxfin calibrate` (docs/calibration.md).",
         "",
         "| TOML | field | unit | default | valid | roles | meaning |",
         "|---|---|---|---|---|---|---|",
@@ -55,7 +56,7 @@ def render() -> str:
             valid = "finite"
         else:
             valid = p.range_text() + (" (inf allowed)" if p.allow_inf else "")
-        roles = ", ".join(r for r, on in ((f"uncertain #{p.uncertain}", p.uncertain is not None), ("tunable", p.tunable), ("designable", p.designable)) if on)
+        roles = ", ".join(r for r, on in ((f"uncertain #{p.uncertain}", p.uncertain is not None), ("tunable", p.tunable), ("designable", p.designable), ("calibratable", p.calibratable)) if on)
         lines.append(f"| `[{table}] {key}` | `{p.path}` | {p.unit or '—'} | {_value(p.default)} | {valid} | {roles} | {p.doc} |")
     return "\n".join(lines) + "\n"
 

@@ -2,14 +2,14 @@
 so that a program is compiled (and a module fixture computed) once per run, not once per
 xdist worker.
 
-- **A persistent compilation cache of this run only** (a fresh temporary folder made by the
-  controlling process and removed when it exits, never carried between runs; its path passes
-  to the xdist workers as `JAXFIN_TEST_XLA_CACHE`): a program that one worker compiled (≥ 1 s
-  to compile, JAX's default threshold) is loaded by the other when it needs it. The
-  subprocesses the tests start do not use it (JAX's cache key leaves out
-  `--xla_force_host_platform_device_count`: it may not tell one process with two devices from
-  two processes with one each, and tests/test_distributed.py runs both side by side); those that share programs have caches of their own (tests/test_distributed.py,
-  tests/test_reliability.py).
+- **No persistent compilation cache**: JAX's cache write (`put_executable_and_time`) crashed an
+  xdist worker with a segmentation fault in two full runs of this suite (the CI run of
+  2026-12-22 and one on 2026-12-23), both times while serialising a large executable; the
+  workers compile what they need. `JAXFIN_TEST_XLA_CACHE_ON=1` turns it on again (for a
+  local experiment).
+- **Compile accounting** (`JAXFIN_TEST_COMPILE_LOG=FILE`): each test's XLA compile seconds
+  and count are appended to FILE (one JSON line per test), to find what the suite's time
+  goes to (it is compile-bound).
 - **Work units of shared programs** (`--dist loadgroup`, pyproject.toml): the tests of a
   module that use one of its module-scoped fixtures run on one worker (the fixture is
   computed once), and so do the cases of a parametrized test (cases that differ in array
@@ -21,6 +21,7 @@ xdist worker.
 """
 
 import atexit
+import json
 import os
 import shutil
 import tempfile
@@ -28,7 +29,7 @@ import tempfile
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-if "PYTEST_XDIST_WORKER" not in os.environ:  # the controlling process (or the only one)
+if os.environ.get("JAXFIN_TEST_XLA_CACHE_ON") and "PYTEST_XDIST_WORKER" not in os.environ:
     os.environ["JAXFIN_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="jaxfin-test-xla-cache-")
     atexit.register(shutil.rmtree, os.environ["JAXFIN_TEST_XLA_CACHE"], ignore_errors=True)
 
@@ -38,6 +39,19 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 if os.environ.get("JAXFIN_TEST_XLA_CACHE"):  # absent in a worker on another machine (--tx ssh=…)
     jax.config.update("jax_compilation_cache_dir", os.environ["JAXFIN_TEST_XLA_CACHE"])
+
+if os.environ.get("JAXFIN_TEST_COMPILE_LOG"):
+    _compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **kw: _compiles.append(secs) if event == "/jax/core/compile/backend_compile_duration" else None)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        _compiles.clear()
+        yield
+        with open(os.environ["JAXFIN_TEST_COMPILE_LOG"], "a") as f:
+            f.write(json.dumps({"test": item.nodeid, "compile_s": round(sum(_compiles), 2), "n": len(_compiles),
+                                "n_over_1s": sum(c > 1.0 for c in _compiles)}) + "\n")
 
 import jaxfin  # noqa: E402,F401
 

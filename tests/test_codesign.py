@@ -14,7 +14,9 @@ array arguments and never recompile. The solving checks share one test function,
 xdist cannot split them over two workers.
 """
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import equinox as eqx
@@ -22,9 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.optimize
 
+import jaxfin
 from jaxfin import Beam, Scenario
 from jaxfin._cli import main
+from jaxfin._cli.codesign import report as codesign_report
 from jaxfin._codesign import (
     TRACES,
     Codesigner,
@@ -33,7 +38,9 @@ from jaxfin._codesign import (
     constraint_value,
     masked_quantile,
     objective_value,
+    pareto_config_from_dict,
     parse_design,
+    parse_pareto_flag,
     run_codesign,
 )
 from jaxfin._codesign.baseline import EQUAL_TOL, compare, random_search
@@ -41,6 +48,7 @@ from jaxfin._codesign.certificate import tight_batch
 from jaxfin._codesign.problem import Q_NAMES, static_voltage, to_design
 from jaxfin._codesign.report import report as _report
 from jaxfin._io import load_scenario
+from jaxfin._plot.codesign import codesign_figure
 
 from . import reference as ref
 
@@ -83,35 +91,71 @@ def _gradients_match_central_differences():
         np.testing.assert_allclose(np.asarray(J[:, k]), fd, rtol=1e-4, atol=0.0, err_msg=f"variable {k}")
 
 
+def _reference_box_mu_star(h_p=1.27e-4, h_b=5.0e-4, zeta_low=0.004):
+    """min over the box of the example's [uncertain] table (ζ ∈ [0.004, 0.006], α ∈ [−10°, 10°])
+    of μ* = min 2ζω from scipy's eigensolution of the reference FE model (tests/reference.py):
+    μ* ∝ ζ, checked on three ζ; α on a grid of 41 points, refined by a bounded scalar search."""
+    def mu_star(zeta, alpha):
+        m_a0, p_a = ref.aero_default(alpha)
+        return ref.modal(ref.params(n_elements=2, zeta=zeta, h_p=h_p, h_b=h_b), m_a0, p_a)["mu_star"]
+
+    for a in (-10.0, 3.0):
+        np.testing.assert_allclose([mu_star(z, a) / z for z in (0.004, 0.005, 0.006)], mu_star(0.005, a) / 0.005, rtol=1e-12)
+    alphas = np.linspace(-10.0, 10.0, 41)
+    values = [mu_star(zeta_low, a) for a in alphas]
+    k = int(np.argmin(values))
+    r = scipy.optimize.minimize_scalar(lambda a: mu_star(zeta_low, a), bounds=(alphas[max(k - 1, 0)], alphas[min(k + 1, 40)]),
+                                       method="bounded", options={"xatol": 1e-10})
+    return min(min(values), float(r.fun))
+
+
 def _violated_spr_is_driven_to_its_boundary():
     """Design μ only (h_p, h_b pinned by 1e-4-wide boxes), start at μ = 1 > μ* (infeasible),
-    minimize ISE θ (which falls with μ below ≈ 0.36 1/s) under μ ≤ μ*_i − m: the answer is
-    μ = min_i μ*_i − m, with μ*_i = min 2ζω from scipy's eigensolution of the reference FE
-    model of each training sample (tests/reference.py)."""
+    minimize ISE θ (which falls with μ below ≈ 0.36 1/s) under μ ≤ μ* − m over the **box** of
+    the [uncertain] table (issue 28 item 1: ζ ± 20 %, α ∈ [−10°, 10°]), not only over the
+    training samples: the answer is μ = min_box μ* − m, with μ* from scipy's eigensolution of
+    the reference FE model at ζ's lowest value and the worst α (`_reference_box_mu_star`).
+    The sample-only rule of before (μ → min_i μ*_i − m) is more than 20 × the tolerance
+    away, so this fails for it. The pinned h_p, h_b wander in their tiny boxes (Adam's steps
+    do not shrink with the gradient), so the run goes to its cap (xtol 1e-12: never
+    converged), and says so (issue 28 item 2)."""
     design = {
         "h_p": {"low": 1.26995e-4, "high": 1.27005e-4, "scale": "log"},
         "h_b": {"low": 4.9998e-4, "high": 5.0002e-4},
         "mu": {"low": 0.05, "high": 2.0, "init": 1.0},
     }
     margin = 0.15  # puts the boundary below the unconstrained minimizer of ISE θ in μ (≈ 0.36 1/s)
-    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=80, learning_rate=0.05, backoff=0.0, dual_every=5,
-                 rho_growth=1.0)
+    cap = 120
+    d = _example(design, spr_margin_min=margin, field_max=1e12, steps=cap, learning_rate=0.05, backoff=0.0, dual_every=5,
+                 rho_growth=1.0, xtol=1e-12, certify=False, baseline=False)
     train = d.train_batch()
-    mu_star = []
+    mu_star_samples = []
     for i in range(d.cfg.n_samples):
         zeta, alpha = float(train.beam.zeta[i]), float(train.alpha_deg[i])
         m_a0, p_a = ref.aero_default(alpha)
-        mu_star.append(ref.modal(ref.params(n_elements=2, zeta=zeta), m_a0, p_a)["mu_star"])
-    expected = min(mu_star) - margin
+        mu_star_samples.append(ref.modal(ref.params(n_elements=2, zeta=zeta), m_a0, p_a)["mu_star"])
+    expected = _reference_box_mu_star() - margin
+    samples_only = min(mu_star_samples) - margin
+    assert samples_only > expected * (1 + 20 * 5e-3), (samples_only, expected)
     run = run_codesign(d, progress=False)
     h = run.history
     assert h[0]["constraints"]["spr_margin"] < 0  # the start violates it
     mu = run.design["controller.mu"]
     tail = [(e["design"]["controller.mu"], e["constraints"]["spr_margin"], e["multipliers"]) for e in h[-6:]]
     assert run.feasible_train and run.constraints_train["spr_margin"]["satisfied"], (expected, tail)
-    np.testing.assert_allclose(mu, expected, rtol=5e-3)
+    np.testing.assert_allclose(mu, expected, rtol=5e-3, err_msg=str((run.stop_reason, tail)))
     assert run.objective["final"] < run.objective["initial"] or mu < 1.0
     assert "spr_margin" in run.limiting
+    # The box search's answer at the returned design: ζ at its lowest, α at the reference's
+    # worst, μ* to 1e-6.
+    box = run.spr_box["design"]
+    at_design = _reference_box_mu_star(h_p=run.design["beam.h_p"], h_b=run.design["beam.h_b"])
+    np.testing.assert_allclose(box["mu_star"], at_design, rtol=1e-6)
+    assert box["params"]["zeta"] == pytest.approx(0.004, rel=1e-12) and box["exact"] is False
+    assert "box" in run.holds_over["spr_margin"] and "box" not in run.holds_over.get("field", "")
+    # At the cap, and why.
+    assert run.stop_reason.startswith(f"step cap reached: {cap} steps without converging (still moving") and \
+        run.n_steps == len(h) == cap, run.stop_reason
 
 
 @pytest.mark.xdist_group("ensemble")  # with the example's run in tests/test_examples.py: one compilation
@@ -309,3 +353,188 @@ def test_baseline_comparison_rule():
     assert compare(1.0, 1.0, True, 0.5, False)[0] == "optimizer better"
     assert compare(1.0, 1.0, False, 0.5, False)[0] == "neither feasible"
     assert compare(1.0, 1.0, True, 1.0 + 0.5 * EQUAL_TOL, True)[0] == "equal"
+
+
+# -- issue 28: the SPR box, the stopping rule, the outputs that lead somewhere ----------------
+
+def _issue_example(tmp_path) -> Path:
+    """The issue's example (ζ uniform ±20 % the only [uncertain] entry, spr_margin_min = 0,
+    h_p, h_b, μ designed, 2e6 V/m) in a cheap form with the structure of codesign_field.toml
+    (its compiled programs): 150 steps at most, no certificate nor random search, and a
+    [codesign] T = 6 s that `--T 8` replaces (8 s: the shared structure)."""
+    text = EXAMPLE.read_text().replace('alpha_deg = { dist = "uniform", low = -10.0, high = 10.0 }\n', "")
+    text = text.replace("spr_margin_min = 0.03", "spr_margin_min = 0.0")
+    text = text.replace("T = 8.0", "T = 6.0\ncertify = false\nbaseline = false")
+    path = tmp_path / "issue28.toml"
+    path.write_text(text)
+    return path
+
+
+def _check_figure(fig):
+    """codesign.png (issue 28 item 13): every legend outside its axes, the initial design
+    dashed and drawn over the optimized one, units on panels (a), (b) and in (f)'s legend,
+    which design each line is."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    axes = fig.axes
+    for a in axes:
+        leg = a.get_legend()
+        assert leg is not None
+        assert not leg.get_window_extent(renderer).overlaps(a.get_window_extent(renderer)), a.get_title()
+    assert axes[0].get_ylabel() == "ise_theta [rad²·s]" and "[-]" in axes[1].get_ylabel()
+    for a in axes[3:]:
+        lines = {ln.get_label(): ln for ln in a.get_lines()}
+        init = next(ln for k, ln in lines.items() if k.startswith("initial design"))
+        opt = next(ln for k, ln in lines.items() if k.startswith("optimized design"))
+        assert init.get_linestyle() == "--" and init.get_zorder() > opt.get_zorder()
+    labels = [t.get_text() for t in axes[5].get_legend().get_texts()]
+    assert any(t.startswith("initial design: static hold of the command") and t.endswith("V/m") for t in labels), labels
+    assert any(t.startswith("optimized design: static hold of the command") and t.endswith("V/m") for t in labels), labels
+
+
+def _box_example_and_design_file(tmp_path, capsys, monkeypatch):
+    from jaxfin._codesign import run as run_module
+
+    path = _issue_example(tmp_path)
+    out = tmp_path / "out"
+    monkeypatch.setattr(run_module, "_COMPILED", set())  # a fresh process: the "compiling" line appears once
+    runs = []
+    real = run_module.run_codesign
+    monkeypatch.setattr("jaxfin._codesign.run_codesign", lambda *a, **k: runs.append(real(*a, **k)) or runs[-1])
+    rc = main(["codesign", "--config", str(path), "--T", "8", "--out", str(out)])
+    cap = capsys.readouterr()
+    data = json.loads((out / "codesign.json").read_text())
+    assert data["config"]["T"] == 8.0 and data["config"]["steps"] == 150  # --T replaced the file's 6 s
+    assert cap.err.count("compiling the co-design step") == 1, cap.err
+    # Why it stopped (converged, before its cap): in the JSON, the log (stderr) and the report.
+    assert data["stop_reason"].startswith("converged at step") and data["n_steps"] == len(data["history"]) < 150
+    assert f"stopped: {data['stop_reason']}" in cap.err and f"stopped: {data['stop_reason']}" in cap.out
+    # SPR at every ζ of the box, against the reference FE model: μ* ∝ ζ is smallest at the
+    # lowest ζ (0.004), where jaxfin's exact corner agrees with the reference to 1e-9.
+    x = data["design"]
+    mu, h_p, h_b = x["controller.mu"], x["beam.h_p"], x["beam.h_b"]
+    m_a0, p_a = ref.aero_default(-10.0)
+    mu_star_ref = [ref.modal(ref.params(n_elements=2, zeta=z, h_p=h_p, h_b=h_b), m_a0, p_a)["mu_star"]
+                   for z in np.linspace(0.004, 0.006, 5)]
+    assert min(mu_star_ref) == mu_star_ref[0] and mu < mu_star_ref[0], (mu, mu_star_ref)
+    box = data["spr_box"]["design"]
+    assert box["exact"] is True and box["params"] == {"zeta": pytest.approx(0.004, rel=1e-12)}
+    np.testing.assert_allclose(box["mu_star"], mu_star_ref[0], rtol=1e-9)
+    np.testing.assert_allclose(box["margin"], mu_star_ref[0] - mu, rtol=1e-9, atol=1e-12)
+    assert data["holds_over"]["spr_margin"].startswith("the [uncertain] box")
+    assert data["holds_over"]["field"] == "the 8 validation samples"
+    assert "SPR over the [uncertain] box" in cap.out and "over the [uncertain] box" in cap.out
+    # Every number of the text report has its unit (issue 28 item 14).
+    assert "rad²·s ->" in cap.out and " V/m:" in cap.out and " m -> " in cap.out
+    for n in data["limiting"]:  # a limit that holds on validation is the training back-off's doing
+        c = data["constraints"][n]
+        assert ("back-off binds" in data["limiting_reasons"][n]) == c["satisfied"], data["limiting_reasons"]
+    # design.toml: the scenario at the design, from where, and it runs in every command.
+    design_toml = out / "design.toml"
+    head = design_toml.read_text().splitlines()[0]
+    assert head.startswith("# Written by jaxfin") and str(path) in head
+    sc = jaxfin.load_scenario(design_toml)
+    assert float(sc.beam.h_p) == h_p and float(sc.controller.mu) == mu and float(sc.options.T) == 8.0
+    assert rc == (0 if data["feasible"] else 1)
+    rc = main(["simulate", "--config", str(design_toml), "--out", str(tmp_path / "sim")])
+    capsys.readouterr()
+    assert rc == 0
+    metrics = json.loads((tmp_path / "sim" / "metrics.json").read_text())
+    nominal = data["nominal"]["design"]
+    np.testing.assert_allclose(metrics["metrics"]["ise_theta"] if "metrics" in metrics else metrics["ise_theta"],
+                               nominal["ise_theta"], rtol=1e-7)
+    np.testing.assert_allclose(metrics["metrics"]["peak_voltage"] if "metrics" in metrics else metrics["peak_voltage"],
+                               nominal["peak_voltage"], rtol=1e-7)
+    # The figure (issue 28 item 13): every legend outside its axes, the initial design dashed
+    # and drawn over the optimized one, units on panels (a) and (b), which design each line is.
+    _check_figure(codesign_figure(runs[0]))
+
+    # Wording (issue 28 item 8): an infeasible initial design cannot be "not beaten".
+    run = runs[0]
+    cons = {n: {"value": c["value"], "unit": c["unit"], "satisfied": c["satisfied"], "relative_difference": 0.0}
+            for n, c in run.constraints.items()}
+    cert = {"solver": "kvaerno5", "rtol": 1e-8, "atol": 1e-10, "n_samples": 8, "certified": True, "beats_initial": False,
+            "design": {"objective": 2.0, "objective_relative_difference": 0.0, "constraints": cons},
+            "initial": {"objective": 1.0, "feasible": False}}
+    text = codesign_report(dataclasses.replace(run, certificate=cert))
+    assert "(the initial design is infeasible, so there is no feasible design to beat)" in text and "does not beat" not in text
+    cert["initial"]["feasible"] = True
+    assert "(does not beat the initial design)" in codesign_report(dataclasses.replace(run, certificate=cert))
+    return data
+
+
+@pytest.mark.xdist_group("ensemble")  # the compiled programs of examples/codesign_field.toml
+def test_codesign_spr_over_the_box_stop_reason_and_design_file(tmp_path, capsys, monkeypatch):
+    traces = TRACES["step"]
+    _box_example_and_design_file(tmp_path, capsys, monkeypatch)
+    assert TRACES["step"] - traces <= 1
+
+
+def test_codesign_file_in_every_reader_and_path_api(tmp_path, capsys):
+    """A co-design file is a scenario file for simulate/modal/load_scenario (its [design],
+    [codesign], [pareto] tables skipped, as a sweep file's [uncertain]); `jaxfin.codesign`
+    takes its path (errors in its tables raised before tracing)."""
+    sc = jaxfin.load_scenario(EXAMPLE)
+    assert sc.beam.n_elements == 2 and float(np.degrees(sc.controller.theta_cmd)) == pytest.approx(3.0)
+    rc = main(["modal", "--config", str(EXAMPLE), "--out", str(tmp_path / "modal")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "unknown table" not in err and "ignoring [uncertain], [design], [codesign]" in err, err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(EXAMPLE.read_text().replace("h_b = { low = 3.0e-4", "E_b = { low = 3.0e-4"))
+    traces = dict(TRACES)
+    with pytest.raises(ValueError, match="'beam.E_b' is not designable"):
+        jaxfin.codesign(bad)
+    none = tmp_path / "none.toml"
+    none.write_text("[command]\ntheta_cmd_deg = 3.0\n")
+    with pytest.raises(ValueError, match=r"none.toml: no \[design\] table"):
+        jaxfin.codesign(str(none))
+    assert TRACES == traces
+
+
+def test_field_limits_in_kv_per_mm_warn_with_the_unit():
+    """A field limit typed in kV/mm (2.0 for 2e6 V/m) warns, naming the unit, for
+    [codesign] field_max and for a Pareto front over field_max (issue 28 item 4)."""
+    with pytest.warns(jaxfin.JaxfinWarning, match=r"codesign.field_max = 2 V/m .*entered in kV/mm\? 2 kV/mm is 2e\+06 V/m"):
+        codesign_config_from_dict({"field_max": 2.0})
+    with pytest.warns(jaxfin.JaxfinWarning, match=r"field_max low = 1.5 V/m .*1.5 kV/mm is 1.5e\+06 V/m"):
+        pareto_config_from_dict(parse_pareto_flag("field_max=1.5:3:3"))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        codesign_config_from_dict({"field_max": 2.0e6})
+        pareto_config_from_dict(parse_pareto_flag("field_max=1.5e6:3e6:3"))
+
+
+def test_codesign_ctrl_c_says_nothing_was_kept(tmp_path, capsys, monkeypatch):
+    """Ctrl-C during a co-design (issue 28 item 11): exit 130, says no result was written and
+    offers no --resume that the command does not have."""
+    from jaxfin._codesign import run as run_module
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_module, "run_codesign", interrupted)
+    monkeypatch.setattr("jaxfin._codesign.run_codesign", interrupted)
+    rc = main(["codesign", "--config", str(EXAMPLE), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 130 and "no result was written" in err and "--resume where offered" not in err, err
+    assert not (tmp_path / "out" / "codesign.json").exists()
+
+
+def test_stationarity_measures_of_the_stopping_rule():
+    """`run.stationarity` against a hand computation: the largest move of the design over the
+    window (max norm, box coordinates) and the relative improvement of the best feasible
+    objective; inf until the window is full or while no feasible iterate is that old."""
+    from jaxfin._codesign.run import stationarity
+
+    zs = [np.array([0.5, 0.5]), np.array([0.6, 0.5]), np.array([0.6, 0.45]), np.array([0.61, 0.45])]
+    bests = [math.inf, 2.0, 1.5, 1.5]
+    assert stationarity(zs[:2], bests[:2], 2) == (math.inf, math.inf)
+    moved, improved = stationarity(zs, bests, 2)
+    assert moved == pytest.approx(0.05) and improved == pytest.approx((2.0 - 1.5) / 1.5)
+    moved, improved = stationarity(zs, bests, 3)
+    assert moved == pytest.approx(0.11) and improved == math.inf

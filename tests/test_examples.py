@@ -30,7 +30,8 @@ import jaxfin._plot.case
 from jaxfin._cli import main
 from jaxfin._measurement import Measurement
 from jaxfin._io import JOB_MARKER
-from jaxfin._online import simulate_with_metrics
+from jaxfin._online import no_derivatives, simulate_with_metrics
+from scripts import make_bench_data
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
@@ -44,6 +45,7 @@ SHORT = {
     "modal": [],
     "sweep": ["--n-samples", "2", "--batch-size", "2", "--n-traj", "5"],
     "tune": ["--steps", "1", "--n-samples", "1", "--n-val", "1"],
+    "calibrate": [],  # at full length: the examples are small, and share their compilation with tests/test_calibrate.py
     "codesign": [],  # at full length: the examples are small, and share their compilation with tests/test_codesign.py
     "sensitivity": ["--n-base", "4", "--n-boot", "20", "--no-dgsm", "--metrics", "peak_voltage,mu_star", "--batch-size", "2"],
     "worst-case": ["--starts", "2", "--steps", "2"],
@@ -129,8 +131,9 @@ def check_load_round_trip(out: Path, argv: list[str]):
     if command == "simulate":
         cfg = argv[argv.index("--config") + 1] if "--config" in argv else None
         sc = jaxfin.load_scenario(cfg, note=lambda m: None) if cfg else jaxfin.Scenario.paper()
-        # The command's one solve: the save grid and the online metrics (compiled already: cached).
-        sol, online = simulate_with_metrics(jaxfin.forward_mode(sc))
+        # The command's one solve (`jaxfin._runs.run_case`: the "none" adjoint), the save grid and the
+        # online metrics: compiled already, so cached.
+        sol, online = simulate_with_metrics(no_derivatives(sc))
         for k in ("t", "theta", "u", "nu", "eta"):
             assert np.array_equal(r.trajectory[k], np.asarray(getattr(sol, k))), k
         m = online.metrics
@@ -178,6 +181,14 @@ def check_load_round_trip(out: Path, argv: list[str]):
             assert cert["initial"]["feasible"] and data["constraints_initial"]["field"]["satisfied"]
             assert cert["beats_initial"] and data["objective"]["final_val"] < data["objective"]["initial_val"]
             assert base["comparison"]["result"] in ("optimizer better", "equal"), base["comparison"]
+    elif command == "calibrate":
+        data = strict_json(out / "calibrate.json")
+        df = r.to_pandas()
+        assert r.kind == "calibrate" and list(df["param"]) == list(data["estimate"]) and data["converged"]
+        assert (out / "posterior.toml").exists() and (out / "calibrate.png").exists()
+        name = Path(argv[argv.index("--config") + 1]).name
+        if name in CALIBRATE_ANSWERS:  # the README's claims, from the run
+            CALIBRATE_ANSWERS[name](data)
     elif command in ("sensitivity", "worst-case"):
         name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
         data = strict_json(out / name)
@@ -192,6 +203,28 @@ def check_load_round_trip(out: Path, argv: list[str]):
         assert all((c["theta_at_6s_deg"] is None) == (c["metrics"]["theta_6s_deg"] is None) == (T < 6.0) for c in data)
 
 
+def _bench_answer(d):
+    """README "Calibration": the generating parameters (scripts/make_bench_data.py) lie inside
+    the 95 % intervals; the two densities are the one non-identifiable combination."""
+    truth = {k.split(".")[-1]: v for k, v in make_bench_data.TRUTH.items()}
+    for k in ("d31", "J_f", "E_b"):
+        v = truth[k]
+        lo, hi = d["ci95"][k]
+        assert lo <= v <= hi, (k, v, lo, hi)
+    assert [sorted(c["parameters"]) for c in d["not_identifiable"]] == [["rho_b", "rho_p"]]
+
+
+def _paper_voltage_answer(d):
+    """README "Calibration": d31 about 39 % below the paper's 1.8e-10 m/V matches the two
+    voltages' mean, but not their asymmetry: both model voltages sit about 2.5 std from their
+    targets, less than 20 V apart (the paper's differ by 250 V)."""
+    m = {e: v["final_voltage"]["model"] for e, v in d["targets"].items()}
+    assert abs(m["alpha_+10"] - m["alpha_-10"]) < 20.0 and 1880.0 < m["alpha_-10"] < 1970.0, m
+    assert all(2.0 < abs(v["final_voltage"]["residual"]) < 3.0 for v in d["targets"].values())
+    assert 1.0e-10 < d["estimate"]["d31"] < 1.2e-10 and d["not_identifiable"] == []
+
+
+CALIBRATE_ANSWERS = {"calibrate_bench.toml": _bench_answer, "calibrate_paper_voltages.toml": _paper_voltage_answer}
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case", "codesign")
 # The README's co-design answer ("Co-design: the best fin at 1 and 2 kV/mm").
 CODESIGN_ANSWERS = ("codesign_1kv.toml", "codesign_2kv.toml")
@@ -199,6 +232,8 @@ CODESIGN_ANSWERS = ("codesign_1kv.toml", "codesign_2kv.toml")
 
 def group_of(argv) -> str:
     """The worker group of a command: the one whose compiled programs it shares."""
+    if argv and argv[0] == "calibrate":  # tests/test_calibrate.py runs the bench example's program
+        return "calibrate"
     return "ensemble" if argv and argv[0] in ENSEMBLE_COMMANDS else "single"
 
 

@@ -234,8 +234,12 @@ def sweep_result(n=64, seed=0):
            "metrics": {"settling_time": 8.0, "peak_voltage": 1100.0, "ise_theta": 0.2}}
     pct = (1, 5, 25, 50, 75, 95, 99)  # what SweepResult.envelope() returns, by numpy
     envelope = lambda: {"theta": np.percentile(theta[fin], pct, axis=0), "u": np.percentile(u[fin], pct, axis=0)}
+    zeta = rng.uniform(0.003, 0.008, n)
+    mu_star = 100.0 * zeta  # μ* ∝ ζ (eq 28), μ = 0.5
+    nom |= {"spr_margin": 0.0175, "mu_star": 0.5175}
     return types.SimpleNamespace(finished=fin, t=t, theta=theta, u=u, nominal=nom, n_samples=n, metrics=metrics,
-                                 spr_ok=rng.random(n) > 0.3, envelope=envelope)
+                                 spr_ok=mu_star > 0.5, envelope=envelope, params={"zeta": zeta, "p_a": rng.normal(size=n)},
+                                 mu_star=mu_star, spr_margin=mu_star - 0.5)
 
 
 def test_histogram_bins_follow_n():
@@ -246,6 +250,24 @@ def test_histogram_bins_follow_n():
         lefts = {round(p.get_x(), 12) for p in ax.patches if isinstance(p, Rectangle)}
         assert 3 <= len(lefts) <= 8, (ax.get_xlabel(), len(lefts))
     assert "3 never reach it within T" in " ".join(x.get_text() for x in fig.axes[0].get_legend().get_texts())
+    assert_legends_cover_no_data(fig)
+
+
+def test_histograms_show_the_spr_verdict():
+    """Issue 28 item 15: histograms.png holds the SPR margin's histogram (the violated count
+    stacked in red, a line at 0) and the margin against ζ (one point per sample)."""
+    r = sweep_result(64)
+    fig = histograms_figure(r)
+    ax_h, ax_s = fig.axes[3], fig.axes[4]
+    assert ax_h.get_xlabel() == "SPR margin μ* − μ [1/s]" and "ζ" in ax_s.get_xlabel()
+    n_bad = int(np.sum(r.spr_margin <= 0))
+    labels = " ".join(x.get_text() for x in ax_h.get_legend().get_texts())
+    assert f"SPR violated ({n_bad}, {100 * n_bad / 64:.1f} %)" in labels
+    counted = sum(p.get_height() for p in ax_h.patches if isinstance(p, Rectangle))
+    assert counted == 64
+    pts = np.concatenate([c.get_offsets() for c in ax_s.collections])
+    np.testing.assert_allclose(np.sort(pts[:, 0]), np.sort(r.params["zeta"]))
+    np.testing.assert_allclose(pts[:, 1], 100.0 * pts[:, 0] - 0.5, rtol=1e-12)  # the margin is μ* − μ at that ζ
     assert_legends_cover_no_data(fig)
 
 
@@ -291,3 +313,37 @@ def test_case_figure_of_a_failed_solve(runs):
     xy = np.concatenate([p.vertices for p in band.get_paths()])
     np.testing.assert_allclose([xy[:, 1].min(), xy[:, 1].max()], [9.8, 10.2], rtol=1e-12)
     assert "10°" in command_line(fig.axes[0]).get_label()
+
+
+def test_sensitivity_figure_draws_identical_panels_once():
+    """Issue 28 item 16: spr_margin = mu_star − μ (μ fixed) has mu_star's indices exactly:
+    one panel, titled with both; a metric with other indices keeps its own panel."""
+    from jaxfin._plot.studies import same_indices
+
+    r = sensitivity_result()
+    r.indices["spr_margin"] = {n: dict(e) for n, e in r.indices["mu_star"].items()}
+    assert same_indices(r) == {"spr_margin": "mu_star"}
+    fig = sensitivity_figure(r)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(axes) == len(r.metrics) - 1
+    assert axes[0].get_title() == "mu_star = spr_margin (μ* − μ, μ fixed)"
+    assert [ax.get_title() for ax in axes[1:]] == ["settling_time", "peak_voltage", "ise_theta"]
+
+
+def test_sensitivity_warns_when_an_interval_is_wider_than_the_range():
+    """Issue 28 item 16: at small N a 95 % CI can be wider than [0, 1] (the issue's S1 = 1.214
+    at N = 32): one warning line naming it; none when every interval is narrower."""
+    import jaxfin
+    from jaxfin._sensitivity import warn_wide_intervals
+
+    e = lambda lo, hi: {"S1": 0.5, "S1_ci": [lo, hi], "ST": 0.6, "ST_ci": [0.4, 0.8]}
+    with pytest.warns(jaxfin.JaxfinWarning) as rec:
+        warn_wide_intervals({"peak_voltage": {"zeta": e(-0.2, 1.214), "E_b": e(0.1, 0.3)}}, 32)
+    (msg,) = [str(w.message) for w in rec]
+    assert "1 Sobol index interval(s) are wider" in msg and "S1 of zeta for peak_voltage: 95 % CI [-0.2, 1.21]" in msg
+    assert "N = 32" in msg and "--n-base" in msg
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_wide_intervals({"peak_voltage": {"zeta": e(0.1, 0.9), "E_b": e(None, None)}}, 32)

@@ -169,6 +169,29 @@ def test_spr_shading_agrees_with_certificate_on_both_sides_of_mu_star():
         assert all(not ax.get_legend() for ax in f.axes) and f.legends
 
 
+@pytest.mark.xdist_group("single")
+def test_modal_bode_n_samples_uses_uncertain_and_says_so(tmp_path, capsys, monkeypatch):
+    """Issue 28 item 6: `modal --bode --n-samples` draws its bands from [uncertain]: it must
+    not warn that it ignores the table, and it says that it uses it (same 24-sample ensemble
+    as the test above: the compiled programs are shared; the figures, tested above, are not drawn)."""
+    import jaxfin._plot.frequency as plot_frequency
+
+    for name in ("plot_bode", "plot_spr"):
+        monkeypatch.setattr(plot_frequency, name, lambda *a, **k: None)
+    cfg = str(ROOT / "examples" / "sweep_paper.toml")
+    assert main(["modal", "--config", cfg, "--bode", "--n-samples", "24", "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert "ignoring" not in err and "[uncertain]" in err
+    assert f"bands over the first 24 samples of the [uncertain] table of {cfg}" in err
+    sc, spec = load_sweep_config(cfg)
+    _, ens = jaxfin.ensemble_response(sc, spec, n_samples=24, seed=0)
+    npz = np.load(tmp_path / "b" / "frequency_response.npz")
+    np.testing.assert_array_equal(npz["samples_mu_star"], np.asarray(ens.response.mu_star))
+    # Without --n-samples the table is not used, and the warning says so.
+    assert main(["modal", "--config", cfg]) == 0
+    assert "ignoring [uncertain]" in capsys.readouterr().err
+
+
 def _siso(A, B, C):
     return jaxfin.StateSpace(A=jnp.asarray(A, float), B=jnp.asarray(B, float), C=jnp.asarray(C, float),
                              D=jnp.zeros((1, 1)), states=tuple(f"x{i}" for i in range(len(A))), inputs=("e",),
@@ -189,6 +212,67 @@ def test_margins_match_python_control(paper):
         for a, b in zip((mine.gm, mine.pm, mine.wcg, mine.wcp), theirs):
             assert (np.isinf(a) and np.isinf(b)) or (np.isnan(a) and np.isnan(b)) or a == pytest.approx(float(b), rel=1e-8)
     assert jaxfin.stability_margins(L3).gm == pytest.approx(3.0, rel=1e-10)  # 60/20: analytic
+
+
+def _with_delay(ctrl, tau):
+    return eqx.tree_at(lambda c: c.measurement, ctrl, jaxfin.Measurement(delay=tau), is_leaf=lambda x: x is None)
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_delay_margins_match_python_control_pade(paper):
+    """Issue 28 item 3: the frozen loop with a measurement delay τ has L = k·G_y·A·e^{−sτ}; its
+    margins (delay exact on jω) agree with python-control's `margin` on the same loop in series
+    with `control.pade(τ, 10)`. The loop is time-scaled by ω₀ (L(ω₀s): margins unchanged,
+    frequencies /ω₀) so that python-control's polynomial method stays well conditioned."""
+    sc, m = paper
+    nu = [540.0, 3000.0, 3000.0]
+    free = jaxfin.frozen_loop(m, sc.controller, nu).margins()
+    lag = jaxfin.CGTController(amp_lag=True, amp_tau=2e-5)
+    for ctrl, tau in ((sc.controller, 1e-4), (lag, 2e-5)):
+        fl = jaxfin.frozen_loop(m, _with_delay(ctrl, tau), nu)
+        mine = fl.margins()
+        r, w0 = fl.rational, 1e4
+        num, den = control.pade(tau * w0, 10)
+        Ls = control.series(control.ss(np.asarray(r.A) / w0, np.asarray(r.B) / w0, np.asarray(r.C), np.asarray(r.D)),
+                            control.tf(num, den))
+        gm, pm, wcg, wcp = control.margin(Ls)
+        assert mine.gm == pytest.approx(gm, rel=1e-7) and mine.pm == pytest.approx(pm, rel=1e-7)
+        assert mine.wcg == pytest.approx(wcg * w0, rel=1e-7) and mine.wcp == pytest.approx(wcp * w0, rel=1e-7)
+        assert np.isfinite(mine.gm) and mine.pm < free.pm - 20  # the delay bounds the gain and costs phase
+        if tau == 1e-4:  # 100 µs at ν̂₁ = 540: the linear loop is unstable (gain margin < 1, pm < 0)
+            assert mine.gm < 1 and mine.pm < 0
+        # The state space holds the simulator's first-order Padé: rational·(1 − sτ/2)/(1 + sτ/2).
+        w = np.logspace(1, 5, 30)
+        pade1 = (1 - 1j * w * tau / 2) / (1 + 1j * w * tau / 2)
+        want = np.asarray(jaxfin.frequency_response(r, w))[:, 0, 0] * pade1
+        assert rel_err(jaxfin.frequency_response(fl.loop, w)[:, 0, 0], want) < 1e-9
+        assert fl.loop.states[-1] == "w_delay" and len(fl.loop.states) == len(r.states) + 1
+        assert rel_err(fl.response(w), np.asarray(jaxfin.frequency_response(r, w))[:, 0, 0] * np.exp(-1j * w * tau)) < 1e-12
+    # Without a delay nothing changes: the same loop and margins as before.
+    same = jaxfin.frozen_loop(m, _with_delay(sc.controller, 1e-4), nu).margins(delay=False)
+    assert (same.pm, same.gm) == (free.pm, free.gm)
+    assert free.pm == pytest.approx(float(control.margin(jaxfin.frozen_loop(m, sc.controller, nu).loop.to_control())[1]),
+                                    rel=1e-8)
+
+
+def test_noise_delay_example_margin_has_the_delay(tmp_path, capsys):
+    """Issue 28 item 3: `modal --loop` on examples/noise_delay.toml (20 µs) prints a phase
+    margin that differs from the delay-free one, says what the loop includes, and writes both."""
+    out = tmp_path / "nd"
+    cfg = str(ROOT / "examples" / "noise_delay.toml")
+    assert main(["modal", "--config", cfg, "--loop", "--nu", "540,3000,3000", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    lp = json.loads((out / "modal.json").read_text())["loop"]
+    assert lp["measurement_delay_s"] == 2e-5 and "measurement delay" in lp["included"][0]
+    assert abs(lp["phase_margin_deg"] - lp["without_delay"]["phase_margin_deg"]) > 1.0
+    assert f"phase margin {lp['phase_margin_deg']:.4g}°" in text and "without the measurement delay" in text
+    assert "the loop includes: measurement delay" in text
+    assert np.load(out / "loop_state_space.npz")["states"][-1] == "w_delay"
+    sc = jaxfin.load_scenario(cfg)
+    no_delay = eqx.tree_at(lambda c: c.measurement, sc.controller, None)
+    ref_pm = jaxfin.frozen_loop(sc.modal(), no_delay, [540.0, 3000.0, 3000.0]).margins().pm
+    assert lp["without_delay"]["phase_margin_deg"] == pytest.approx(ref_pm, rel=1e-12)
 
 
 def test_frozen_loop_is_the_control_law_linearized(paper):
@@ -246,6 +330,8 @@ def test_state_space_files_round_trip(paper, tmp_path, monkeypatch):
     for k in "ABCD":
         assert np.array_equal(mat[k], np.asarray(getattr(ss, k))) and np.array_equal(npz[k], np.asarray(getattr(ss, k)))
     assert [str(x[0][0]) for x in mat["outputs"]] == ["theta", "theta_dot", "y", "w_tip"]
+    # Issue 28 item 18: y = θ̇ + μθ depends on μ, so the files record it.
+    assert mat["mu"].shape == (1, 1) and mat["mu"][0, 0] == MU and float(npz["mu"][0, 0]) == MU
     assert list(npz["inputs"]) == ["u", "m_a"] and list(npz["input_units"]) == ["V", "N*m"]
     with pytest.raises(ValueError, match=r"suffix must be \.npz or \.mat, got '\.csv'"):
         jaxfin.write_state_space(tmp_path / "ss.csv", ss)
@@ -274,6 +360,11 @@ def test_modal_json_reports_hz_and_spr_terms(paper, tmp_path, capsys):
     d = np.asarray(written["damping_2zeta_omega"])
     np.testing.assert_allclose(written["spr_contribution"], np.asarray(written["c0b1"]) * (d - MU), rtol=1e-14)
     assert written["loop"]["gain_margin"] is None  # inf: no phase crossover (SPR loop, positive gain)
+    # Issue 28 item 21: written consistently (the margin, its dB value and its crossover all
+    # null) and documented where the README states the JSON rule.
+    assert written["loop"]["gain_margin_db"] is None and written["loop"]["phase_crossover_rad_s"] is None
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "*infinite* for a stability margin with no crossover (`gain_margin`, `gain_margin_db`" in readme
     assert 90.0 < written["loop"]["phase_margin_deg"] < 91.0
     ss = np.load(out / "state_space.npz")
     assert np.array_equal(ss["A"], np.asarray(m.state_space(MU).A))
@@ -294,6 +385,12 @@ def test_bad_modal_flags_are_one_line_errors(capsys):
 
 def test_bad_inputs_name_the_value(paper):
     sc, m = paper
+    # Issue 28 item 18: μ from the controller, and the explicit form rejects what the TOML rejects.
+    s1, s2 = sc.state_space(), m.state_space(sc.controller.mu)
+    assert float(s1.mu) == 0.5 and all(np.array_equal(getattr(s1, k), getattr(s2, k)) for k in "ABCD")
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match=rf"mu = {bad:g} is invalid: must be finite and in \(0, inf\)"):
+            m.state_space(mu=bad)
     with pytest.raises(ValueError, match=r"nu_hat has shape \(2,\): must be \(3,\)"):
         jaxfin.frozen_loop(m, sc.controller, [1.0, 2.0])
     with pytest.raises(ValueError, match=r"w_min = 10, w_max = 1 rad/s are invalid"):

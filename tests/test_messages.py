@@ -139,7 +139,30 @@ def test_tune_report_with_one_step_has_no_nan():
     assert "nan" not in line.lower() and "time per step n/a (one step" in line and "42 s" in line
     two = TuneTiming(forward_ensemble_s=0.5, step_s=1.5, first_step_incl_compile_s=42.0,
                      gradient_forward_ratio=3.0, n_samples=4, step_traces=1)
-    assert timing_line(two).startswith("time per step 1.5 s vs forward ensemble 0.5 s (gradient/forward 3)")
+    assert timing_line(two).startswith("time per step 1.5 s vs forward ensemble 0.5 s, both per training batch after "
+                                       "compilation (gradient/forward 3)")
+
+
+def test_tune_report_says_before_is_the_tuners_start():
+    """Issue 28 item 19: the file's μ = 0.5 is above μ_max, so the tuner starts at 0.9·μ_max =
+    0.354: the report's "before" is that start, and it says so (and is silent otherwise)."""
+    import types
+
+    from jaxfin._cli.tune import report
+
+    one = TuneTiming(forward_ensemble_s=0.5, step_s=1.5, first_step_incl_compile_s=42.0,
+                     gradient_forward_ratio=3.0, n_samples=4, step_traces=1)
+    summary = {"loss": 1.0, "ise_theta": {"mean": 0.1}, "peak_voltage": {"mean": 900.0}, "n": 4,
+               "spr": {"n_spr_ok": 4, "min_margin": 0.01}}
+    gains = lambda mu: {"mu": mu, "Gamma_diag": [5e6, 5e6, 5e6]}
+    r = types.SimpleNamespace(validation={"before": summary, "after": summary}, initial=gains(0.354),
+                              tuned=gains(0.3), scenario_gains=gains(0.5), objective="command", reference="paper",
+                              mu_max=0.3933, timing=one, spr_over="the box (exact)",
+                              spr_box={"mu_star": 0.3933})
+    text = report(r)
+    assert "(before: the tuner's start, not the file's mu = 0.5 1/s" in text and "not below mu_max" in text
+    r.scenario_gains = gains(0.354)
+    assert "tuner's start" not in report(r)
 
 
 def _example_comments():
@@ -205,3 +228,25 @@ def test_modal_refuses_a_horizon_it_would_not_use(capsys):
     for argv in (["modal", "--T", "1"], ["modal", "--bode", "--T", "1"], ["modal", "--loop", "--nu", "1,2,3", "--T", "1"]):
         rc, _, err = run(argv, capsys)
         assert rc == 2 and "--T 1 is the horizon of --loop's run" in err, (argv, err)
+
+
+def test_compile_notice_says_once_when_a_block_is_slow():
+    """Issue 28 item 10: a block still running after `after_s` (a first run that compiles)
+    says so once on the stream; a quick block (a cached program) and a repeat say nothing."""
+    import io
+    import time
+
+    from jaxfin._progress import compile_notice
+
+    buf = io.StringIO()
+    with compile_notice("a test program", after_s=0.05, stream=buf):
+        time.sleep(0.3)
+    assert buf.getvalue() == "jaxfin: compiling a test program (first run) …\n"
+    with compile_notice("a test program", after_s=0.05, stream=buf):
+        time.sleep(0.3)
+    assert buf.getvalue().count("compiling") == 1
+    quick = io.StringIO()
+    with compile_notice("another program", after_s=0.5, stream=quick):
+        pass
+    time.sleep(0.6)
+    assert quick.getvalue() == ""

@@ -214,6 +214,31 @@ def test_tune_steps_must_be_at_least_one(capsys):
         jaxfin.TuneConfig(steps=0)
 
 
+class _Reached(Exception):
+    pass
+
+
+@pytest.mark.parametrize("command, target", [("worst-case", "jaxfin._worst_case.worst_case"),
+                                             ("sensitivity", "jaxfin._sensitivity.sensitivity"),
+                                             ("tune", "jaxfin._tune.Tuner")])
+def test_T_sets_the_horizon_of_the_study(command, target, monkeypatch, tmp_path, capsys):
+    """Issue 28 item 12: `--T` for tune, sensitivity and worst-case, as the other commands
+    have: the study gets the scenario with that horizon (the study itself is stubbed: this
+    checks the wiring); a bad --T is a one-line error before any tracing."""
+    seen = []
+
+    def reached(scenario, *a, **k):
+        seen.append(float(scenario.options.T))
+        raise _Reached
+
+    monkeypatch.setattr(target, reached)
+    with pytest.raises(_Reached):
+        main([command, "--T", "0.25", "--out", str(tmp_path / command)])
+    assert seen == [0.25]
+    rc, _, err = run([command, "--T", "-1", "--out", str(tmp_path / "bad")], capsys)
+    assert rc == 2 and "--T = -1 is invalid" in err and len(err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize(
     "table, words",
     [
@@ -225,6 +250,11 @@ def test_tune_steps_must_be_at_least_one(capsys):
         ({"beam": {"L": 140.0}}, ["beam.L = 140 m", "0.14 m = 140 mm", "entered in mm? 140 mm is 0.14 m"]),
         ({"beam": {"b": 25.0}}, ["beam.b = 25 m", "0.025 m = 25 mm", "entered in mm?"]),
         ({"beam": {"h_b": 0.5}}, ["beam.h_b = 0.5 m", "0.0005 m = 0.5 mm", "entered in mm?"]),
+        # Issue 28 item 5: moduli in GPa and densities in g/cm³ typed as Pa and kg/m³ (`Param.unit_hint`).
+        ({"beam": {"E_b": 70.0}}, ["beam.E_b = 70 Pa", "substrate Young's modulus", "entered in GPa? 70 GPa is 7e+10 Pa"]),
+        ({"beam": {"E_p": 63.0}}, ["beam.E_p = 63 Pa", "entered in GPa? 63 GPa is 6.3e+10 Pa"]),
+        ({"beam": {"rho_b": 8.3}}, ["beam.rho_b = 8.3 kg/m³", "entered in g/cm³? 8.3 g/cm³ is 8300 kg/m³"]),
+        ({"beam": {"rho_p": 7.5}}, ["beam.rho_p = 7.5 kg/m³", "entered in g/cm³? 7.5 g/cm³ is 7500 kg/m³"]),
         # A thick layer in metres on a short beam: the slender-beam warning, no unit hint.
         ({"beam": {"h_b": 0.004, "L": 0.03}}, ["beam.h_b = 0.004 m", "L = 0.03 m", "slender"]),
         ({"command": {"theta_cmd_deg": 50.0}}, ["θ_cmd = 50", "small-angle"]),
@@ -236,6 +266,19 @@ def test_plausibility_warnings(table, words):
     msgs = [str(w.message) for w in rec if issubclass(w.category, jaxfin.JaxfinWarning)]
     assert len(msgs) == 1 and "\n" not in msgs[0]
     assert all(w in msgs[0] for w in words), msgs[0]
+
+
+def test_wording_of_three_errors(tmp_path, capsys):
+    """Issue 28 item 20: a string where a number goes names the file like every other
+    message; statistic = "median" points to quantile = 0.5 (not to 'mean')."""
+    from jaxfin._validate import did_you_mean
+
+    cfg = tmp_path / "mu.toml"
+    cfg.write_text('[controller]\nmu = "0.5"\n')
+    rc, _, err = run(["simulate", "--config", str(cfg)], capsys)
+    assert rc == 2 and f"controller.mu = '0.5' has type str: must be a number (in {cfg})" in err
+    assert "quantile = 0.5" in did_you_mean("median", ("mean", "quantile"))
+    assert did_you_mean("mena", ("mean", "quantile")) == " (did you mean 'mean'?)"
 
 
 def test_paper_values_raise_no_plausibility_warning():

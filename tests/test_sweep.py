@@ -252,7 +252,10 @@ def test_progress_bar_and_log_lines():
         for _ in range(40):
             bar.update(5)
     lines = log.getvalue().splitlines()
-    assert lines[0].startswith("sweep: ") and "estimated" in lines[0] and "remaining 195" in lines[0]
+    # The estimate comes after the second update, from the rate since the first (which holds
+    # the compilation): issue 28 item 10.
+    assert lines[0].startswith("sweep: ") and "estimated" in lines[0] and "remaining 190" in lines[0]
+    assert "after the first 5 samples (compilation left out)" in lines[0]
     progress = lines[1:]
     assert len(progress) == 20 and progress[-1].startswith("sweep: 200/200 samples (100 %)")
     assert progress[0].startswith("sweep: 10/200 samples (5 %)") and all("ETA" in l and "samples/s" in l for l in progress)

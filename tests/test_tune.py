@@ -101,6 +101,17 @@ def _tuning_reduces_validation_loss_and_stays_spr(setup):
         assert spr["min_mu_star"] == pytest.approx(mu_star.min(), rel=1e-9)
         assert spr["min_margin"] == pytest.approx(mu_star.min() - mu, rel=1e-9, abs=1e-12)
         assert spr["n_spr_ok"] == int(np.sum(mu_star > mu)), name
+    # The cap μ_max holds over the [uncertain] box (issue 28 item 1), not only over the drawn
+    # samples: ζ at its lowest (0.8·0.005), J_f over its ±10 % box on a grid, from the
+    # independent modal model; μ* ∝ ζ, so the box's smallest μ* is there.
+    alpha = float(setup[0].base.alpha_deg)
+    m_a0, p_a = ref.aero_default(alpha)
+    J_f = ref.PAPER["J_f"] * np.linspace(0.9, 1.1, 21)
+    box_ref = min(ref.modal(ref.params(n_elements=2, zeta=0.004, J_f=float(j)), m_a0, p_a)["mu_star"] for j in J_f)
+    np.testing.assert_allclose(r.spr_box["mu_star"], box_ref, rtol=1e-6)
+    assert r.spr_box["params"]["zeta"] == pytest.approx(0.004, rel=1e-12) and "box" in r.spr_over
+    np.testing.assert_allclose(r.mu_max, box_ref * (1 - setup[0].cfg.spr_margin), rtol=1e-6)  # every sample lies in the box
+    assert r.tuned["mu"] < box_ref
     # This small validation set is SPR at the paper's μ = 0.5 (μ* ≈ 0.52, 0.53), and the
     # relaxed probe at 2·μ_max violates SPR on every sample: the violation is reported.
     assert v["scenario_gains"]["spr"]["n_spr_ok"] == 2

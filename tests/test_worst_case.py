@@ -71,6 +71,7 @@ FIN_TOML = textwrap.dedent(
 )
 
 
+@pytest.mark.xdist_group("worst_case_fin")  # shares the compiled tight re-simulation with the next test
 def test_fin_worst_mu_star_vs_grid(tmp_path):
     cfg = tmp_path / "wc.toml"
     cfg.write_text(FIN_TOML)
@@ -109,3 +110,39 @@ def test_bad_inputs_raise_before_tracing():
         jaxfin.sensitivity(jaxfin.Scenario.paper(), n_base=4)
     with pytest.raises(ValueError, match="metrics is empty"):
         jaxfin.sensitivity(cfg, n_base=4, metrics=())
+
+
+@pytest.mark.xdist_group("worst_case_fin")
+def test_monte_carlo_worse_than_the_search_is_reported(tmp_path):
+    """Issue 28 item 7: with one step the search cannot beat the Monte Carlo (seed 5: the
+    Monte Carlo's best μ* is smaller); the reported worst point is the Monte Carlo's, said so in
+    the text and the JSON. Item 17: the spr figure draws 2ζᵢωᵢ against μ (the worst point's
+    smallest bar is the reported μ*) and μ* along the search."""
+    import json
+
+    from matplotlib.patches import Rectangle
+
+    from jaxfin._cli.worst_case import search_report
+    from jaxfin._plot.studies import worst_case_figure
+
+    cfg = tmp_path / "wc.toml"
+    cfg.write_text(FIN_TOML)
+    sc, spec = load_sweep_config(cfg)
+    out = tmp_path / "out"
+    r = worst_case(cfg, metric="mu_star", starts=2, steps=0, seed=5, out=out)
+    text = "\n".join(search_report(r, 2, "1/s"))  # what `jaxfin worst-case` prints
+    j = json.loads((out / "worst_case.json").read_text())
+    assert j["found_by"] == "monte carlo" and not j["beats_mc"] and j["mc_best"] < j["value_search"]
+    assert j["params"] == j["mc_params"] and j["search_params"] != j["params"]
+    # The reported value is μ* at the Monte Carlo's point, not at the search's.
+    mu_star = lambda p: float(spr_certificate(apply_parameters(sc, {k: jnp.asarray(v) for k, v in p.items()}).modal(),
+                                              sc.controller.mu).mu_star)
+    assert j["value"] == pytest.approx(mu_star(j["mc_params"]), rel=1e-9)
+    assert j["value"] < mu_star(j["search_params"])
+    assert "the worst point found, by the plain Monte Carlo" in text and "(found by the monte carlo)" in text
+    fig = worst_case_figure(r)
+    bars = [p.get_height() for p in fig.axes[0].patches if isinstance(p, Rectangle)]
+    n = len(bars) // 2
+    assert min(bars[n:]) == pytest.approx(r.value, rel=1e-9)  # μ* = min 2ζᵢωᵢ (eq 28) at the worst point
+    assert [ln.get_ydata()[0] for ln in fig.axes[0].lines] == [0.5]  # the line at μ
+    assert np.asarray(fig.axes[1].lines[0].get_ydata()).shape == (1,)  # μ* along the (0-step) search

@@ -19,7 +19,7 @@ from .._distributed import ProcessLostError
 from .._version import __version__
 
 # Subcommand modules, in the order `jaxfin --help` lists them.
-COMMANDS = ("reproduce", "simulate", "modal", "tune", "codesign", "sweep", "compare", "sensitivity", "worst_case")
+COMMANDS = ("reproduce", "simulate", "modal", "tune", "codesign", "calibrate", "sweep", "compare", "sensitivity", "worst_case")
 
 
 class _OneLineParser(argparse.ArgumentParser):

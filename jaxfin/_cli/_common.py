@@ -22,6 +22,18 @@ def add_config(p: argparse.ArgumentParser, *, required: bool = True, what: str =
     p.add_argument("--config", required=required, metavar="FILE.toml", help=f"{what} file (TOML)")
 
 
+def add_study_sizes(p: argparse.ArgumentParser, table: str, *, samples: str, val: str, steps: str = "optimizer steps ≥ 1") -> None:
+    """`--steps`, `--n-samples`, `--n-val`, `--seed` of a gradient study (`tune`, `codesign`),
+    each overriding the key of the same name in its `[table]`."""
+    from .sweep import _int_at_least
+
+    p.add_argument("--steps", type=_int_at_least(1), default=None, metavar="K", help=f"{steps} (overrides {table}.steps)")
+    p.add_argument("--n-samples", type=_int_at_least(1), default=None, metavar="N",
+                   help=f"{samples} (overrides {table}.n_samples)")
+    p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N", help=f"{val} (overrides {table}.n_val)")
+    p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help=f"seed of the ensembles (overrides {table}.seed)")
+
+
 def add_horizon(p: argparse.ArgumentParser) -> None:
     p.add_argument("--T", type=float, default=None, metavar="SECONDS",
                    help="override the horizon [simulation] T (e.g. a short trial run)")
@@ -153,9 +165,10 @@ def with_solver(sc, name: str | None):
     return eqx.tree_at(lambda s: s.options.solver, sc, solver_from_name(name))
 
 
-def read_scenario_part(config: str | None):
+def read_scenario_part(config: str | None, *, uses: tuple[str, ...] = ()):
     """The scenario part of any jaxfin file (the paper's case without one); the skipped tables
-    are named by a `jaxfin.IgnoredTablesWarning` (one `warning:` line on stderr)."""
+    (not those in `uses`, which the command reads itself) are named by a
+    `jaxfin.IgnoredTablesWarning` (one `warning:` line on stderr)."""
     import warnings
 
     from .._io import read_scenario
@@ -164,4 +177,4 @@ def read_scenario_part(config: str | None):
 
     if not config:
         return Scenario.paper()
-    return read_scenario(config, note=lambda msg: warnings.warn(msg, IgnoredTablesWarning, stacklevel=2))
+    return read_scenario(config, note=lambda msg: warnings.warn(msg, IgnoredTablesWarning, stacklevel=2), uses=uses)

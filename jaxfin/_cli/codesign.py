@@ -1,11 +1,24 @@
-"""`jaxfin codesign`: structure–control co-design by gradient → codesign.json, codesign.png;
+"""`jaxfin codesign`: structure–control co-design by gradient → codesign.json, codesign.png,
+design.toml;
 with `--pareto` (or a `[pareto]` table) the Pareto study over one limit → pareto.json,
-pareto.csv, pareto.png, point_K/codesign.json."""
+pareto.csv, pareto.png, point_K/codesign.json, point_K/design.toml."""
 
 from __future__ import annotations
 
-from ._common import OUT_ROOT, add_config, add_out, out_dir, print_table
-from .sweep import _int_at_least
+from ._common import OUT_ROOT, add_config, add_out, add_study_sizes, out_dir, print_table
+
+
+def _positive_seconds(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--T = {text!r}: must be a number of seconds > 0") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"--T = {text!r}: must be finite and > 0 [s]")
+    return v
 
 
 def add_parser(sub):
@@ -23,27 +36,28 @@ def add_parser(sub):
         "re-simulation of every validation sample; a uniform random search with the same number of closed-loop "
         "solves is reported beside it ([codesign] certify = false, baseline = false: skip them). Writes "
         "codesign.json (design, initial, objective, constraints {value, limit, satisfied}, feasible, history, "
-        "certificate, baseline) and codesign.png; exits 1 "
+        "certificate, baseline, stop_reason, holds_over, spr_box), codesign.png and design.toml (the scenario at the "
+        "design, for simulate/modal/sweep); SPR is imposed over the whole [uncertain] box (zeta at its lowest, the "
+        "other parameters by a worst-case search), the other constraints on the samples; the step count is a cap "
+        "(the run stops once converged); exits 1 "
         "when the returned design is not feasible (and certified) on every validation sample. A [pareto] table (or "
         "--pareto) makes it a Pareto study over one limit. "
         "Without --config: the paper's case at a 3 deg command, h_p in [0.1, 1] mm, h_b in [0.3, 0.8] mm, "
-        "mu in [0.05, 2] 1/s, minimizing the mean ISE of theta under a 2 kV/mm field limit "
+        "mu in [0.05, 2] 1/s, minimizing the mean ISE of theta under a 2e6 V/m (2 kV/mm) field limit "
         "(jaxfin._codesign.DEFAULT_DESIGN, DEFAULT_CODESIGN).",
     )
     add_config(p, required=False, what="scenario + [design] + [codesign] (+ [uncertain])")
-    p.add_argument("--steps", type=_int_at_least(1), default=None, metavar="K", help="optimizer steps ≥ 1 (overrides codesign.steps)")
-    p.add_argument("--n-samples", type=_int_at_least(1), default=None, metavar="N",
-                   help="training samples (overrides codesign.n_samples)")
-    p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N",
-                   help="validation samples (overrides codesign.n_val)")
-    p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help="seed of the ensembles (overrides codesign.seed)")
+    add_study_sizes(p, "codesign", samples="training samples", val="validation samples",
+                    steps="the step cap ≥ 1; the run stops earlier once converged (codesign.xtol, ftol, patience)")
+    p.add_argument("--T", type=_positive_seconds, default=None, metavar="SECONDS",
+                   help="the horizon of every closed-loop run (overrides codesign.T, else [simulation] T)")
     p.add_argument("--pareto", default=None, metavar="LIMIT=LOW:HIGH:N",
                    help="a Pareto study: re-solve at N limits linearly spaced in [LOW, HIGH] of one [codesign] limit "
-                   "(field_max, u_max, mass_max, omega1_min, spr_margin_min), from the tightest to the loosest, each "
+                   "(field_max [V/m], u_max [V], mass_max [kg], omega1_min [rad/s], spr_margin_min [1/s]), from the tightest to the loosest, each "
                    "point warm-started from the best design found so far that meets its limits, so that a looser "
                    "limit never gives a worse training objective (e.g. field_max=0.5e6:4e6:8; replaces a "
                    "[pareto] table's limit, low, high and n). Writes pareto.json, pareto.csv, pareto.png and "
-                   "point_K/codesign.json, each point as soon as it is done; exits 1 when no point is feasible "
+                   "point_K/codesign.json and point_K/design.toml, each point as soon as it is done; exits 1 when no point is feasible "
                    "(default --out: jaxfin-out/codesign_pareto)")
     add_out(p, "codesign")
     return p
@@ -63,40 +77,62 @@ def print_pareto(result) -> None:
     rows = [[f"{p.limit:.5g}", f"{p.objective['train']:.5g}", f"{p.objective['val']:.5g}",
              "yes" if p.feasible else "NO", ", ".join(p.limiting) or "none", *[f"{p.design[k]:.4g}" for k in keys]]
             for p in sorted(result.points, key=lambda p: p.limit)]
-    print_table(rows, [f"{result.limit} [{result.unit}]", "objective (train)", "objective (val)", "feasible", "limiting",
+    from .._codesign.config import OBJECTIVE_UNITS
+
+    u = OBJECTIVE_UNITS.get(o["name"]) or "-"
+    print_table(rows, [f"{result.limit} [{result.unit}]", f"objective (train) [{u}]", f"objective (val) [{u}]", "feasible", "limiting",
                        *[f"{k} [{result.design_vars[k]['unit']}]" for k in keys]])
 
 
+def _q(v, unit: str, digits: int = 5) -> str:
+    """A number with its unit (issue 28 item 14: every number of the text output has one)."""
+    return f"{v:.{digits}g} {unit}".rstrip()
+
+
 def report(run) -> str:
-    """The summary `jaxfin codesign` prints, from a `jaxfin._codesign.CodesignRun`."""
+    """The summary `jaxfin codesign` prints, from a `jaxfin._codesign.CodesignRun`. Units: SI
+    throughout (m, V, V/m, 1/s, the objective's own), next to every number."""
+    from .._codesign.config import OBJECTIVE_UNITS
+
     o = run.objective
-    lines = [f"objective {o['statistic']} {o['name']} ({o['direction']}): training {o['initial']:.5g} -> {o['final']:.5g}; "
-             f"validation {o['initial_val']:.5g} -> {o['final_val']:.5g}"]
-    lines += [f"  {k}: {run.initial[k]:.5g} -> {run.design[k]:.5g} {run.design_vars[k]['unit']}" for k in run.design]
+    u = OBJECTIVE_UNITS.get(o["name"], "")
+    lines = [f"objective {o['statistic']} {o['name']} ({o['direction']}): training {_q(o['initial'], u)} -> {_q(o['final'], u)}; "
+             f"validation {_q(o['initial_val'], u)} -> {_q(o['final_val'], u)}"]
+    lines += [f"  {k}: {_q(run.initial[k], run.design_vars[k]['unit'])} -> {_q(run.design[k], run.design_vars[k]['unit'])}"
+              for k in run.design]
     for name, c in run.constraints.items():
         c0 = run.constraints_initial[name]
-        lines.append(f"  constraint {name} {c['sense']} {c['limit']:.5g} {c['unit']}: validation {c0['value']:.5g} -> "
-                     f"{c['value']:.5g} ({'holds' if c['satisfied'] else 'VIOLATED'})")
+        lines.append(f"  constraint {name} {c['sense']} {_q(c['limit'], c['unit'])}: validation {_q(c0['value'], c['unit'])} -> "
+                     f"{_q(c['value'], c['unit'])} ({'holds' if c['satisfied'] else 'VIOLATED'} over {run.holds_over[name]})")
+    b = run.spr_box["design"]
+    at = ", ".join(f"{k} {v:.4g}" for k, v in b["params"].items())
+    lines.append(f"  SPR over the [uncertain] box: smallest mu* {_q(b['mu_star'], '1/s')} at {at} "
+                 f"({'exact' if b['exact'] else 'by a search'}); margin mu* - mu = {_q(b['margin'], '1/s', 4)}")
     f = run.failures["val"]
     verdict = "feasible on every validation sample" if run.feasible else "NOT feasible on the validation set"
-    lines.append(f"{verdict}; limiting: {', '.join(run.limiting) or 'none'}; failed samples {f['n_failed']}/{f['n']}, "
-                 f"uncertifiable {f['n_uncertifiable']}")
+    limiting = "; ".join(f"{n} ({run.limiting_reasons.get(n, 'active')})" for n in run.limiting) or "none"
+    lines.append(f"{verdict}; limiting: {limiting}; failed samples {f['n_failed']}/{f['n']}, uncertifiable {f['n_uncertifiable']}")
+    lines.append(f"stopped: {run.stop_reason}")
     c = run.certificate
     if c is not None:
         d, i = c["design"], c["initial"]
         rel = [d["objective_relative_difference"]] + [v["relative_difference"] for v in d["constraints"].values()]
+        if not i["feasible"]:
+            versus = "the initial design is infeasible, so there is no feasible design to beat"
+        else:
+            versus = "beats the initial design" if c["beats_initial"] else "does not beat the initial design"
         lines.append(f"certificate ({c['solver']}, rtol {c['rtol']:g}, atol {c['atol']:g}, {c['n_samples']} validation samples): "
-                     f"{'certified' if c['certified'] else 'NOT certified'}; objective {i['objective']:.5g} -> "
-                     f"{d['objective']:.5g} ({'beats' if c['beats_initial'] else 'does not beat'} the initial design); "
-                     f"largest relative difference from the optimizer's numbers {max(abs(r) for r in rel):.1e}")
-        lines.append("  " + "; ".join(f"{n} {v['value']:.5g} {v['unit']} ({'holds' if v['satisfied'] else 'VIOLATED'})"
+                     f"{'certified' if c['certified'] else 'NOT certified'}; objective {_q(i['objective'], u)} -> "
+                     f"{_q(d['objective'], u)} ({versus}); largest relative difference from the optimizer's numbers "
+                     f"{max(abs(r) for r in rel):.1e}")
+        lines.append("  " + "; ".join(f"{n} {_q(v['value'], v['unit'])} ({'holds' if v['satisfied'] else 'VIOLATED'})"
                                       for n, v in d["constraints"].items()))
     b = run.baseline
     if b is not None:
         cmp = b["comparison"]
-        design = ", ".join(f"{k.split('.')[-1]} {v:.4g}" for k, v in b["design"].items())
+        design = ", ".join(f"{k.split('.')[-1]} {_q(v, run.design_vars[k]['unit'], 4)}" for k, v in b["design"].items())
         lines.append(f"baseline (random search, {b['budget']['baseline']} solves = the optimizer's budget, "
-                     f"{b['budget']['designs']} designs): {design}; validation {b['objective_val']:.5g} "
+                     f"{b['budget']['designs']} designs): {design}; validation {_q(b['objective_val'], u)} "
                      f"({'feasible' if b['feasible'] else 'NOT feasible'}); {cmp['result']} "
                      f"(baseline {cmp['relative_difference']:+.1%} vs the optimizer)")
     return "\n".join(lines)
@@ -114,12 +150,17 @@ def run(args) -> int:
         parse_design,
         run_codesign,
     )
+    from .. import _interrupt
     from .._codesign.outputs import write_outputs
+    from .._codesign.run import CODESIGN_TABLES
     from .._io import load_scenario
     from .._scenario import Scenario
 
+    # Ctrl-C (issue 28 item 11): a co-design writes its files only at the end; say so.
+    _interrupt.finished("interrupted: no result was written (a co-design writes its files at the end, and codesign has "
+                        "no --resume); rerun with a smaller --steps cap for a shorter run")
     if args.config:
-        sc, extras = load_scenario(args.config, extra_tables=("design", "codesign", "uncertain", "pareto"))
+        sc, extras = load_scenario(args.config, extra_tables=CODESIGN_TABLES)
         if "design" not in extras:
             raise ValueError(f"{args.config}: no [design] table: name the parameters to optimize, e.g. "
                              "h_p = { low = 1e-4, high = 1e-3 }")
@@ -127,7 +168,7 @@ def run(args) -> int:
     else:
         sc, extras = Scenario.paper(theta_cmd_deg=DEFAULT_THETA_CMD_DEG), {}
         design, table = DEFAULT_DESIGN, DEFAULT_CODESIGN
-    overrides = dict(steps=args.steps, n_samples=args.n_samples, n_val=args.n_val, seed=args.seed)
+    overrides = dict(steps=args.steps, n_samples=args.n_samples, n_val=args.n_val, seed=args.seed, T=args.T)
     cfg = codesign_config_from_dict(table, **overrides)
     dvars = parse_design(design, sc)
     pcfg = _pareto_config(args, extras)
@@ -136,9 +177,10 @@ def run(args) -> int:
     designer = Codesigner(sc, dvars, cfg, extras.get("uncertain"))
     out = out_dir(args, "codesign")
     result = run_codesign(designer, progress=None, log=lambda msg: print(msg, file=sys.stderr))
-    json_path, figure_path = write_outputs(result, out)
+    json_path, figure_path, design_path = write_outputs(result, out, source=args.config or "the default setup")
     print(report(result))
-    print(f"wrote {json_path} and {figure_path}")
+    print(f"wrote {json_path}, {figure_path} and {design_path} (the scenario at the design: jaxfin simulate --config "
+          f"{design_path})")
     # An infeasible end is not a success: exit 1, the report names the failing constraint.
     return 0 if result.feasible else 1
 
@@ -166,19 +208,19 @@ def _run_pareto(args, sc, dvars, cfg, uncertain, pcfg) -> int:
     if args.out == f"{OUT_ROOT}/codesign":  # the default --out: a study has its own
         args.out = f"{OUT_ROOT}/codesign_pareto"
     out = out_dir(args, PARETO_COMMAND)
-    writer = ParetoWriter(out)
+    writer = ParetoWriter(out, source=args.config or "the default setup")
 
     def on_point(partial, run):
         writer.point(partial, run)
         k = len(partial.points)
         _interrupt.finished(f"interrupted after {k}/{pcfg.n} Pareto points (kept in {str(out)!r}: pareto.json, "
-                            f"pareto.csv, pareto.png, point_0..point_{k - 1})")
+                            f"pareto.csv, pareto.png, point_0..point_{k - 1}: codesign.json, design.toml); the point under way is lost")
 
     result = run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=None, log=lambda msg: print(msg, file=sys.stderr),
                         on_point=on_point)
     paths = writer.finish(result)
     print_pareto(result)
-    print(f"wrote {', '.join(str(p) for p in paths)} and point_0..point_{len(result.points) - 1}/codesign.json")
+    print(f"wrote {', '.join(str(p) for p in paths)} and point_0..point_{len(result.points) - 1}/codesign.json, design.toml")
     # An infeasible point is an answer (no design meets that limit); a front without any
     # feasible point is not a success.
     return 0 if any(p.feasible for p in result.points) else 1

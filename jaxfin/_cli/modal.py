@@ -124,27 +124,50 @@ def _loop(args, sc, modal):
         nu, source = np.asarray(run.solution.nu[-1]), f"the end of a run (T = {float(run.scenario.options.T):g} s)"
     fl = frozen_loop(modal, sc.controller, nu)
     m = fl.margins()
-    return {"nu_hat": nu, "gains_from": source, "loop_gain_k": float(fl.gain), "gain_margin": m.gm,
-            "gain_margin_db": 20 * np.log10(m.gm) if np.isfinite(m.gm) else m.gm, "phase_margin_deg": m.pm,
-            "phase_crossover_rad_s": m.wcg, "gain_crossover_rad_s": m.wcp,
-            "caveat": "the adaptive loop is nonlinear and time-varying: these are the margins of the linear loop "
-            "with the gains frozen, not a guarantee for the adaptive one"}, fl, m
+    rec = {"nu_hat": nu, "gains_from": source, "loop_gain_k": float(fl.gain), **_margin_fields(m),
+           "amplifier_lag_s": float(fl.amp_tau), "measurement_delay_s": float(fl.delay),
+           "included": list(fl.included), "left_out": list(fl.left_out),
+           "caveat": "the adaptive loop is nonlinear and time-varying: these are the margins of the linear loop "
+           "with the gains frozen, not a guarantee for the adaptive one"}
+    if float(fl.delay) > 0:
+        rec["without_delay"] = _margin_fields(fl.margins(delay=False))
+    return rec, fl, m
+
+
+def _margin_fields(m) -> dict:
+    """The margins as modal.json writes them: an infinite margin (no crossover) is null, as is
+    the crossover frequency it would sit at (README, Files and JSON)."""
+    import numpy as np
+
+    return {"gain_margin": m.gm, "gain_margin_db": 20 * np.log10(m.gm) if np.isfinite(m.gm) else m.gm,
+            "phase_margin_deg": m.pm, "phase_crossover_rad_s": m.wcg, "gain_crossover_rad_s": m.wcp}
+
+
+def _margin_text(lp: dict) -> str:
+    gm = "inf (L never crosses the negative real axis)" if lp["gain_margin"] == float("inf") else \
+        f"{lp['gain_margin']:.4g} ({lp['gain_margin_db']:.3g} dB) at {lp['phase_crossover_rad_s']:.5g} rad/s"
+    pm = "inf (|L| never crosses 1)" if lp["phase_margin_deg"] == float("inf") else \
+        f"{lp['phase_margin_deg']:.4g}° at {lp['gain_crossover_rad_s']:.5g} rad/s"
+    return f"gain margin {gm}, phase margin {pm}"
 
 
 def _write(args, out, sc, modal, cert, data, loop) -> list[str]:
     """The files of --bode/--shapes/--mat/--loop (`loop`: (FrozenLoop, Margins) or None);
     returns their names."""
+    import sys
+
     import jax.numpy as jnp
     import numpy as np
 
-    from .._frequency import (ensemble_response, frequency_grid, frequency_response, magnitude_phase, mode_shapes,
-                              plant_response, write_state_space)
+    from .._frequency import (ensemble_response, frequency_grid, magnitude_phase, mode_shapes, plant_response,
+                              write_state_space)
     from .._io import write_csv, write_json, write_npz
     from .._plot.frequency import plot_bode, plot_loop, plot_mode_shapes, plot_spr
-    from .._sweep.api import load_sweep_config
+    from .._distributions import parse_uncertain
+    from .._io.scenario_file import read_toml
 
     written = []
-    ss = modal.state_space(sc.controller.mu)
+    ss = sc.state_space()
     write_state_space(out / "state_space.npz", ss)
     written.append("state_space.npz")
     if args.mat:
@@ -154,8 +177,14 @@ def _write(args, out, sc, modal, cert, data, loop) -> list[str]:
     if args.bode:
         ens = None
         if args.n_samples:
-            sc_s, spec = load_sweep_config(args.config)
-            nominal, ens = ensemble_response(sc_s, spec, n_samples=args.n_samples, seed=args.seed)
+            data_toml = read_toml(args.config)
+            if "uncertain" not in data_toml:
+                raise ValueError(f"--n-samples: {args.config} has no [uncertain] table to draw the samples from "
+                                 "(give a sweep file, or drop --n-samples)")
+            spec = parse_uncertain(data_toml["uncertain"], sc, source=str(args.config))
+            print(f"modal --bode: bands over the first {args.n_samples} samples of the [uncertain] table of "
+                  f"{args.config} (seed {args.seed}, as `jaxfin sweep` draws them)", file=sys.stderr)
+            nominal, ens = ensemble_response(sc, spec, n_samples=args.n_samples, seed=args.seed)
         else:
             nominal = plant_response(modal, jnp.asarray(cert.mu), frequency_grid(modal))
         w = np.asarray(nominal.w)
@@ -189,8 +218,8 @@ def _write(args, out, sc, modal, cert, data, loop) -> list[str]:
         fl, m = loop
         w = frequency_grid(modal)
         write_state_space(out / "loop_state_space.npz", fl.loop)
-        plot_loop(out / "loop.png", w, np.asarray(frequency_response(fl.loop, w))[:, 0, 0], m,
-                  title=f"jaxfin modal --loop: {src}")
+        plot_loop(out / "loop.png", w, fl.response(w), m, title=f"jaxfin modal --loop: {src}",
+                  delay=float(fl.delay) > 0, lag=float(fl.amp_tau) > 0)
         written += ["loop.png", "loop_state_space.npz"]
     write_json(out / "modal.json", data)
     return ["modal.json", *written]
@@ -210,7 +239,8 @@ def run(args) -> int:
     if args.T is not None and (not args.loop or args.nu is not None):
         raise ValueError(f"--T {args.T:g} is the horizon of --loop's run (the gains at its end): "
                          "add --loop, or drop --T (--nu gives the gains without a run)")
-    sc = read_scenario_part(args.config)  # any file kind: its scenario part
+    # Any file kind: its scenario part; --n-samples reads the [uncertain] table itself (and says so).
+    sc = read_scenario_part(args.config, uses=("uncertain",) if args.n_samples else ())
     modal = sc.modal()
     cert = sc.spr()
     warn_if_unsafe(cert)  # legal but dangerous: a warning with numbers, then the table
@@ -237,11 +267,12 @@ def run(args) -> int:
     print(f"μ = {data['mu']:.4g}, μ* = {data['mu_star']:.6g}, margin μ* − μ = {data['spr_margin']:+.4g} 1/s: {verdict}")
     if args.loop:
         lp = data["loop"]
-        gm = "inf (L never crosses the negative real axis)" if lp["gain_margin"] == float("inf") else \
-            f"{lp['gain_margin']:.4g} ({lp['gain_margin_db']:.3g} dB) at {lp['phase_crossover_rad_s']:.5g} rad/s"
         print(f"frozen loop (ν̂ = {', '.join(f'{x:.5g}' for x in lp['nu_hat'])} from {lp['gains_from']}): "
-              f"k = {lp['loop_gain_k']:.5g} V·s/rad, gain margin {gm}, phase margin {lp['phase_margin_deg']:.4g}° at "
-              f"{lp['gain_crossover_rad_s']:.5g} rad/s")
+              f"k = {lp['loop_gain_k']:.5g} V·s/rad, {_margin_text(lp)}")
+        print(f"the loop includes: {'; '.join(lp['included']) or 'no amplifier lag and no measurement delay (none modelled)'}"
+              f"; left out: {', '.join(lp['left_out'])}")
+        if "without_delay" in lp:
+            print(f"without the measurement delay: {_margin_text(lp['without_delay'])}")
         print(f"note: {lp['caveat']}")
     if written:
         print(f"wrote {', '.join(written)} in {out}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import DEFAULT_STUDY, add_config, add_out, load_study, out_dir, print_table
+from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
 from .sweep import _int_at_least
 
 _DEFAULT = "mu_star,spr_margin,settling_time,peak_voltage,ise_theta"
@@ -29,6 +29,7 @@ def add_parser(sub):
     p.add_argument("--n-boot", type=_int_at_least(10), default=1000, metavar="B", help="bootstrap resamples (default 1000)")
     p.add_argument("--no-dgsm", action="store_true", help="skip the gradient runs (no DGSM)")
     p.add_argument("--batch-size", type=_int_at_least(1), default=8, metavar="B", help="points vmapped per device (default 8)")
+    add_horizon(p)
     add_out(p, "sensitivity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto", help="progress bars on stderr")
     return p
@@ -38,6 +39,7 @@ def run(args) -> int:
     from .._sensitivity import TABLE_HEADER, check_metrics, sensitivity, table_rows
 
     scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run
     metrics = check_metrics([m.strip() for m in args.metrics.split(",") if m.strip()])
     args.out = str(out_dir(args, "sensitivity"))
     r = sensitivity(scenario, spec, n_base=args.n_base, seed=args.seed, metrics=metrics, n_boot=args.n_boot,

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import add_config, add_distributed, add_out, out_dir, start_distributed
-from .sweep import _int_at_least
+from ._common import add_config, add_distributed, add_horizon, add_out, add_study_sizes, out_dir, start_distributed, with_horizon
 
 
 def add_parser(sub):
@@ -19,12 +18,8 @@ def add_parser(sub):
         "(TuneConfig) and the default ensemble (zeta ±20 %, J_f ±10 %, alpha in [-10, 10] deg).",
     )
     add_config(p, required=False, what="scenario + [tune] (+ [uncertain])")
-    p.add_argument("--steps", type=_int_at_least(1), default=None, metavar="K", help="optimizer steps ≥ 1 (overrides tune.steps)")
-    p.add_argument("--n-samples", type=_int_at_least(1), default=None, metavar="N",
-                   help="training samples per step (overrides tune.n_samples)")
-    p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N",
-                   help="held-out validation samples (overrides tune.n_val)")
-    p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help="seed of the ensembles (overrides tune.seed)")
+    add_study_sizes(p, "tune", samples="training samples per step", val="held-out validation samples")
+    add_horizon(p)
     add_out(p, "tune")
     add_distributed(p)
     return p
@@ -36,13 +31,19 @@ def report(result) -> str:
     i, f = result.initial, result.tuned
     e = "ise_theta" if result.objective == "command" else "ise_ref"
     g = lambda d: "[" + ", ".join(f"{x:.3g}" for x in d["Gamma_diag"]) + "]"
+    sg = result.scenario_gains
+    # "before" is the tuner's start; say so where it is not the file's gains (μ above the cap).
+    start = "" if sg["mu"] == i["mu"] and g(sg) == g(i) else (
+        f" (before: the tuner's start, not the file's mu = {sg['mu']:.5g} 1/s, Gamma diag {g(sg)}"
+        + (f": the file's mu is not below mu_max" if sg["mu"] >= result.mu_max else "") + ")")
     return "\n".join(
         [
             f"objective {result.objective} (reference {result.reference!r}); mu_max = {result.mu_max:.5g} 1/s",
-            f"mu {i['mu']:.5g} -> {f['mu']:.5g} 1/s; Gamma diag {g(i)} -> {g(f)}",
+            f"mu {i['mu']:.5g} -> {f['mu']:.5g} 1/s; Gamma diag {g(i)} -> {g(f)}{start}",
             f"validation loss {v0['loss']:.5g} -> {v1['loss']:.5g}; {e} mean {v0[e]['mean']:.4g} -> {v1[e]['mean']:.4g} rad^2 s; "
             f"peak |u| mean {v0['peak_voltage']['mean']:.4g} -> {v1['peak_voltage']['mean']:.4g} V",
-            f"SPR over validation: {v1['spr']['n_spr_ok']}/{v1['n']} ok, min margin {v1['spr']['min_margin']:+.4g} 1/s",
+            f"SPR over validation: {v1['spr']['n_spr_ok']}/{v1['n']} ok, min margin {v1['spr']['min_margin']:+.4g} 1/s; "
+            f"over {result.spr_over}: smallest mu* {result.spr_box['mu_star']:.5g} 1/s, so mu <= mu_max",
             timing_line(result.timing),
         ]
     )
@@ -50,12 +51,14 @@ def report(result) -> str:
 
 def timing_line(tm) -> str:
     """The timing line of the report, from a `jaxfin._tune.TuneTiming`. The step time is the
-    median of steps 2..K (step 1 compiles): with one step there is none to report."""
+    median of steps 2..K (step 1 compiles): with one step there is none to report. Both times
+    are per step (one training batch) after compilation."""
     import math
 
     if math.isfinite(tm.step_s):
         ratio = tm.gradient_forward_ratio
-        step = (f"time per step {tm.step_s:.3g} s vs forward ensemble {tm.forward_ensemble_s:.3g} s (gradient/forward "
+        step = (f"time per step {tm.step_s:.3g} s vs forward ensemble {tm.forward_ensemble_s:.3g} s, both per "
+                f"training batch after compilation (gradient/forward "
                 + (f"{ratio:.3g})" if math.isfinite(ratio) else "n/a: the forward time is 0)"))
     else:
         step = (f"time per step n/a (one step: it includes compilation, {tm.first_step_incl_compile_s:.3g} s; "
@@ -77,6 +80,7 @@ def run(args) -> int:
         sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
     else:
         sc, extras = Scenario.paper(), {}
+    sc = with_horizon(sc, args.T)  # --T: the horizon of every training and validation run
     overrides = dict(steps=args.steps, n_samples=args.n_samples, seed=args.seed)
     if args.n_val is not None:
         overrides["n_val"] = args.n_val

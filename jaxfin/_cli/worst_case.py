@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import DEFAULT_STUDY, add_config, add_out, load_study, out_dir, print_table
+from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
 from .._params import UNCERTAIN
 from .sweep import _int_at_least
 
@@ -28,6 +28,7 @@ def add_parser(sub):
     p.add_argument("--steps", type=_int_at_least(0), default=30, metavar="S", help="ascent steps (default 30)")
     p.add_argument("--learning-rate", type=float, default=0.05, metavar="LR", help="Adam step in box units (default 0.05)")
     p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
+    add_horizon(p)
     add_out(p, "worst-case")
     return p
 
@@ -49,16 +50,22 @@ def search_report(r, starts: int, unit: str) -> list[str]:
     else:
         vs = f"the best of its {starts} starting points (the ascent found nothing {worse})"
     mc = j["mc_best"]
+    if r.found_by == "monte carlo":
+        head = (f"{r.direction} {r.metric} = {f(j['value'])} (the worst point found, by the plain Monte Carlo: "
+                f"{worse} than the search's {f(j['value_search'])}; re-simulated at tight tolerances)")
+    else:
+        head = f"{r.direction} {r.metric} = {f(j['value'])} (the worst point found, by the search; re-simulated at tight tolerances)"
     return [
-        f"{r.direction} {r.metric} = {f(j['value'])} (the search's worst point, re-simulated at tight tolerances)",
+        head,
         f"search: {f(j['value_search'])}, {vs}",
         "at " + ", ".join(f"{k} = {v:.6g}{' ' + UNCERTAIN[k].unit if UNCERTAIN[k].unit not in ('', '-') else ''}"
-                          for k, v in r.params.items()),
+                          for k, v in r.params.items()) + f" (found by the {r.found_by})",
         f"status {r.status}, SPR margin {r.spr_margin:.6g} 1/s",
         f"plain Monte Carlo over the box, {r.n_evals} runs: {'smallest' if r.direction == 'min' else 'largest'} "
         f"value {f(mc)}"
         + (" (the search's is worse: it beats the Monte Carlo)" if r.beats_mc
-           else f"  WARNING: {worse} than the search's; raise --starts/--steps"),
+           else f"  WARNING: {worse} than the search's, so the Monte Carlo's point is the one reported; "
+           "raise --starts/--steps for the search to find it"),
     ]
 
 
@@ -68,6 +75,7 @@ def run(args) -> int:
     from .._worst_case import uncertainty_box, worst_case
 
     scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run
     (metric,) = check_metrics((args.metric,))
     lo, hi = uncertainty_box(spec)
     print_table([[n, f"{a:.6g}", f"{b:.6g}", UNCERTAIN[n].unit] for n, a, b in zip(spec.names, lo, hi)],

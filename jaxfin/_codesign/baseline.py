@@ -86,6 +86,7 @@ def random_search(designer: Codesigner, train, val, chunk: int, *, objective_val
     else:
         raise ValueError(f"random-search baseline: every one of its {m} designs had a failed training sample")
     x = np.asarray(to_design(jnp.asarray(Z[k]), designer.spec, designer.box))
+    designer.update_box_points(Z[k])  # its SPR over the box, as the optimizer's design gets
     F, cons, feas, fail = report(designer.evaluate(Z[k], val, chunk), designer)
     result, rel = compare(sign, objective_val, feasible_val, F, feas)
     return {

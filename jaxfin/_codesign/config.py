@@ -8,15 +8,16 @@ import math
 import equinox as eqx
 import numpy as np
 
-from .._metrics import SCALAR_METRICS
+from .._metrics import METRIC_UNITS, SCALAR_METRICS
 from .._params import BY_TOML, DESIGNABLE, get
 from .._scenario import Scenario
-from .._validate import check_table, did_you_mean
+from .._validate import check_field_unit, check_table, did_you_mean
 
 # The objective: a scalar metric of a run (`jaxfin.Metrics`, computed online) or a
 # structural quantity of the design (`mass` [kg], `omega1` [rad/s], `mu_star` [1/s]).
 STRUCTURAL = ("mass", "omega1", "mu_star")
 OBJECTIVES = tuple(k for k in SCALAR_METRICS if k != "settled") + STRUCTURAL
+OBJECTIVE_UNITS = {**METRIC_UNITS, "mass": "kg", "omega1": "rad/s"}
 DIRECTIONS = ("minimize", "maximize")
 STATISTICS = ("mean", "quantile")
 SCALES = ("auto", "linear", "log")
@@ -51,18 +52,19 @@ class DesignVar(eqx.Module):
         return (x - self.low) / (self.high - self.low)
 
 
-def _resolve_key(key: str, entry) -> str:
-    """`h_p` or `beam.h_p` → `beam.h_p`; unknown or non-designable keys are one-line errors
-    naming the key, its value and the designable keys."""
+def _resolve_key(key: str, entry, registry: dict = DESIGNABLE, where: str = "design", role: str = "designable",
+                 why: str = "a material, aerodynamic or option parameter") -> str:
+    """`h_p` or `beam.h_p` → `beam.h_p`; unknown keys or keys without the `role` in the
+    `registry` (`DESIGNABLE`, `CALIBRATABLE`) are one-line errors naming the key, its value
+    and the valid keys (with a did-you-mean)."""
     short = [k for k in BY_TOML if k.split(".")[-1] == key]
     full = key if key in BY_TOML else (short[0] if len(short) == 1 else None)
-    valid = ", ".join(DESIGNABLE)
+    valid = ", ".join(registry)
     if full is None:
-        names = list(DESIGNABLE) + [k.split(".")[-1] for k in DESIGNABLE]
-        raise ValueError(f"unknown key {key!r} in [design] (= {entry!r}){did_you_mean(key, names)}; designable keys: {valid}")
-    if full not in DESIGNABLE:
-        raise ValueError(f"[design] {key} = {entry!r}: {full!r} is not designable (a material, aerodynamic or option "
-                         f"parameter); designable keys: {valid}")
+        names = list(registry) + [k.split(".")[-1] for k in registry]
+        raise ValueError(f"unknown key {key!r} in [{where}] (= {entry!r}){did_you_mean(key, names)}; {role} keys: {valid}")
+    if full not in registry:
+        raise ValueError(f"[{where}] {key} = {entry!r}: {full!r} is not {role} ({why}); {role} keys: {valid}")
     return full
 
 
@@ -72,52 +74,68 @@ def _number(where: str, v) -> float:
     return float(v)
 
 
-def parse_design(table: dict, base: Scenario) -> tuple[DesignVar, ...]:
+def parse_design(table: dict, base: Scenario, *, registry: dict = DESIGNABLE, where: str = "design",
+                 role: str = "designable", why: str = "a material, aerodynamic or option parameter",
+                 extra_keys: tuple[str, ...] = ()) -> tuple[DesignVar, ...]:
     """Validate a `[design]` table `{key: {low, high[, scale][, init]}}` against the registry
     (before anything is traced). **Raises:** `ValueError` naming the key, value and what is
     valid: an unknown or non-designable key, low ≥ high, bounds outside the registry's range,
-    a start outside the box, a log scale with low ≤ 0."""
+    a start outside the box, a log scale with low ≤ 0.
+
+    The calibration reads its `[calibrate.parameters]` table with the same rules
+    (`registry=CALIBRATABLE`, `where`, `role`, `why` for the messages; `extra_keys`: the
+    entries' further keys, e.g. `prior`, which the caller reads)."""
     if not isinstance(table, dict) or not table:
-        raise ValueError("[design] is empty: name at least one designable key, e.g. h_p = { low = 1e-4, high = 1e-3 }")
+        raise ValueError(f"[{where}] is empty: name at least one {role} key, e.g. "
+                         + ("h_p = { low = 1e-4, high = 1e-3 }" if where == "design" else
+                            f"{next(iter(registry)).split('.')[-1]} = {{ low = ..., high = ... }}"))
     out, seen = [], set()
+    optional = ("scale", "init", *extra_keys)
+    allowed = {"low", "high", *optional}
     for key, entry in table.items():
-        full = _resolve_key(key, entry)
+        full = _resolve_key(key, entry, registry, where, role, why)
         if full in seen:
-            raise ValueError(f"[design] names {full!r} twice")
+            raise ValueError(f"[{where}] names {full!r} twice")
         seen.add(full)
-        p = DESIGNABLE[full]
+        p = registry[full]
         if not isinstance(entry, dict):
-            raise ValueError(f"[design] {key} = {entry!r}: must be a table {{ low = ..., high = ... }}")
-        extra = set(entry) - {"low", "high", "scale", "init"}
+            raise ValueError(f"[{where}] {key} = {entry!r}: must be a table {{ low = ..., high = ... }}")
+        extra = set(entry) - allowed
         if extra or "low" not in entry or "high" not in entry:
-            raise ValueError(f"[design] {key} = {entry!r}: needs low and high (and optionally scale, init); "
-                             f"unknown keys: {sorted(extra)}" if extra else f"[design] {key} = {entry!r}: needs low and high")
-        low, high = _number(f"design.{key}.low", entry["low"]), _number(f"design.{key}.high", entry["high"])
+            raise ValueError(f"[{where}] {key} = {entry!r}: needs low and high (and optionally "
+                             f"{', '.join(optional)}); unknown keys: {sorted(extra)}" if extra
+                             else f"[{where}] {key} = {entry!r}: needs low and high")
+        low, high = _number(f"{where}.{key}.low", entry["low"]), _number(f"{where}.{key}.high", entry["high"])
         if not low < high:
-            raise ValueError(f"design.{key}: low = {low!r} must be < high = {high!r}")
+            raise ValueError(f"{where}.{key}: low = {low!r} must be < high = {high!r}")
         lo_ok = p.low is None or (low > p.low if p.low_open else low >= p.low)
         hi_ok = p.high is None or (high < p.high if p.high_open else high <= p.high)
         if not (lo_ok and hi_ok):
-            raise ValueError(f"design.{key} = [{low!r}, {high!r}] is outside the valid range of {full}: {p.range_text()} {p.unit}")
+            raise ValueError(f"{where}.{key} = [{low!r}, {high!r}] is outside the valid range of {full}: {p.range_text()} {p.unit}")
         scale = entry.get("scale", "auto")
         if scale not in SCALES:
-            raise ValueError(f"design.{key}.scale = {scale!r}: must be one of {', '.join(map(repr, SCALES))}")
+            raise ValueError(f"{where}.{key}.scale = {scale!r}: must be one of {', '.join(map(repr, SCALES))}")
         if scale == "auto":
             scale = "log" if low > 0 and high / low >= 10.0 else "linear"
         if scale == "log" and not low > 0:
-            raise ValueError(f"design.{key}.scale = 'log' needs low > 0, got low = {low!r}")
+            raise ValueError(f"{where}.{key}.scale = 'log' needs low > 0, got low = {low!r}")
         if "init" in entry:
-            init = _number(f"design.{key}.init", entry["init"])
+            init = _number(f"{where}.{key}.init", entry["init"])
         else:
             v = np.asarray(get(base, p.path), dtype=float)
             if v.ndim == 2:  # a matrix gain: designed as a multiple of I
                 if not np.allclose(v, v[0, 0] * np.eye(v.shape[0])):
-                    raise ValueError(f"design.{key}: the scenario's {full} = {v.tolist()} is not a multiple of the identity; "
-                                     "give design.{key}.init (the gain is designed as a scalar times I)")
+                    raise ValueError(f"{where}.{key}: the scenario's {full} = {v.tolist()} is not a multiple of the identity; "
+                                     f"give {where}.{key}.init (the gain is designed as a scalar times I)")
                 v = v[0, 0]
+            elif v.ndim == 1:  # a per-mode ζ: one value for every mode
+                if not np.all(v == v[0]):
+                    raise ValueError(f"{where}.{key}: the scenario's {full} = {v.tolist()} differs per mode; give "
+                                     f"{where}.{key}.init (one value is set for every mode)")
+                v = v[0]
             init = float(v)
         if not low <= init <= high:
-            raise ValueError(f"design.{key}: the start {init!r} {p.unit} is outside [low, high] = [{low!r}, {high!r}]")
+            raise ValueError(f"{where}.{key}: the start {init!r} {p.unit} is outside [low, high] = [{low!r}, {high!r}]")
         out.append(DesignVar(key=full, path=p.path, unit=p.unit, low=low, high=high, scale=scale, init=init))
     return tuple(out)
 
@@ -142,8 +160,12 @@ class CodesignConfig(eqx.Module):
       (factor applied when the worst violation did not halve since the last dual update,
       capped at `rho_max`), `dual_every` (steps between multiplier updates).
     - `optimizer` (optax), `learning_rate` (in box coordinates z ∈ [0, 1]), decayed along a
-      cosine to `lr_final`·`learning_rate` at the last step (an array in the optimizer's
-      state: no recompilation), `steps`.
+      cosine to `lr_final`·`learning_rate` at the step cap (an array in the optimizer's
+      state: no recompilation).
+    - Stopping (`stop_reason` says which): at an iterate that meets every constraint on the
+      training set with the back-off, when over the last `patience` steps the design moved at
+      most `xtol` (box coordinates, max norm) and the best training-feasible objective improved
+      by at most `ftol` (relative); else at the cap of `steps` steps.
     - `n_samples` (training), `n_val` (validation), `seed`.
     - `T` [s], `n_traj` (points of the coarse θ, u grid of the figure): None: `[simulation]`'s T.
     - `certify`: re-simulate the returned and the initial design on every validation sample
@@ -169,7 +191,10 @@ class CodesignConfig(eqx.Module):
     optimizer: str = eqx.field(default="adam", static=True)
     learning_rate: float = eqx.field(default=0.05, static=True)
     lr_final: float = eqx.field(default=0.1, static=True)
-    steps: int = eqx.field(default=30, static=True)
+    steps: int = eqx.field(default=300, static=True)
+    xtol: float = eqx.field(default=0.02, static=True)
+    ftol: float = eqx.field(default=1e-3, static=True)
+    patience: int = eqx.field(default=20, static=True)
     n_samples: int = eqx.field(default=2, static=True)
     n_val: int = eqx.field(default=4, static=True)
     seed: int = eqx.field(default=0, static=True)
@@ -192,7 +217,7 @@ class CodesignConfig(eqx.Module):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"codesign.{name} = {v!r}: must be > 0 [{unit}] (leave it out: no limit)")
-        for name in ("rho", "learning_rate", "rho_max"):
+        for name in ("rho", "learning_rate", "rho_max", "xtol", "ftol"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"codesign.{name} = {v!r}: must be a finite number > 0")
@@ -202,7 +227,8 @@ class CodesignConfig(eqx.Module):
             raise ValueError(f"codesign.backoff = {self.backoff!r}: must be in [0, 1) (a fraction of each limit)")
         if not (self.rho_growth >= 1 and math.isfinite(self.rho_growth)):
             raise ValueError(f"codesign.rho_growth = {self.rho_growth!r}: must be a finite number ≥ 1")
-        for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("seed", 0), ("dual_every", 1), ("n_traj", 2)):
+        for name, low in (("steps", 1), ("n_samples", 1), ("n_val", 1), ("seed", 0), ("dual_every", 1), ("n_traj", 2),
+                          ("patience", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"codesign.{name} = {v!r}: must be an integer ≥ {low}")
@@ -211,7 +237,7 @@ class CodesignConfig(eqx.Module):
 
 
 _KEYS = tuple(CodesignConfig.__dataclass_fields__)
-_INT_KEYS = ("dual_every", "steps", "n_samples", "n_val", "seed", "n_traj")
+_INT_KEYS = ("dual_every", "steps", "patience", "n_samples", "n_val", "seed", "n_traj")
 _STR_KEYS = ("objective", "direction", "statistic", "optimizer")
 _BOOL_KEYS = ("certify", "baseline")
 
@@ -221,7 +247,9 @@ def codesign_config_from_dict(table: dict, **overrides) -> CodesignConfig:
     data = dict(table)
     data.update({k: v for k, v in overrides.items() if v is not None})
     data = check_table("codesign", data, _KEYS, ints=_INT_KEYS, strs=_STR_KEYS, bools=_BOOL_KEYS)
-    return CodesignConfig(**data)
+    cfg = CodesignConfig(**data)
+    check_field_unit("codesign.field_max", cfg.field_max)
+    return cfg
 
 
 # The default setup of `jaxfin codesign` without --config (README "Co-design"): the paper's

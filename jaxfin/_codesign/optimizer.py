@@ -18,10 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._distributions import parse_uncertain
+from .. import _spr_box
+from .._distributions import apply_parameters, parse_uncertain
+from .._spr_box import BoxMuStar, search_mu_star
 from .._scenario import Scenario, SimulationOptions
 from .._tune.config import DEFAULT_UNCERTAIN, VAL_OFFSET
-from .._tune.ensemble import valid_samples
+from .._tune.ensemble import stack_scenarios, valid_samples
 from .config import CodesignConfig, DesignVar
 from .problem import (
     Box,
@@ -29,13 +31,19 @@ from .problem import (
     Limits,
     Spec,
     Terms,
+    apply_design,
     augmented_lagrangian,
     box_of,
+    box_points_mu_star,
     constraints_of,
     limits_of,
     sample_quantities,
     spec_of,
+    to_design,
+    with_box_points,
 )
+
+N_BOX_POINTS = 2  # box points of the SPR constraint in the step (the last two searches' answers)
 
 # Traces of the step and of the forward evaluation (a Python side effect runs only while
 # tracing): a test asserts that nothing recompiles between steps or between runs.
@@ -73,7 +81,7 @@ class StepInfo(NamedTuple):
 
 
 @eqx.filter_jit
-def _step(z, opt_state, lam, rho, f0, batch, box: Box, lim: Limits, spec: Spec, optimizer):
+def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec, optimizer):
     TRACES["step"] += 1
 
     def one(sc):
@@ -81,6 +89,9 @@ def _step(z, opt_state, lam, rho, f0, batch, box: Box, lim: Limits, spec: Spec, 
         return q, dq.T, aux
 
     Q, dQ, (ok, cert, _, _) = eqx.filter_vmap(one)(batch)
+    # The SPR constraint at the box points too (one eigensolve per point, its d tangents).
+    mu_box, dmu_box, _ = value_and_jacfwd(lambda zz: (box_points_mu_star(zz, spr, spec, box), None), z)
+    Q, dQ = with_box_points(Q, mu_box, dQ, dmu_box)
     ok = ok & jnp.all(jnp.isfinite(dQ), axis=(1, 2))
     Q = jnp.where(ok[:, None], Q, 0.0)  # `where` on the values: a failed sample's NaN cannot leak
     dQ = jnp.where(ok[:, None, None], dQ, 0.0)
@@ -95,9 +106,10 @@ def _step(z, opt_state, lam, rho, f0, batch, box: Box, lim: Limits, spec: Spec, 
 
 
 @eqx.filter_jit
-def _forward(z, batch, box: Box, spec: Spec) -> Evaluation:
+def _forward(z, batch, spr: Scenario, box: Box, spec: Spec) -> Evaluation:
     TRACES["forward"] += 1
     Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
+    Q = with_box_points(Q, box_points_mu_star(z, spr, spec, box))
     return Evaluation(Q=Q, ok=ok, certifiable=cert, theta=theta, u=u)
 
 
@@ -111,7 +123,7 @@ class CandidateTerms(NamedTuple):
 
 
 @eqx.filter_jit
-def _forward_candidates(Z, batch, box: Box, lim: Limits, spec: Spec) -> CandidateTerms:
+def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec) -> CandidateTerms:
     """The objective and constraints of m designs Z (m, d) over one ensemble: one forward solve
     per (design, sample), every pair in one batched program (vmap over designs of vmap over
     samples)."""
@@ -120,7 +132,7 @@ def _forward_candidates(Z, batch, box: Box, lim: Limits, spec: Spec) -> Candidat
 
     def one(z):
         Q, (ok, _, _, _) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
-        Q = jnp.where(ok[:, None], Q, 0.0)
+        Q = jnp.where(ok[:, None], with_box_points(Q, box_points_mu_star(z, spr, spec, box)), 0.0)
         t = augmented_lagrangian(Q, ok, zeros, 1.0, 1.0, spec, lim)  # only its objective, values and g
         return CandidateTerms(objective=t.objective, values=t.values, g=t.g, n_failed=jnp.sum(~ok))
 
@@ -171,6 +183,35 @@ class Codesigner:
         self.box = box_of(dvars)
         self.constraints: tuple[Constraint, ...] = ()
         self.spec = spec_of(dvars, cfg)
+        # The SPR constraint's box points (`update_box_points`): until the first search, the
+        # nominal point with ζ at its lowest (`jaxfin._spr_box`).
+        lo, _ = _spr_box.spr_box(self.spec_table)
+        nominal = np.where(np.isin(np.asarray(self.spec_table.names), _spr_box.MONOTONE_LOW), lo,
+                           np.asarray(self.spec_table.nominal, dtype=float))
+        self.box_points = np.tile(nominal, (N_BOX_POINTS, 1))
+        self._spr = None
+
+    def update_box_points(self, z, *, starts: int = _spr_box.STARTS, steps: int = _spr_box.STEPS) -> BoxMuStar:
+        """Search the box for the smallest μ* at the design z (`jaxfin._spr_box`, its last
+        points as extra starts) and put the answer first among the SPR constraint's box
+        points (the oldest drops out). Changes no compiled structure."""
+        s = apply_design(self.base, to_design(jnp.asarray(z, dtype=jnp.float64), self.spec, self.box), self.spec)
+        r = search_mu_star(s, self.spec_table, starts=starts, steps=steps, seed=self.cfg.seed, extra_points=self.box_points)
+        x = np.asarray([r.params[n] for n in self.spec_table.names])
+        self.box_points = np.concatenate([x[None, :], self.box_points[:-1]])
+        self._spr = None
+        return r
+
+    @property
+    def spr(self) -> Scenario:
+        """The box points as a batch of scenarios (`problem.box_points_mu_star`): the same
+        structure for any `[uncertain]` table (strong float64 leaves), so one compilation."""
+        if self._spr is None:
+            names = self.spec_table.names
+            pts = [apply_parameters(self.base, {n: p[i] for i, n in enumerate(names)}) for p in self.box_points]
+            dyn, static = eqx.partition(stack_scenarios(pts), eqx.is_array)
+            self._spr = eqx.combine(jax.tree.map(lambda a: jnp.array(a, dtype=a.dtype), dyn), static)
+        return self._spr
 
     # -- ensembles (the sweep's sample stream: training from index 0, validation far away)
     def samples(self, start: int, n: int) -> Scenario:
@@ -198,10 +239,11 @@ class Codesigner:
 
     def step(self, z, opt_state, lam, rho, f0, batch):
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
-        return _step(f64(z), opt_state, f64(lam), f64(rho), f64(f0), batch, self.box, self.limits, self.spec, self.optimizer)
+        return _step(f64(z), opt_state, f64(lam), f64(rho), f64(f0), batch, self.spr, self.box, self.limits, self.spec,
+                     self.optimizer)
 
     def forward(self, z, batch) -> Evaluation:
-        return _forward(jnp.asarray(z, dtype=jnp.float64), batch, self.box, self.spec.without_constraints())
+        return _forward(jnp.asarray(z, dtype=jnp.float64), batch, self.spr, self.box, self.spec.without_constraints())
 
     def evaluate_candidates(self, Z, batch, chunk: int) -> CandidateTerms:
         """`CandidateTerms` of the designs Z (m, d) on `batch` (after `set_constraints`), in
@@ -212,7 +254,7 @@ class Codesigner:
         outs = []
         for start in range(0, m, chunk):
             idx = np.minimum(np.arange(start, start + chunk), m - 1)
-            outs.append(_forward_candidates(jnp.asarray(Z[idx]), batch, self.box, self.limits, self.spec))
+            outs.append(_forward_candidates(jnp.asarray(Z[idx]), batch, self.spr, self.box, self.limits, self.spec))
         return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:m], *outs)
 
     def evaluate(self, z, batch, chunk: int) -> Evaluation:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
@@ -44,11 +45,11 @@ import numpy as np
 from .. import _interrupt
 from .._progress import Progress
 from .._scenario import Scenario
-from .._validate import check_table, did_you_mean
+from .._validate import check_field_unit, check_table, did_you_mean
 from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
-    DEFAULT_THETA_CMD_DEG,
+    OBJECTIVE_UNITS,
     CodesignConfig,
     DesignVar,
     codesign_config_from_dict,
@@ -57,7 +58,7 @@ from .config import (
 from .optimizer import TRACES, Codesigner
 from .problem import Constraint, constraints_of, normalized
 from .result import CodesignRun
-from .run import run_codesign
+from .run import read_tables, run_codesign
 
 
 class Limit(eqx.Module):
@@ -142,7 +143,10 @@ def pareto_config_from_dict(table: dict) -> ParetoConfig:
     if missing:
         raise ValueError(f"[pareto] needs limit, low, high and n; missing: {', '.join(missing)} "
                          f"(e.g. limit = \"field_max\", low = 0.5e6, high = 4e6, n = 8)")
-    return ParetoConfig(**data)
+    cfg = ParetoConfig(**data)
+    if cfg.limit == "field_max":  # issue 28 item 4: V/m, not kV/mm
+        check_field_unit("pareto field_max low", cfg.low)
+    return cfg
 
 
 def parse_pareto_flag(text: str) -> dict:
@@ -353,18 +357,22 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
                          timing={"total_s": time.perf_counter() - t_start, "step_traces": TRACES["step"] - traces0,
                                  "first_step_incl_compile_s": t_compile})
 
+    ounit = f" {OBJECTIVE_UNITS[cfg.objective]}" if OBJECTIVE_UNITS.get(cfg.objective) else ""
     try:
         for k, (value, cfg_k) in enumerate(zip(values, cfgs)):
             t0 = time.perf_counter()
-            run = run_codesign(Codesigner(base, dv, cfg_k, uncertain), progress=False, mu_star_ref=spr_scale)
+            # The point's "compiling …" (first point only) and "stopped: …" lines (issue 28 items 2, 10).
+            point_log = lambda m: say(m if m.startswith("compiling") else f"pareto point_{k}: {m}") \
+                if m.startswith(("compiling", "stopped")) else None
+            run = run_codesign(Codesigner(base, dv, cfg_k, uncertain), progress=False, mu_star_ref=spr_scale, log=point_log)
             if k == 0:
                 spr_scale = float(run.constraints_train["spr_margin"]["scale"])
                 t_compile = float(run.timing["first_step_incl_compile_s"])
             point = point_of(k, value, run, lim, time.perf_counter() - t0, start)
             points.append(point)
             runs.append(run)
-            say(f"pareto point {k + 1}/{len(values)}: {pcfg.limit} = {value:.6g} {lim.unit}: {cfg.objective} "
-                f"{point.objective['train']:.5g} (training), {point.objective['val']:.5g} (validation); "
+            say(f"pareto point_{k} ({k + 1}/{len(values)}): {pcfg.limit} = {value:.6g} {lim.unit}: {cfg.objective} "
+                f"{point.objective['train']:.5g}{ounit} (training), {point.objective['val']:.5g}{ounit} (validation); "
                 f"{'feasible' if point.feasible else 'NOT feasible'}; limiting: {', '.join(point.limiting) or 'none'}")
             if on_point is not None:
                 on_point(study(False), run)
@@ -380,18 +388,20 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
     return study(True)
 
 
-def pareto(scenario: Scenario | None = None, design: dict | None = None, codesign: dict | None = None,
+def pareto(scenario: Scenario | str | os.PathLike | None = None, design: dict | None = None, codesign: dict | None = None,
            uncertain: dict | None = None, pareto: dict | ParetoConfig | None = None, *, progress: bool | None = False,
            log=None, on_point=None) -> ParetoRun:
-    """A Pareto study from Python: the tables as dicts, as `codesign(...)` (None: the
-    documented defaults, `DEFAULT_DESIGN`, `DEFAULT_CODESIGN` on the paper's case at a 3°
-    command), and `pareto` the `[pareto]` table {limit, low, high, n[, steps]} (or a
-    `ParetoConfig`; required). Bad input raises `ValueError`/`TypeError` naming the key
+    """A Pareto study from Python: the scenario (or a co-design file's path) and the tables
+    as dicts, as `codesign(...)` (None: the file's, else the documented defaults,
+    `DEFAULT_DESIGN`, `DEFAULT_CODESIGN` on the paper's case at a 3° command), and `pareto`
+    the `[pareto]` table {limit, low, high, n[, steps]} (or a `ParetoConfig`; required,
+    from the file if it has one). Bad input raises `ValueError`/`TypeError` naming the key
     before anything is traced."""
+    scenario, design, codesign, uncertain, pareto = read_tables(scenario, design, codesign, uncertain, pareto)
     if pareto is None:
         raise ValueError("pareto = None: give the [pareto] table, e.g. {'limit': 'field_max', 'low': 0.5e6, 'high': 4e6, 'n': 8}")
     pcfg = pareto if isinstance(pareto, ParetoConfig) else pareto_config_from_dict(pareto)
-    sc = Scenario.paper(theta_cmd_deg=DEFAULT_THETA_CMD_DEG) if scenario is None else scenario
+    sc = scenario
     dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
     cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
     return run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=progress, log=log, on_point=on_point)

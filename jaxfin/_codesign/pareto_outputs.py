@@ -1,6 +1,6 @@
 """The files of `jaxfin codesign --pareto`: `pareto.json` (`ParetoRun.to_dict()`),
 `pareto.csv` (`ParetoRun.table()`), `pareto.png` and each point's `point_K/codesign.json`
-(`CodesignRun.to_dict()`). All of them are rewritten after every point, so that an
+(`CodesignRun.to_dict()`) and `point_K/design.toml` (its design as a scenario). All of them are rewritten after every point, so that an
 interrupted study keeps its finished points (`complete` false in pareto.json). Not imported
 by `jaxfin._codesign` itself: it draws with matplotlib."""
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .._io import ensure_writable_dir, write_csv, write_json
 from .._plot.pareto import plot_pareto
-from .outputs import CODESIGN_JSON
+from .outputs import CODESIGN_JSON, write_design
 from .pareto import ParetoRun
 from .result import CodesignRun
 
@@ -23,12 +23,15 @@ class ParetoWriter:
     """Writes a study into `out` as it runs: `point(partial, run)` (the `on_point` of
     `run_pareto`) after each point, `finish(result)` at the end."""
 
-    def __init__(self, out):
+    def __init__(self, out, source: str = "the default setup"):
         self.out = Path(out)
+        self.source = source
 
     def point(self, partial: ParetoRun, run: CodesignRun) -> None:
         p = partial.points[-1]
-        write_json(ensure_writable_dir(self.out / p.dir) / CODESIGN_JSON, run.to_dict())
+        d = ensure_writable_dir(self.out / p.dir)
+        write_json(d / CODESIGN_JSON, run.to_dict())
+        write_design(run, d, f"{self.source} (Pareto point {p.dir}, {partial.limit} = {p.limit:.6g} {partial.unit})")
         self.summary(partial)
 
     def summary(self, result: ParetoRun) -> list[Path]:

@@ -19,8 +19,9 @@ from .config import CodesignConfig, DesignVar
 
 # The per-sample quantities, columns of Q: the objective's value, peak |u| over the run [V],
 # μ* [1/s], μ [1/s], ω_1 [rad/s], mass [kg], h_p [m], the static voltage that holds the final
-# command [V] (`static_voltage`).
-Q_NAMES = ("objective", "peak_voltage", "mu_star", "mu", "omega1", "mass", "h_p", "u_static")
+# command [V] (`static_voltage`), and the μ* the SPR constraint uses [1/s]: the smaller of the
+# sample's own and of the box points' at the design (`box_points_mu_star`, `with_box_points`).
+Q_NAMES = ("objective", "peak_voltage", "mu_star", "mu", "omega1", "mass", "h_p", "u_static", "mu_star_spr")
 _Q = {n: i for i, n in enumerate(Q_NAMES)}
 
 
@@ -79,6 +80,26 @@ def spec_of(dvars: tuple[DesignVar, ...], cfg: CodesignConfig, cons: tuple[Const
     return Spec(paths=tuple(v.path for v in dvars), scales=tuple(v.scale for v in dvars), objective=cfg.objective,
                 statistic=cfg.statistic, quantile=cfg.quantile, direction=cfg.direction, n_traj=cfg.n_traj,
                 constraints=tuple((c.name, c.sense) for c in cons))
+
+
+def box_points_mu_star(z, points: Scenario, spec: Spec, box: "Box"):
+    """min_k μ*(design z, box point k) [1/s] (eq 28): `points` is a batch of K scenarios at
+    points of the uncertainty box where the SPR constraint is imposed besides the samples
+    (issue 28 item 1; `Codesigner.update_box_points`, `jaxfin._spr_box`), one eigensolve each."""
+    x = to_design(z, spec, box)
+    return jnp.min(eqx.filter_vmap(lambda s: jnp.min(apply_design(s, x, spec).modal().damping))(points))
+
+
+def with_box_points(Q, mu_box, dQ=None, dmu_box=None):
+    """Q (and its Jacobian dQ (n, n_q, d)) with the column `mu_star_spr` lowered to the box
+    points' μ* `mu_box` (and its gradient (d,)) where that is smaller: the exact subgradient
+    of the min."""
+    i = _Q["mu_star_spr"]
+    use = mu_box < Q[:, i]
+    Q = Q.at[:, i].set(jnp.where(use, mu_box, Q[:, i]))
+    if dQ is None:
+        return Q
+    return Q, dQ.at[:, i, :].set(jnp.where(use[:, None], dmu_box[None, :], dQ[:, i, :]))
 
 
 class Box(NamedTuple):
@@ -163,7 +184,7 @@ def sample_quantities(z, sc: Scenario, spec: Spec, box: Box):
         obj = mu_star
     else:
         obj = getattr(m, spec.objective)
-    q = jnp.stack([obj, m.peak_voltage, mu_star, s.controller.mu, omega1, mass, s.beam.h_p, static_voltage(s)])
+    q = jnp.stack([obj, m.peak_voltage, mu_star, s.controller.mu, omega1, mass, s.beam.h_p, static_voltage(s), mu_star])
     ok = run.ok & jnp.all(jnp.isfinite(q))
     certifiable = plant.stable & jnp.all(plant.c0 * plant.b1 > 0)
     return q, (ok, certifiable, run.theta, run.u)
@@ -200,8 +221,8 @@ def _worst(v, ok, sense):
 def constraint_value(Q, ok, name: str, sense: str):
     """The value of constraint `name` over the ensemble, in its unit (see `Constraint`)."""
     col = lambda n: jnp.where(ok, Q[:, _Q[n]], 1.0)
-    if name == "spr_margin":
-        v = col("mu_star") - col("mu")
+    if name == "spr_margin":  # at the samples and at the box points (`with_box_points`)
+        v = col("mu_star_spr") - col("mu")
     elif name == "field":  # over the run and at the steady state the command needs
         v = jnp.maximum(col("peak_voltage"), jnp.abs(col("u_static"))) / col("h_p")
     else:

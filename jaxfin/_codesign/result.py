@@ -51,13 +51,26 @@ class CodesignRun:
       is SPR-certifiable, and (unless `certify = false`) the same under the certificate's tight
       Kvaerno5 re-simulation; `feasible_train` the same on the training set; `limiting`: the
       constraints active on the training set (within 2 % of the back-off boundary) or
-      violated on the validation set (by either solver).
+      violated on the validation set (by either solver); `limiting_reasons` {name: why}
+      (the training back-off binding, or a violation).
+    - `holds_over` {constraint: over what its verdict holds}: SPR over the `[uncertain]` box
+      (ζ at its lowest value, exactly; the other parameters by a search, `jaxfin._spr_box`) and
+      the validation samples; the closed-loop constraints (field, peak voltage) over the
+      validation samples only. `spr_box`: {design, initial}: the smallest μ* found over the
+      box [1/s], where, `exact`, μ [1/s] and the margin μ* − μ [1/s].
+    - `stop_reason` (why the optimizer stopped: converged, or the step cap) and `n_steps`.
+    - `nominal` {initial, design}: the nominal scenario's (no sampled parameter) objective
+      and quantities (peak_voltage [V], mu_star [1/s], mu [1/s], omega1 [rad/s], mass [kg],
+      h_p [m], u_static [V]) by the optimizer's solver: what `jaxfin simulate --config
+      DIR/design.toml` reproduces.
     - `failures`: per-set counts (and indices) of failed and uncertifiable samples.
     - `history`: one entry per step, at the design before that step's update: `design`,
       `objective`, `constraints` {name: value}, `max_violation` (normalized, back-off
-      included: > 0 means the training set does not keep the slack), `lagrangian`,
+      included: > 0 means the training set does not keep the slack), `moved` and `improved`
+      (the stopping rule's measures over the last `patience` steps, `run.stationarity`), `lagrangian`,
       `multipliers`, `rho`, `learning_rate`, `n_failed`. `timing`: {step_s, first_step_incl_compile_s,
-      total_s, step_traces}. `trajectories`: for the figure only.
+      total_s, step_traces}. `trajectories`: for the figure only; `scenario`: the base
+      scenario at the returned design, its horizon the co-design's (`design.toml`; not in JSON).
     - `certificate` (`certificate.certify`; None with `certify = false`): solver, rtol, atol,
       `certified`, `beats_initial`, and for `design` and `initial` the tight run's objective
       and constraints {value, limit, unit, sense, satisfied, value_optimizer,
@@ -79,10 +92,17 @@ class CodesignRun:
     feasible: bool
     feasible_train: bool
     limiting: list[str]
+    limiting_reasons: dict[str, str]
+    holds_over: dict[str, str]
+    spr_box: dict[str, dict]
+    stop_reason: str
+    n_steps: int
+    nominal: dict[str, dict]
     failures: dict[str, Any]
     history: list[dict]
     timing: dict[str, float]
     trajectories: CodesignTrajectories
+    scenario: Any = None
     certificate: dict | None = None
     baseline: dict | None = None
 
@@ -102,6 +122,12 @@ class CodesignRun:
             "feasible": self.feasible,
             "feasible_train": self.feasible_train,
             "limiting": self.limiting,
+            "limiting_reasons": self.limiting_reasons,
+            "holds_over": self.holds_over,
+            "spr_box": self.spr_box,
+            "stop_reason": self.stop_reason,
+            "n_steps": self.n_steps,
+            "nominal": self.nominal,
             "failures": self.failures,
             "history": self.history,
             "timing": self.timing,

@@ -4,12 +4,15 @@ training and validation reports, with a progress bar; `codesign(...)`: the one-c
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _spr_box
+from .._io import load_scenario
 from .._progress import Progress
 from .._scenario import Scenario
 from .._tune.ensemble import stack_scenarios
@@ -19,16 +22,38 @@ from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
     DEFAULT_THETA_CMD_DEG,
+    OBJECTIVE_UNITS,
     CodesignConfig,
     codesign_config_from_dict,
     parse_design,
 )
 from .optimizer import TRACES, Codesigner
-from .problem import Q_NAMES, objective_value, to_design
+from .problem import Q_NAMES, apply_design, objective_value, to_design
 from .report import report as _report
 from .result import CodesignRun, CodesignTrajectories
 
+CODESIGN_TABLES = ("design", "codesign", "uncertain", "pareto")  # the tables of a co-design file besides the scenario's
 ACTIVE_TOL = 0.02  # a constraint within 2 % (normalized) of its training boundary is reported as limiting
+_COMPILED: set = set()  # structures whose programs this process has compiled (the "compiling" line, once)
+
+
+def stationarity(zs: list, bests: list, window: int) -> tuple[float, float]:
+    """The stationarity measures over the last `window` steps (issue 28 item 2): how far the
+    design moved, max_k ‖z_k − z_now‖_∞ in box coordinates, and the relative improvement of
+    the best training-feasible objective, (best_then − best_now)/|best_now| (inf while no
+    feasible iterate is that old). The loop stops when both are small."""
+    if len(zs) <= window:
+        return math.inf, math.inf
+    z_now = np.asarray(zs[-1])
+    moved = float(max(np.max(np.abs(np.asarray(zk) - z_now)) for zk in zs[-window - 1:]))
+    then, now = bests[-window - 1], bests[-1]
+    improved = (then - now) / abs(now) if math.isfinite(then) and math.isfinite(now) and now != 0 else math.inf
+    return moved, float(improved)
+
+
+def _objective_unit(name: str) -> str:
+    u = OBJECTIVE_UNITS.get(name, "")
+    return f" {u}" if u else ""
 
 
 class _Bar:
@@ -55,6 +80,11 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     train, val = designer.train_batch(), designer.val_batch()
     chunk = cfg.n_samples
     z0 = designer.z0()
+    structure = (designer.spec.without_constraints(), chunk, float(designer.base.options.T), designer.base.beam.n_elements)
+    if structure not in _COMPILED:  # issue 28 item 10: say so once, before the silent minute
+        _COMPILED.add(structure)
+        log("compiling the co-design step and evaluation (first run of this structure) …")
+    designer.update_box_points(z0)
     ev0 = designer.evaluate(z0, train, chunk)
     ok0 = np.asarray(ev0.ok)
     if not ok0.any():
@@ -67,18 +97,21 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     n_c = len(designer.constraints)
     lam = np.zeros(n_c)
     rho = float(cfg.rho)
+    unit = _objective_unit(cfg.objective)
     log(f"ensemble: {designer.sample_source}; constraints: {', '.join(c.name for c in designer.constraints)}; "
-        f"initial {cfg.objective} ({cfg.statistic}) = {F0:.6g}")
+        f"initial {cfg.objective} ({cfg.statistic}) = {F0:.6g}{unit}")
 
     opt_state = designer.init_optimizer(z0)
     z = z0
     history, candidates, times = [], [], []
     t_compile = float("nan")
     last_viol = math.inf
-    bar = _Bar(cfg.steps, progress) if progress is not False else None
+    bar = None
     sign = 1.0 if cfg.direction == "minimize" else -1.0
+    stop_reason, k = None, -1
+    zs, bests = [], []  # iterates and the best training-feasible (signed) objective so far
     for k in range(cfg.steps):
-        # Cosine decay of the learning rate to lr_final·learning_rate at the last step.
+        # Cosine decay of the learning rate to lr_final·learning_rate at the step cap.
         frac = k / max(cfg.steps - 1, 1)
         lr = cfg.learning_rate * (cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, dtype=jnp.float64)
@@ -94,6 +127,11 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         F = float(info.terms.objective)
         viol = float(np.max(np.maximum(g, 0.0))) if n_c else 0.0
         n_failed = int(info.n_failed)
+        feasible_k = viol <= 0.0 and n_failed == 0 and math.isfinite(F)
+        zs.append(np.asarray(z))
+        prev = bests[-1] if bests else math.inf
+        bests.append(min(prev, sign * F) if feasible_k else prev)
+        moved, improved = stationarity(zs, bests, cfg.patience)
         x = np.asarray(to_design(z, designer.spec, designer.box))
         history.append({
             "step": k,
@@ -101,6 +139,8 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
             "objective": F,
             "constraints": {c.name: float(info.terms.values[j]) for j, c in enumerate(designer.constraints)},
             "max_violation": viol,
+            "moved": moved,
+            "improved": improved,
             "lagrangian": float(info.terms.lagrangian),
             "multipliers": lam.tolist(),
             "rho": rho,
@@ -110,29 +150,58 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         if n_failed == 0 and math.isfinite(F):
             candidates.append((viol, sign * F, k, z))
         # Multipliers (PHR): λ ← max(0, λ + ρ g) every `dual_every` steps; ρ grows when the
-        # worst violation did not halve since the last update that saw one.
+        # worst violation did not halve since the last update that saw one. The SPR
+        # constraint's box points follow the design (a box search, `jaxfin._spr_box`).
         if (k + 1) % cfg.dual_every == 0 and n_c:
             lam = np.maximum(0.0, lam + rho * g)
             if viol > 0.0 and viol > 0.5 * last_viol:
                 rho = min(rho * cfg.rho_growth, cfg.rho_max)
             last_viol = viol if viol > 0.0 else math.inf
+            designer.update_box_points(z_new)
         z = z_new
-        if bar is not None:
+        if k == 0 and progress is not False:
+            # The bar starts after the compiling step: its estimate counts only compiled steps.
+            bar = _Bar(cfg.steps, progress)
+            bar.bar.skip(1)
+        elif bar is not None:
             bar.update(F, viol)
+        # Convergence (issue 28 item 2): a training-feasible iterate (with the back-off), and over
+        # the last `patience` steps the design moved less than xtol and the best feasible
+        # objective improved by less than ftol.
+        if feasible_k and moved <= cfg.xtol and improved <= cfg.ftol:
+            stop_reason = (f"converged at step {k + 1} of at most {cfg.steps}: feasible on the training set with the "
+                           f"back-off, and over the last {cfg.patience} steps the design moved {moved:.2g} <= xtol "
+                           f"{cfg.xtol:g} (box coordinates) and the best feasible objective improved by {improved:.2g} "
+                           f"<= ftol {cfg.ftol:g} (relative)")
+            break
     if bar is not None:
         bar.close()
+    n_steps = k + 1
+    if stop_reason is None:
+        last = history[-1]
+        if not any(math.isfinite(b) for b in bests):
+            why = f"no iterate was feasible on the training set (last worst normalized violation {last['max_violation']:.3g}, back-off included)"
+        else:
+            why = (f"still moving: over the last {cfg.patience} steps the design moved {last['moved']:.2g} (xtol {cfg.xtol:g}) "
+                   f"and the best feasible objective improved by {last['improved']:.2g} (ftol {cfg.ftol:g})")
+        stop_reason = f"step cap reached: {cfg.steps} steps without converging ({why}); raise [codesign] steps or --steps"
+    log(f"stopped: {stop_reason}")
     # The last update's design, evaluated (training set) as a candidate too.
     evz = designer.evaluate(z, train, chunk)
     Fz, cz, feas_z, fz = _report(evz, designer)
     if fz["n_failed"] == 0:
         vz = max([0.0] + [max(c["normalized"] + cfg.backoff, 0.0) for c in cz.values()])
-        candidates.append((vz, sign * Fz, cfg.steps, z))
+        candidates.append((vz, sign * Fz, n_steps, z))
     if not candidates:
         raise ValueError("every iterate had a failed training sample: no design to report (see the history)")
     feasible_c = [c for c in candidates if c[0] <= 0.0]
     best = min(feasible_c, key=lambda c: c[1]) if feasible_c else min(candidates, key=lambda c: (c[0], c[1]))
     z_best = best[3]
 
+    # SPR over the box at the initial and the returned design (a finer search; both answers
+    # stay among the box points of every evaluation below: any point of the box counts).
+    box0 = designer.update_box_points(z0, starts=2 * _spr_box.STARTS, steps=2 * _spr_box.STEPS)
+    box1 = designer.update_box_points(z_best, starts=2 * _spr_box.STARTS, steps=2 * _spr_box.STEPS)
     ev_train = designer.evaluate(z_best, train, chunk)
     ev_val0 = designer.evaluate(z0, val, chunk)
     ev_val = designer.evaluate(z_best, val, chunk)
@@ -142,13 +211,25 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     # Limiting: active on the training set (within ACTIVE_TOL of its back-off boundary) or
     # violated on the validation set.
     limiting = [n for n in cons_v if cons_tr[n]["normalized"] + cfg.backoff > -ACTIVE_TOL or not cons_v[n]["satisfied"]]
+    why = {n: ("violated on the validation set" if not cons_v[n]["satisfied"] else
+               f"the training back-off binds: training keeps {cfg.backoff:.0%} of the limit; validation "
+               f"{cons_v[n]['value']:.4g} {cons_v[n]['unit']} against the limit {cons_v[n]['limit']:.4g} {cons_v[n]['unit']}")
+           for n in limiting}
     t_optimizer = time.perf_counter() - t_start
+    holds_over = {c.name: ("the [uncertain] box (exact: zeta at its lowest value)" if box1.exact else
+                           "the [uncertain] box (zeta at its lowest value, the other parameters by a search) and "
+                           f"the {fail_v['n']} validation samples")
+                  if c.name == "spr_margin" else f"the {fail_v['n']} validation samples" for c in designer.constraints}
     # The certificate (tight Kvaerno5 re-simulation on every validation sample) and the
     # random-search baseline with the optimizer's number of solves (certificate.py, baseline.py).
     certificate = baseline = None
     if cfg.certify:
         certificate = certify(designer, z_best, z0, val, chunk, design_val=(F_v, cons_v), initial_val=(F_v0, cons_v0))
-        limiting += [n for n, c in certificate["design"]["constraints"].items() if not c["satisfied"] and n not in limiting]
+        certificate["holds_over"] = holds_over
+        for n, c in certificate["design"]["constraints"].items():
+            if not c["satisfied"]:
+                why[n] = "violated under the certificate's tight re-simulation"
+                limiting += [n] if n not in limiting else []
     if cfg.baseline:
         baseline = random_search(designer, train, val, chunk, objective_val=F_v, feasible_val=feas_v, optimizer_s=t_optimizer)
 
@@ -169,6 +250,11 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         field_max=field_c[0].limit if field_c else math.inf,
     )
     t_step = float(np.median(times)) if times else float("nan")
+    spr_box = {"design": {**box1.to_json(), "mu": float(nom1.Q[0, Q_NAMES.index("mu")]),
+                          "margin": box1.mu_star - float(nom1.Q[0, Q_NAMES.index("mu")])},
+               "initial": {**box0.to_json(), "mu": float(nom0.Q[0, Q_NAMES.index("mu")]),
+                           "margin": box0.mu_star - float(nom0.Q[0, Q_NAMES.index("mu")])}}
+    nominal_q = lambda ev: {n: float(ev.Q[0, i]) for i, n in enumerate(Q_NAMES) if n not in ("objective", "mu_star_spr")}
     return CodesignRun(
         config={k: getattr(cfg, k) for k in CodesignConfig.__dataclass_fields__},
         design_vars={v.key: {"low": v.low, "high": v.high, "scale": v.scale, "unit": v.unit} for v in dvars},
@@ -184,23 +270,50 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         feasible=feas_v and (certificate is None or certificate["certified"]),
         feasible_train=feas_tr,
         limiting=limiting,
+        limiting_reasons=why,
+        holds_over=holds_over,
+        spr_box=spr_box,
+        stop_reason=stop_reason,
+        n_steps=n_steps,
+        nominal={"initial": {cfg.objective: float(nom0.Q[0, 0]), **nominal_q(nom0)},
+                 "design": {cfg.objective: float(nom1.Q[0, 0]), **nominal_q(nom1)}},
         failures={"train": fail_tr, "val": fail_v},
         history=history,
         timing={"step_s": t_step, "first_step_incl_compile_s": t_compile,
                 "total_s": time.perf_counter() - t_start, "step_traces": TRACES["step"] - traces0},
         trajectories=trajectories,
+        scenario=apply_design(designer.base, jnp.asarray(x1), designer.spec),
         certificate=certificate,
         baseline=baseline,
     )
 
 
-def codesign(scenario: Scenario | None = None, design: dict | None = None, codesign: dict | None = None,
-             uncertain: dict | None = None, *, progress: bool | None = False, log=None) -> CodesignRun:
-    """Co-design from Python: `design` (the `[design]` table), `codesign` (the `[codesign]`
-    table) and `uncertain` (the sweep's syntax) as dicts; None: the documented defaults
-    (`DEFAULT_DESIGN`, `DEFAULT_CODESIGN` on the paper's case at a 3° command). Bad input
-    raises `ValueError`/`TypeError` naming the key before anything is traced."""
+def read_tables(scenario, design, codesign, uncertain, pareto=None):
+    """(scenario, design, codesign, uncertain, pareto) for the Python API: `scenario` a
+    `Scenario`, None (the paper's case at a 3° command) or a co-design file's path, whose
+    tables fill the ones not given (None). **Raises:** `ValueError` for a file without
+    `[design]` when none is given."""
+    if isinstance(scenario, (str, os.PathLike)):
+        sc, extras = load_scenario(scenario, extra_tables=CODESIGN_TABLES)
+        if design is None and "design" not in extras:
+            raise ValueError(f"{os.fspath(scenario)}: no [design] table: name the parameters to optimize, e.g. "
+                             "h_p = { low = 1e-4, high = 1e-3 }")
+        pick = lambda given, name, default=None: extras.get(name, default) if given is None else given
+        return sc, pick(design, "design"), pick(codesign, "codesign", {}), pick(uncertain, "uncertain"), pick(pareto, "pareto")
     sc = Scenario.paper(theta_cmd_deg=DEFAULT_THETA_CMD_DEG) if scenario is None else scenario
+    return sc, design, codesign, uncertain, pareto
+
+
+def codesign(scenario: Scenario | str | os.PathLike | None = None, design: dict | None = None, codesign: dict | None = None,
+             uncertain: dict | None = None, *, progress: bool | None = False, log=None) -> CodesignRun:
+    """Co-design from Python. `scenario`: a `Scenario`, or the path of a co-design TOML file
+    (its scenario and its `[design]`, `[codesign]`, `[uncertain]` tables, as `jaxfin codesign
+    --config` reads it; the dicts given here replace the file's tables); None: the paper's
+    case at a 3° command. `design` (the `[design]` table), `codesign` (the `[codesign]`
+    table) and `uncertain` (the sweep's syntax) as dicts; None: the file's, else the
+    documented defaults (`DEFAULT_DESIGN`, `DEFAULT_CODESIGN`). Bad input raises
+    `ValueError`/`TypeError` naming the key before anything is traced."""
+    sc, design, codesign, uncertain, _ = read_tables(scenario, design, codesign, uncertain)
     dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
     cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
     return run_codesign(Codesigner(sc, dvars, cfg, uncertain), progress=progress, log=log)

@@ -19,6 +19,7 @@ from .files import (
     write_job_marker as write_job_marker,
     write_json as write_json,
     write_npz as write_npz,
+    write_run_files as write_run_files,
 )
 from .scenario_file import (
     SCHEMA as SCHEMA,

@@ -5,7 +5,9 @@
 - **Mode 0644** (less under a stricter umask), never mkstemp's 0600.
 - **Strict JSON** (RFC 8259): a non-finite number is written as `null`. It means "not
   reached" for `settling_time` / `rise_time` (see `jaxfin.Metrics`: then `settled` is false),
-  "no limit" for an infinite bound such as `controller.u_max`, and "not a number" (a failed
+  "no limit" for an infinite bound such as `controller.u_max`, "infinite" for a stability
+  margin without a crossover (`modal.json`'s `loop.gain_margin`, `gain_margin_db`,
+  `phase_margin_deg`; the crossover frequency is then null too), and "not a number" (a failed
   solve, an empty set of samples) elsewhere.
 - **Deterministic** NPZ (sorted names, fixed zip timestamps, no pickles), CSV (floats as
   `repr`) and PNG (no software/date metadata): the same results give the same bytes.
@@ -224,6 +226,15 @@ def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray]) -> None:
 def write_figure(path: str | os.PathLike, fig) -> None:
     """A figure as PNG (`figure_bytes`), atomically, mode 0644."""
     atomic_write_bytes(path, figure_bytes(fig))
+
+
+def write_run_files(out: str | os.PathLike, run, *, json_name: str, figure_name: str, plot) -> list[Path]:
+    """The two files of a study's run (`jaxfin tune`, `jaxfin codesign`): `run.to_dict()` as
+    `out/json_name` and `plot(run, out/figure_name)`; **returns** their paths."""
+    out = Path(out)
+    write_json(out / json_name, run.to_dict())
+    plot(run, out / figure_name)
+    return [out / json_name, out / figure_name]
 
 
 # ------------------------------------------------------------------ output directories

@@ -44,7 +44,7 @@ for _p in PARAMS:
 # [simulation] solver names -> the time integrator (the seam of `jaxfin/_solver`).
 SOLVERS = {"rosenbrock": RosenbrockSolver, "kvaerno5": DiffraxSolver}
 # The tables of the other file kinds that `load_scenario` skips (with a note).
-OTHER_TABLES = ("uncertain", "tune", "compare")
+OTHER_TABLES = ("uncertain", "tune", "compare", "design", "codesign", "pareto", "calibrate")
 
 
 def solver_from_name(name: str):
@@ -149,7 +149,10 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
     for table, keys in SCHEMA.items():
         _check_keys(f"[{table}] of {source}", sec[table], keys)
         for key, value in sec[table].items():
-            _check_type(f"{table}.{key}", value, keys[key])
+            try:
+                _check_type(f"{table}.{key}", value, keys[key])
+            except TypeError as e:  # name the file, as every other message of this reader does
+                raise TypeError(f"{e} (in {source})") from None
     try:
         scenario = _build(sec)
     except (ValueError, TypeError) as e:
@@ -216,6 +219,9 @@ def check_plausible(sc: Scenario) -> None:
       moment line is extrapolated;
     - a length at or above its `Param.mm_hint` (L ≥ 1 m, b ≥ 0.25 m, h_b ≥ 5 mm, h_p ≥ 1 mm):
       most likely millimetres typed as metres;
+    - a modulus or density below its `Param.unit_hint` (E_b, E_p < 1 MPa; ρ_b, ρ_p < 100
+      kg/m³): most likely GPa or g/cm³ typed as Pa or kg/m³ (checked before the plant is
+      built, whose instability would otherwise be blamed on the aerodynamics);
     - a beam layer (h_b or h_p) thicker than a tenth of the beam length L: Euler–Bernoulli
       theory assumes a slender beam (not repeated for a length already flagged above);
     - |θ_cmd| (or a schedule value) above 30°: the design's θ = w/L is a small-angle form.
@@ -239,6 +245,12 @@ def check_plausible(sc: Scenario) -> None:
             mm.add(p.name)
             warn(f"{p.toml} = {float(v):g} m ({float(v) * 1e3:g} mm) is implausible for the {p.doc} (≥ {p.mm_hint:g} m; the paper's is "
                  f"{p.default:g} m = {p.default * 1e3:g} mm): entered in mm? {float(v):g} mm is {float(v) / 1e3:g} m")
+    # Moduli and densities (`Param.unit_hint`): GPa typed as Pa, g/cm³ typed as kg/m³.
+    for p in PARAMS:
+        if p.unit_hint is not None and (v := get(sc, p.path)) is not None and 0 < float(v) < p.unit_hint[0]:
+            lim, unit, factor = p.unit_hint
+            warn(f"{p.toml} = {float(v):g} {p.unit} is implausible for the {p.doc} (< {lim:g} {p.unit}; the paper's is "
+                 f"{p.default:g} {p.unit}): entered in {unit}? {float(v):g} {unit} is {float(v) * factor:g} {p.unit}")
     L = float(b.L)
     for name in ("h_b", "h_p"):
         h = float(getattr(b, name))
@@ -278,22 +290,24 @@ def load_scenario(path: str | os.PathLike, *, extra_tables: tuple[str, ...] = ()
     return scenario_from_dict(read_toml(path), extra_tables=extra_tables, source=str(path))
 
 
-def read_scenario(path: str | os.PathLike, *, note=None) -> Scenario:
+def read_scenario(path: str | os.PathLike, *, note=None, uses: tuple[str, ...] = ()) -> Scenario:
     """The scenario of any jaxfin TOML file: a scenario, a sweep (`[uncertain]`), a tuning
     (`[tune]`, `[uncertain]`) or a comparison (`[compare]`) file.
 
     The other kinds' tables are validated by their own commands, not here: reading the
     scenario part is this function's purpose, so it skips them silently. `note(msg)`, if
     given, is called with one line naming the skipped tables (the commands pass one that
-    issues a `jaxfin.IgnoredTablesWarning`).
+    issues a `jaxfin.IgnoredTablesWarning`); the tables in `uses` (which the caller reads
+    itself, e.g. `modal --n-samples` the `[uncertain]` table) are not named.
 
     **Raises:** `ValueError` / `TypeError` naming the key, its value and what is valid;
     `FileNotFoundError` / `IsADirectoryError` / `PermissionError` for the path.
     """
     data = read_toml(path)
     sc, extras = scenario_from_dict(data, extra_tables=OTHER_TABLES, source=str(path))
-    if extras and note is not None:
-        note(f"{path}: ignoring {', '.join(f'[{t}]' for t in extras)} (the scenario part is read)")
+    skipped = [t for t in extras if t not in uses]
+    if skipped and note is not None:
+        note(f"{path}: ignoring {', '.join(f'[{t}]' for t in skipped)} (the scenario part is read)")
     return sc
 
 

@@ -199,9 +199,11 @@ def mode_shapes_figure(shapes: ModeShapes, *, n_modes: int = 4, title: str = "")
     return fig
 
 
-def loop_figure(w, L, margins: Margins, *, title: str = "") -> Figure:
+def loop_figure(w, L, margins: Margins, *, title: str = "", delay: bool = False, lag: bool = False) -> Figure:
     """|L(jω)| [-] and ∠L(jω) [deg] of the frozen-controller loop (`jaxfin.frozen_loop`) with
-    the gain crossover, the −180° line and the margins (python-control's `margin`)."""
+    the gain crossover, the −180° line and the margins (python-control's `margin`); `delay`,
+    `lag`: whether L holds the measurement delay e^{−jωτ} and the amplifier lag A(jω) (named
+    in the legend, so that a margin is never shown as if it had an element it does not)."""
     w = np.asarray(w)
     mag, ph = magnitude_phase(L)
     fig = Figure(figsize=(9.0, 5.8), layout="constrained")
@@ -210,7 +212,9 @@ def loop_figure(w, L, margins: Margins, *, title: str = "") -> Figure:
     ax_m.axhline(1.0, color="k", lw=0.8, ls="--")
     ax_p.semilogx(w, ph, color="C0", lw=1.3)
     ax_p.axhline(-180.0, color="C3", lw=0.8, ls="--")
-    handles = [Line2D([], [], color="C0", lw=1.3, label="L(jω) = k·G_y(jω)·A(jω)"),
+    terms = "k·G_y(jω)" + ("·A(jω)" if lag else "") + ("·e^(−jωτ)" if delay else "")
+    handles = [Line2D([], [], color="C0", lw=1.3, label=f"L(jω) = {terms}" + ("" if lag else ", no amplifier lag")
+                      + ("" if delay else ", no measurement delay")),
                Line2D([], [], color="k", lw=0.8, ls="--", label="|L| = 1"),
                Line2D([], [], color="C3", lw=0.8, ls="--", label="∠L = −180°")]
     if np.isfinite(margins.wcp):
@@ -237,10 +241,10 @@ def loop_figure(w, L, margins: Margins, *, title: str = "") -> Figure:
     return fig
 
 
-def plot_loop(path, w, L, margins: Margins, *, title: str = "") -> None:
+def plot_loop(path, w, L, margins: Margins, *, title: str = "", delay: bool = False, lag: bool = False) -> None:
     """`loop_figure` written as PNG to `path`, in the house style."""
     with mpl.rc_context(STYLE):
-        write_figure(path, loop_figure(w, L, margins, title=title))
+        write_figure(path, loop_figure(w, L, margins, title=title, delay=delay, lag=lag))
 
 
 def plot_bode(path, nominal: PlantResponse, ensemble: EnsembleResponse | None = None, *, title: str = "") -> None:

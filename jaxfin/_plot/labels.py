@@ -15,7 +15,7 @@ from .._params import BY_PATH, UNCERTAIN
 
 
 # The units that take an SI prefix; the prefixes, by power of 1000.
-_PREFIXABLE = ("Pa", "m", "V", "s", "N·m", "m/V")
+_PREFIXABLE = ("Pa", "m", "V", "s", "N·m", "m/V", "V/m")
 _PREFIXES = {-4: "p", -3: "n", -2: "µ", -1: "m", 0: "", 1: "k", 2: "M", 3: "G", 4: "T"}
 
 

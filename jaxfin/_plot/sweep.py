@@ -96,12 +96,16 @@ def hist_bins(x: np.ndarray) -> int:
 
 
 def histograms_figure(r, title: str = "") -> Figure:
-    """Histograms of settling time, peak voltage and ISE; SPR-violating samples stacked in
-    red; bins from the number of samples (`hist_bins`); each legend above its panel (call
-    under `matplotlib.rc_context(STYLE)`, as `plot_histograms` does)."""
+    """Top row: histograms of settling time, peak voltage and ISE, SPR-violating samples
+    stacked in red. Bottom row, the sweep's SPR verdict: (d) the histogram of the SPR margin
+    μ* − μ [1/s] of every sample with a stable plant (left of 0: violated) and (e) the margin
+    against ζ (μ* = min 2ζᵢωᵢ is proportional to ζ, eq 28), or against the first uncertain
+    parameter when ζ is not one. Bins from the number of samples (`hist_bins`); each legend
+    above its panel (call under `matplotlib.rc_context(STYLE)`, as `plot_histograms` does)."""
     sel = r.finished
-    fig = Figure(figsize=(12.0, 4.0), constrained_layout=True)
-    axes = fig.subplots(1, len(HIST_METRICS))
+    fig = Figure(figsize=(12.0, 7.6), constrained_layout=True)
+    gs = fig.add_gridspec(2, len(HIST_METRICS))
+    axes = [fig.add_subplot(gs[0, i]) for i in range(len(HIST_METRICS))]
     for ax, k in zip(axes, HIST_METRICS):
         x = r.metrics[k]
         fin = sel & np.isfinite(x)  # settling/rise: NaN when never reached (counted in the legend)
@@ -131,9 +135,49 @@ def histograms_figure(r, title: str = "") -> Figure:
             ax.plot([], [], ls="none", label=f"{n_nr} never reach it within T (not shown)")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=2, fontsize=7.5)
+    _spr_panels(r, fig.add_subplot(gs[1, 0]), fig.add_subplot(gs[1, 1:]))
     n_bad = int(np.sum(~sel))
     fig.suptitle((title + ": " if title else "") + f"{int(sel.sum())} finished samples ({n_bad} excluded: unstable/failed/invalid)")
     return fig
+
+
+SCATTER_MAX_POINTS = 20_000
+
+
+def _spr_panels(r, ax_h, ax_s) -> None:
+    """(d) the SPR margin's histogram and (e) the margin against ζ (see `histograms_figure`)."""
+    margin, mu_star = np.asarray(r.spr_margin, dtype=float), np.asarray(r.mu_star, dtype=float)
+    keep = np.isfinite(margin) & np.isfinite(mu_star) & (mu_star > 0)  # a stable plant (μ* > 0)
+    m = margin[keep]
+    bad = m <= 0
+    nom = float(r.nominal["spr_margin"])
+    if m.size:
+        lo, hi = float(m.min()), float(m.max())
+        edges = np.linspace(lo, hi if hi > lo else lo + 1.0, hist_bins(m) + 1)
+        ax_h.hist([m[~bad], m[bad]], bins=edges, stacked=True, color=["C0", "C3"],
+                  label=[f"SPR ok ({int((~bad).sum())})", f"SPR violated ({int(bad.sum())}, {100 * bad.mean():.1f} %)"])
+    ax_h.axvline(0.0, color="C3", lw=1.0, label="μ* = μ")
+    if math.isfinite(nom):
+        ax_h.axvline(nom, color="k", ls="--", lw=1.2, label="nominal")
+    ax_h.set_xlabel("SPR margin μ* − μ [1/s]")
+    ax_h.set_ylabel("samples")
+    ax_h.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_h.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=2, fontsize=7.5)
+    params = r.params  # a mapping (a SweepView's columns are read on access: only the one drawn)
+    name = "zeta" if "zeta" in params else next(iter(params), None)
+    if name is None:
+        ax_s.set_axis_off()
+        return
+    x = np.asarray(params[name], dtype=float)[keep]
+    stride = max(1, math.ceil(m.size / SCATTER_MAX_POINTS))  # a fixed subsample of a large sweep
+    xs, ms, bs = x[::stride], m[::stride], bad[::stride]
+    ax_s.scatter(xs[~bs], ms[~bs], s=6, color="C0", alpha=0.6, lw=0, label="SPR ok")
+    ax_s.scatter(xs[bs], ms[bs], s=6, color="C3", alpha=0.6, lw=0, label="SPR violated")
+    ax_s.axhline(0.0, color="C3", lw=1.0, label="μ* = μ")
+    shown = f" (every {stride}th of {m.size} samples)" if stride > 1 else ""
+    ax_s.set_xlabel(("modal damping ratio ζ [-]" if name == "zeta" else name) + shown)
+    ax_s.set_ylabel("SPR margin μ* − μ [1/s]")
+    ax_s.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=3, fontsize=7.5)
 
 
 def plot_envelope(r, title: str = "") -> bytes:

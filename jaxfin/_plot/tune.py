@@ -12,7 +12,7 @@ from matplotlib.ticker import MaxNLocator
 
 from .._io import write_figure
 from .labels import quantity
-from .style import STYLE
+from .style import STYLE, legend_below
 
 
 def plot_tuning(run, path) -> None:
@@ -22,7 +22,7 @@ def plot_tuning(run, path) -> None:
     t = np.asarray(tr.t)
     with mpl.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
-        fig = Figure(figsize=(12.0, 3.6), constrained_layout=True)
+        fig = Figure(figsize=(12.0, 4.6), constrained_layout=True)
         axes = fig.subplots(1, 3)
         ax = axes[0]
         loss = np.asarray(run.loss_per_step, dtype=float)
@@ -34,7 +34,7 @@ def plot_tuning(run, path) -> None:
         ax.set_xlabel("step")
         ax.set_ylabel("loss (normalized)")
         ax.set_title("(a) loss")
-        ax.legend()
+        legend_below(ax)
         ax = axes[1]
         mu0, mu1 = run.initial["mu"], run.tuned["mu"]
         ax.plot(t, np.rad2deg(tr.theta_before), color="0.4", lw=1.4, label=f"before (μ = {quantity(mu0, '1/s')})")
@@ -43,12 +43,12 @@ def plot_tuning(run, path) -> None:
         ax.set_xlabel("time [s]")
         ax.set_ylabel("fin angle θ [deg]")
         ax.set_title("(b) nominal fin angle")
-        ax.legend(loc="lower right")
+        legend_below(ax)
         ax = axes[2]
-        ax.plot(t, tr.u_before, color="0.4", lw=1.4, label="before")
+        ax.plot(t, tr.u_before, color="0.4", lw=1.4, label="before tuning")
         ax.plot(t, tr.u_after, color="C3", lw=1.6, label="tuned")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("control voltage u [V]")
         ax.set_title("(c) nominal voltage")
-        ax.legend(loc="lower right")
+        legend_below(ax)
         write_figure(path, fig)

@@ -102,7 +102,7 @@ def sweep(
     - `seed`: the one seed all samples derive from (integer ≥ 0; default 0).
     - `chunk_size`: samples per checkpointed chunk (default 256).
     - `batch_size`: samples vmapped together per device (default `default_batch_size(devices)`:
-      64 on CPU, 2048 on GPU/TPU, `BATCH_SIZE_BY_PLATFORM`; part of the config).
+      256 on CPU, 2048 on GPU/TPU, `BATCH_SIZE_BY_PLATFORM`; part of the config).
     - `n_traj`: points of the coarse θ(t), u(t) grid kept per sample (≥ 2; default 101).
     On resume every one of these five left out (None) is taken from the manifest, and one
     given must equal the manifest's (else a `ValueError` naming it).

@@ -42,7 +42,27 @@ class RunStats(NamedTuple):
     samples_per_s: float = float("nan")
 
 
-class SweepResult(eqx.Module):
+class SweepRows:
+    """What a sweep's rows give, the same in memory (`SweepResult`) and on disk
+    (`jaxfin._sweep.stream.SweepView`, its columns read lazily) and for one chunk's rows
+    (`_ChunkRows`): each needs a `status` (N,) int8 column (`STATUS` codes)."""
+
+    @property
+    def finished(self) -> np.ndarray:
+        """(N,) bool: the rows that ran to the end (`ok` or `spr_violated`): the ones with metrics."""
+        return self.status <= SPR_VIOLATED
+
+    @property
+    def status_names(self) -> np.ndarray:
+        return np.asarray(STATUS)[self.status]
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The columns of the samples table, in order (`settled` 1.0/0.0/NaN, `spr_ok` bool;
+        all rows in memory)."""
+        return table_columns(self)
+
+
+class SweepResult(SweepRows, eqx.Module):
     """The sweep table as numpy arrays (one row per sample, sorted by index).
 
     **Fields:**
@@ -80,19 +100,6 @@ class SweepResult(eqx.Module):
     @property
     def n_samples(self) -> int:
         return int(self.index.shape[0])
-
-    @property
-    def finished(self) -> np.ndarray:
-        """(N,) bool: the rows that ran to the end (`ok` or `spr_violated`): the ones with metrics."""
-        return self.status <= SPR_VIOLATED
-
-    @property
-    def status_names(self) -> np.ndarray:
-        return np.asarray(STATUS)[self.status]
-
-    def table(self) -> dict[str, np.ndarray]:
-        """The columns of `samples.csv`, in order (`settled` 1.0/0.0/NaN, `spr_ok` bool)."""
-        return table_columns(self)
 
     def summary(self) -> dict:
         """Counts per status and statistics over the `ok` samples (see `summary.json`)."""

@@ -38,8 +38,9 @@ from .._io import csv_bytes, import_pandas as _pandas
 from .._io.files import atomic_file
 from .._metrics import SCALAR_METRICS
 from .._params import UNCERTAIN
-from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, RunStats, _envelope_quantiles, _summary, flag_cells, table_columns, table_frame
-from .status import INVALID, SPR_VIOLATED, STATUS
+from .result import (ENVELOPE_PERCENTILES, FLAG_COLUMNS, RunStats, SweepRows, _envelope_quantiles, _summary, flag_cells,
+                     table_columns, table_frame)
+from .status import INVALID
 from .store import _chunk_indices, _chunk_path, _read_chunk
 
 # The memory of one envelope pass (θ and u of the finished rows, a block of time points).
@@ -134,7 +135,7 @@ class _LazyColumns(Mapping):
         return len(self._keys)
 
 
-class SweepView:
+class SweepView(SweepRows):
     """A finished (or, for its chunks, running) sweep directory, read lazily.
 
     The same attributes as `SweepResult` (`index`, `params`, `metrics`, `mu_star`,
@@ -192,15 +193,6 @@ class SweepView:
     mu_star = property(lambda self: self._column("mu_star"))
     spr_margin = property(lambda self: self._column("spr_margin"))
     num_steps = property(lambda self: self._column("num_steps"))
-
-    @property
-    def finished(self) -> np.ndarray:
-        """(N,) bool: the rows that ran to the end (`ok` or `spr_violated`)."""
-        return self.status <= SPR_VIOLATED
-
-    @property
-    def status_names(self) -> np.ndarray:
-        return np.asarray(STATUS)[self.status]
 
     @cached_property
     def nominal(self) -> dict:
@@ -266,10 +258,6 @@ class SweepView:
             return json.loads(p.read_text())
         return _summary(self)
 
-    def table(self) -> dict[str, np.ndarray]:
-        """The columns of the samples table, in order (all rows in memory)."""
-        return table_columns(self)
-
     def to_pandas(self, columns: list[str] | None = None):
         """The samples table as a `pandas.DataFrame`, only `columns` if given (read from
         samples.parquet or samples.csv when present, else from the chunks)."""
@@ -298,7 +286,7 @@ def _chunk_tables(view: SweepView) -> Iterator[dict[str, np.ndarray]]:
         yield table_columns(_ChunkRows(c, view.names))
 
 
-class _ChunkRows:
+class _ChunkRows(SweepRows):
     """One chunk's members with the attribute names of a `SweepResult` (for `table_columns`)."""
 
     def __init__(self, c: dict, names):
@@ -308,10 +296,6 @@ class _ChunkRows:
         self.spr_margin = np.where(self.status == INVALID, np.nan, c["spr_margin"])
         self.params = {n: c[f"p:{n}"] for n in names}
         self.metrics = {k: c[f"m:{k}"] for k in SCALAR_METRICS}
-
-    @property
-    def status_names(self):
-        return np.asarray(STATUS)[self.status]
 
 
 def write_csv(view: SweepView, path: Path) -> None:

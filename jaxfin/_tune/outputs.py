@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .._io import write_json
+from .._io import write_run_files
 from .._plot.tune import plot_tuning
 from .result import TuningRun
 
@@ -18,7 +18,4 @@ TUNE_FIGURE = "tuning.png"
 
 def write_outputs(run: TuningRun, out) -> list[Path]:
     """Write `tune.json` and `tuning.png` into the directory `out`; **returns** their paths."""
-    out = Path(out)
-    write_json(out / TUNE_JSON, run.to_dict())
-    plot_tuning(run, out / TUNE_FIGURE)
-    return [out / TUNE_JSON, out / TUNE_FIGURE]
+    return write_run_files(out, run, json_name=TUNE_JSON, figure_name=TUNE_FIGURE, plot=plot_tuning)

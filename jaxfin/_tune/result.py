@@ -14,7 +14,9 @@ class TuneTiming:
     """Wall-clock cost of a tuning run.
 
     **Fields:**
-    - `forward_ensemble_s` [s]: median of 3 jitted forward evaluations of the training batch.
+    - `forward_ensemble_s` [s]: one forward evaluation of the training batch, measured as the
+      step time is: after compilation, on the last step's batch at the last step's gains (the
+      ODE's cost depends on the gains), median of 2 runs after a first that may compile.
     - `step_s` [s]: median step time over steps 2..K (NaN with one step: step 1 compiles).
     - `first_step_incl_compile_s` [s]: step 1, compilation included.
     - `gradient_forward_ratio`: `step_s / forward_ensemble_s` (NaN if the forward time is 0).
@@ -68,7 +70,9 @@ class TuningRun:
     - `objective` (`"command"` or `"reference"`), `reference` (the controller's reading),
       `ensemble` (where the `[uncertain]` table came from), `uncertain` (its description).
     - `mu_max` [1/s]: the cap of the μ map, min μ*·(1 − margin) over the training and
-      calibration samples. `normalizers`: `E0` [rad²·s] and `U0` ([V²·s] or [V]).
+      calibration samples and over the `[uncertain]` box (issue 28 item 1: `spr_box`, the
+      smallest μ* found there, `jaxfin._spr_box`: ζ at its lowest value, the other parameters
+      by a search; `spr_over`: over what the cap makes SPR hold). `normalizers`: `E0` [rad²·s] and `U0` ([V²·s] or [V]).
     - `scenario_gains`, `initial`, `tuned`: gains in user units (`gains_to_user`: `mu`
       [1/s], `Gamma_diag`, `Gamma`, `nu0`, `Gamma_p_diag`) of the scenario, at the start and
       after tuning (the best iterate seen on a fixed training ensemble).
@@ -87,6 +91,8 @@ class TuningRun:
     ensemble: str
     uncertain: dict[str, Any]
     mu_max: float
+    spr_box: dict[str, Any]
+    spr_over: str
     normalizers: dict[str, float]
     scenario_gains: dict[str, Any]
     initial: dict[str, Any]
@@ -109,6 +115,8 @@ class TuningRun:
             "ensemble": self.ensemble,
             "uncertain": self.uncertain,
             "mu_max": self.mu_max,
+            "spr_box": self.spr_box,
+            "spr_over": self.spr_over,
             "normalizers": self.normalizers,
             "scenario_gains": self.scenario_gains,
             "initial": self.initial,

@@ -9,7 +9,7 @@ import time
 import jax
 import numpy as np
 
-from .._progress import Progress
+from .._progress import Progress, compile_notice
 from .config import CALIB_OFFSET, TuneConfig, _objective
 from .params import gains_to_user, params_for_gains
 from .result import TuneTiming, TuneTrajectories, TuningRun
@@ -82,16 +82,9 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
     calib = None
     if cfg.n_calib > 0:  # μ_max also from a larger draw; the penalty covers the rest
         calib = tuner.samples(CALIB_OFFSET, cfg.n_calib)
-    params0, consts, opt_state = tuner.init(train, calib=calib)
+    with compile_notice("the tuner's ensemble and its gradient"):  # init compiles the forward and the step
+        params0, consts, opt_state = tuner.init(train, calib=calib)
     chunk = cfg.n_samples
-
-    # Forward cost: one jitted ensemble evaluation of the training batch (compiled in init).
-    reps = []
-    for _ in range(3):  # median of 3: the machine may be shared
-        t0 = time.perf_counter()
-        jax.block_until_ready(tuner.forward(params0, consts, train))
-        reps.append(time.perf_counter() - t0)
-    t_forward = float(np.median(reps))
 
     gains0 = tuner.gains(params0, consts)
     scenario_gains = {
@@ -119,6 +112,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
             t_compile = dt
         else:
             times.append(dt)
+        params_last = params
         loss = float(info.loss)
         losses.append(loss)
         penalties.append(float(info.penalty))
@@ -131,6 +125,14 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
             bar.update(loss)
     if bar is not None:
         bar.close()
+    # Forward cost, measured like the step time: after compilation, on the same training
+    # batch, at the gains of the last step (the ODE's cost depends on them), median of 3.
+    reps = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(tuner.forward(params_last, consts, batch))
+        reps.append(time.perf_counter() - t0)
+    t_forward = float(np.median(reps[1:]))  # the first may compile the forward program
     # The final parameters' loss (the last update is not yet evaluated by a step).
     final_loss = tuner.loss(params, consts, train) if not cfg.resample else float("nan")
     if best is not None and math.isfinite(final_loss) and best[0] < final_loss:
@@ -160,6 +162,10 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
         ensemble=tuner.sample_source,
         uncertain=tuner.spec.describe(),
         mu_max=float(consts.mu_max),
+        spr_box=tuner.spr_box.to_json(),
+        spr_over=("the [uncertain] box (exact: zeta at its lowest value)" if tuner.spr_box.exact else
+                  "the [uncertain] box (zeta at its lowest value, the other parameters by a search) and the training "
+                  "samples"),
         normalizers={"E0": float(consts.E0), "U0": float(consts.U0)},
         scenario_gains=gains_to_user(scenario_gains),
         initial=gains_to_user(gains0),
@@ -171,7 +177,7 @@ def run_tuning(tuner: Tuner, *, progress: bool | None = None, log=None) -> Tunin
         final_train_loss=final_loss,
         validation=validation,
         timing=TuneTiming(
-            forward_ensemble_s=t_forward,  # median of 3 jitted evaluations of the training batch
+            forward_ensemble_s=t_forward,  # after compilation, the last step's gains and batch
             step_s=t_step,  # median over steps 2..K (step 1 includes compilation)
             first_step_incl_compile_s=t_compile,
             gradient_forward_ratio=t_step / t_forward if t_forward > 0 else float("nan"),

@@ -18,6 +18,7 @@ from .._distributions import parse_uncertain
 from .._metrics import Metrics
 from .._online import OnlineResult, forward_mode, simulate_metrics
 from .._scenario import Scenario
+from .._spr_box import search_mu_star
 from .config import DEFAULT_UNCERTAIN, VAL_OFFSET, TuneConfig, with_tuning_options
 from .ensemble import batch_size, index_batch, valid_samples
 from .loss import (
@@ -152,7 +153,10 @@ class Tuner:
             mu_star, certifiable = np.concatenate([mu_star, ms_c]), np.concatenate([certifiable, cert_c])
         if not certifiable.any():
             raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
-        mu_max = float(mu_star[certifiable].min() * (1.0 - cfg.spr_margin))
+        # The cap holds over the [uncertain] box, not only over the drawn samples (issue 28
+        # item 1): ζ at its lowest value, the other parameters by a search (`jaxfin._spr_box`).
+        self.spr_box = search_mu_star(self.base, self.spec, seed=cfg.seed)
+        mu_max = float(min(mu_star[certifiable].min(), self.spr_box.mu_star) * (1.0 - cfg.spr_margin))
         mu0 = cfg.mu_init if cfg.mu_init is not None else float(c.mu)
         if cfg.tune_mu and not (0 < mu0 < mu_max):
             mu0 = 0.9 * mu_max if cfg.mu_init is None else mu0
