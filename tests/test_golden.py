@@ -1,9 +1,12 @@
-"""The golden sweep (tests/golden/): the current code writes the same bytes as the kept run.
+"""The golden sweep (tests/golden/): the current code writes what the kept run wrote.
 
 This is the check that a refactor changed no behaviour: the sample table, the summary (with
 its config hash, which covers the scenario's TOML form, the [uncertain] table and the
-settings) and the trajectories must be byte-identical. The figures are compared by
-`python -m scripts.golden_sweep --check`, not here: their bytes also depend on the
+settings) and the trajectories must match in every structural part exactly and in every
+float to 1e-9 relative (`scripts.golden_sweep.mismatches`: XLA's CPU code differs in the
+last bits between processors, AVX2 or AVX-512; a behaviour change moves results by the
+solver's tolerance). Byte identity on one machine, and the figures, are checked by
+`python -m scripts.golden_sweep --check`, not here: the figures' bytes also depend on the
 matplotlib and FreeType versions installed.
 """
 
@@ -20,11 +23,38 @@ from scripts import golden_sweep
 
 
 @pytest.mark.parametrize("name", ["samples.csv", "summary.json", "trajectories.npz"])
-def test_golden_sweep_is_byte_identical(name, golden_run):
-    assert (golden_run / name).read_bytes() == (golden_sweep.GOLDEN / name).read_bytes(), (
+def test_golden_sweep_is_reproduced(name, golden_run):
+    bad = golden_sweep.mismatches(golden_run, name)
+    assert not bad, (
         f"{name} differs from tests/golden/sweep/{name}: behaviour changed; if on purpose, rerun "
-        "`python -m scripts.golden_sweep --write` and say why in the commit"
+        "`python -m scripts.golden_sweep --write` and say why in the commit:\n" + "\n".join(bad[:10])
     )
+
+
+def test_golden_comparison_catches_a_change_beyond_the_last_bits(golden_run, tmp_path):
+    """The tolerant comparison is not blind: a 1e-7 relative change of one metric, a flipped
+    status and a changed trajectory point are each caught; 1e-12 is not."""
+    rows = (golden_sweep.GOLDEN / "samples.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    j = head.index("peak_voltage")
+    def with_change(fn):
+        r = rows[1].split(",")
+        r[j] = fn(r[j]) if not isinstance(fn, str) else r[j]
+        if isinstance(fn, str):
+            r[head.index("status")] = fn
+        (tmp_path / "samples.csv").write_text("\n".join([rows[0], ",".join(r), *rows[2:]]) + "\n")
+        return golden_sweep.mismatches(tmp_path, "samples.csv")
+    assert with_change(lambda x: repr(float(x) * (1 + 1e-12))) == []
+    assert with_change(lambda x: repr(float(x) * (1 + 1e-7)))
+    assert with_change("diverged")
+    z = dict(np.load(golden_sweep.GOLDEN / "trajectories.npz"))
+    z["u"] = z["u"].copy()
+    z["u"][3, 5] *= 1 + 1e-7
+    np.savez(tmp_path / "trajectories.npz", **z)
+    assert golden_sweep.mismatches(tmp_path, "trajectories.npz")
+    z["u"][3, 5] = np.load(golden_sweep.GOLDEN / "trajectories.npz")["u"][3, 5] * (1 + 1e-13)
+    np.savez(tmp_path / "trajectories.npz", **z)
+    assert golden_sweep.mismatches(tmp_path, "trajectories.npz") == []
 
 
 def test_golden_sweep_loads_as_its_table(golden_run):
