@@ -32,7 +32,7 @@ import scipy.stats
 import jaxfin
 from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
-from jaxfin._calibrate.problem import dx_dw, solve
+from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
 from jaxfin._calibrate.run import Z_95, _logit, build, covariance, unpack
 from jaxfin._calibrate.sobol import sobol
 from jaxfin._cli import main
@@ -53,11 +53,11 @@ pytestmark = pytest.mark.xdist_group("calibrate")
 
 @pytest.fixture(scope="module")
 def bench():
-    """The bench calibration started at the truth (one start): its run, and the program's
-    spec and arrays."""
+    """The bench calibration started at the truth (one start, with its profile likelihood):
+    its run, and the program's spec and arrays."""
     cal = read_calibration(BENCH)
     params = tuple(dataclasses.replace(v, init=TRUTH[v.name]) for v in cal.params)
-    cal = dataclasses.replace(cal, params=params, config=dataclasses.replace(cal.config, n_starts=1))
+    cal = dataclasses.replace(cal, params=params, config=dataclasses.replace(cal.config, n_starts=1, profile=True))
     run = run_calibration(cal)
     spec, arrays = build(cal, cal.config.noise)
     return cal, run, spec, arrays
@@ -197,7 +197,51 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
     assert list(df["param"]) == list(TRUTH) and df.loc[df.param == "rho_b", "identifiable"].item() is False
     assert math.isnan(df.loc[df.param == "rho_p", "ci95_low"].item())
     # `jaxfin sweep --config DIR/posterior.toml` reads exactly this (load_sweep_config) and draws
-    # exactly these samples (sample_parameters); its simulations are the sweep's own tests'.
+    # exactly these samples (sample_parameters); it runs (short: 3 samples over 20 ms) and its
+    # drawn samples are those of sample_parameters.
+    sweep_out = tmp_path / "sweep"
+    assert main(["sweep", "--config", str(out / POSTERIOR_TOML), "--n-samples", "3", "--batch-size", "3", "--n-traj", "5",
+                 "--T", "0.02", "--progress", "never", "--out", str(sweep_out)]) == 0
+    drawn = jaxfin.load(sweep_out).to_pandas()
+    assert len(drawn) == 3 and drawn["status"].isin(["ok", "spr_violated"]).all()  # every solve finished (μ = 0.5 > μ* here)
+    first = sample_parameters(spec, jax.random.key(int(json.loads((sweep_out / "summary.json").read_text())["seed"])),
+                              jnp.asarray(drawn["index"].to_numpy()))
+    for n in names:
+        np.testing.assert_allclose(drawn[n].to_numpy(), np.asarray(first[n]), rtol=1e-12)
+
+
+def test_profile_likelihood_of_the_bench_fit(bench):
+    """The profile likelihood (held x_j, the others refitted): in this nearly linear Gaussian
+    problem the profile deviance at x̂ ± c·σ̂ is c² (σ̂ is the marginal standard error), so the
+    profile and quadratic intervals agree. The refit is real: holding d31 at +1σ̂ with the
+    others at x̂ (no refit) costs a deviance of ≈ 1/(1 − ρ²) ≫ 1 for its correlation ρ with
+    E_b; the profile is far below that. Only identifiable parameters get a profile."""
+    cal, run, spec, arrays = bench
+    assert sorted(run.profile) == ["E_b", "J_f", "d31"]  # rho_b, rho_p: not identifiable
+    for n, pr in run.profile.items():
+        c, D = np.asarray(pr["se_units"]), np.asarray(pr["deviance"])
+        assert D[c == 0] == 0 and set(c) >= {-2.0, -1.0, 1.0, 2.0}, (n, c)
+        # J_f, E_b to 2 %; d31 (ρ ≈ −0.99 with E_b) is skewed: D(−2σ̂) ≈ 4.6, D(+2σ̂) ≈ 3.5.
+        np.testing.assert_allclose(D[c != 0], c[c != 0] ** 2, rtol=0.2 if n == "d31" else 0.03, err_msg=n)
+        assert pr["agrees"] and not pr["lower_cost"], n
+        lo, hi = pr["ci95"]
+        qlo, qhi = pr["quadratic_ci95"]
+        assert lo < run.estimate[n] < hi and abs(lo - qlo) < 0.2 * run.std_error[n] and abs(hi - qhi) < 0.2 * run.std_error[n]
+    names = list(run.estimate)
+    j = names.index("d31")
+    x = np.array([run.estimate[k] for k in names])
+    x[j] += run.std_error["d31"]
+    r = np.asarray(residuals_x(jnp.asarray(x), arrays, spec))
+    x_hat = np.array([run.estimate[k] for k in names])
+    r_hat = np.asarray(residuals_x(jnp.asarray(x_hat), arrays, spec))
+    conditional = float(r @ r - r_hat @ r_hat)
+    rho = run.correlation["d31"]["E_b"]
+    assert conditional > 0.5 / (1 - rho**2) > 10, (conditional, rho)
+    D1 = dict(zip(run.profile["d31"]["se_units"], run.profile["d31"]["deviance"]))[1.0]
+    assert D1 < 0.1 * conditional
+    # The report says it, per parameter.
+    from jaxfin._cli.calibrate import report
+    assert report(run).count("the quadratic interval holds") == 3
 
 
 def test_calibrate_json_has_the_issues_fields(bench, tmp_path):

@@ -256,10 +256,12 @@ def test_tuning_across_processes_and_devices_matches_single_process(tmp_path):
     cfg = tmp_path / "tune.toml"
     cfg.write_text(TUNE_TOML)
     args = lambda out: ["tune", "--config", str(cfg), "--out", str(tmp_path / out)]
+    # Two processes of two devices each (4 devices: 2 samples and their padding), by the README's
+    # srun recipe: processes and devices in one job, one compile fewer on the 2 shared cores.
     jobs = {
         "single": _Job(args("single")),
-        "two_processes": _Job(args("two_processes"), 2, slurm=True),  # the README's srun recipe
-        "two_devices": _Job(args("two_devices"), env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")),
+        "two_processes": _Job(args("two_processes"), 2, slurm=True,
+                              env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")),
     }
     results = {name: job.wait() for name, job in jobs.items()}
     for r in results.values():
@@ -268,7 +270,7 @@ def test_tuning_across_processes_and_devices_matches_single_process(tmp_path):
     assert len(ref["loss_per_step"]) == 2 and ref["failed_per_step"] == [0, 0]
     # (3 processes, with a padded lane, are exercised by the sweep test: on 2 shared cores the
     # suite cannot afford 7 concurrent tuning compiles.)
-    for name in ("two_processes", "two_devices"):
+    for name in ("two_processes",):
         got = json.loads((tmp_path / name / "tune.json").read_text())
         for key in ("initial", "tuned"):
             np.testing.assert_allclose(got[key]["mu"], ref[key]["mu"], rtol=1e-10, err_msg=f"{name} {key}")

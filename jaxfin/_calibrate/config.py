@@ -73,8 +73,9 @@ class CalibrateConfig:
     variance, iterated: `noise_iterations` rounds at most); `n_starts` (LM starts: the
     initial values, then Sobol points of the box); `max_steps` (LM steps per start);
     `rtol`, `atol` (LM's Cauchy termination, in the optimizer's unbounded coordinates);
-    `identifiability` (the threshold on the singular values of the scaled Jacobian). (A
-    profile likelihood per parameter is not implemented yet: docs/calibration.md.)"""
+    `identifiability` (the threshold on the singular values of the scaled Jacobian);
+    `profile` (the profile likelihood of every identifiable parameter: refits with the
+    parameter held at ±1, 2, 3 standard errors; docs/calibration.md)."""
 
     noise: object = "estimate"
     n_starts: int = 4
@@ -83,6 +84,7 @@ class CalibrateConfig:
     atol: float = 1e-8
     identifiability: float = IDENTIFIABILITY
     noise_iterations: int = 6
+    profile: bool = False
 
 
 @dataclass(frozen=True)
@@ -219,7 +221,8 @@ def parse_config(table, **overrides) -> CalibrateConfig:
     data.update({k: v for k, v in overrides.items() if v is not None})
     noise = data.pop("noise", "estimate")
     keys = tuple(CalibrateConfig.__dataclass_fields__)
-    data = check_table("calibrate", data, keys, ints=("n_starts", "max_steps", "noise_iterations"))
+    data = check_table("calibrate", data, keys, ints=("n_starts", "max_steps", "noise_iterations"),
+                       bools=("profile",))
     if isinstance(noise, str):
         if noise != "estimate":
             raise ValueError(f"calibrate.noise = {noise!r}: must be \"estimate\" or a table {{ theta = ..., u = ... }} "

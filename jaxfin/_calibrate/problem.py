@@ -71,7 +71,9 @@ class Arrays(eqx.Module):
     `batch` the stacked experiment scenarios (E); `ts` (E, m) measurement times [s] (padded
     with T); `y` (E, 3, m) measured θ, θ̇, u (0 where absent); `w` (E, 3, m) weights 1/σ
     (0 where absent or padded); `tv`, `tw` (E, K) target values and 1/std (0: none);
-    `pm`, `pw` (p,) prior means and 1/std (0: none); `box`."""
+    `pm`, `pw` (p,) prior means and 1/std (0: none); `box`; `pinned` (p,) bool and `w_pinned`
+    (p,): parameters held at w_pinned (the profile likelihood: their Jacobian columns are
+    zero, and LM's damping keeps the step defined)."""
 
     batch: object
     ts: jax.Array
@@ -82,6 +84,8 @@ class Arrays(eqx.Module):
     pm: jax.Array
     pw: jax.Array
     box: Box
+    pinned: jax.Array
+    w_pinned: jax.Array
 
 
 class _Pair(AbstractObserver):
@@ -164,6 +168,7 @@ def residuals_x(x, arrays: Arrays, spec: Spec):
 
 
 def _residuals_w(w, arrays, spec):
+    w = jnp.where(arrays.pinned, arrays.w_pinned, w)
     return residuals_x(to_x(w, spec, arrays.box), arrays, spec)
 
 
@@ -208,6 +213,7 @@ def solve(w0, arrays: Arrays, spec: Spec) -> Fit:
                              has_aux=True)
     info = sol.state.f_info
     J = info.jac.as_matrix()
-    return Fit(w=sol.value, x=to_x(sol.value, spec, arrays.box), r=info.residual, J=J,
+    w = jnp.where(arrays.pinned, arrays.w_pinned, sol.value)
+    return Fit(w=w, x=to_x(w, spec, arrays.box), r=info.residual, J=J,
                steps=sol.stats["num_steps"], ok=sol.result == optx.RESULTS.successful,
                r0=_residuals_w(w0, arrays, spec))

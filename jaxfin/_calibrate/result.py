@@ -29,8 +29,9 @@ class CalibrationRun:
       Gauss–Newton step left along each is at most `gn_step` ≤ 0.01 of its standard error
       (along a non-identifiable direction the optimizer may wander without changing the fit).
       `failed_solve`, `n_starts`, `best_start`, `starts` (per start: start, estimate, cost,
-      steps, converged), `experiments`, `timing`, `source`, `config`, `profile` (None: the
-      profile likelihood is not implemented yet).
+      steps, converged), `experiments`, `timing`, `source`, `config`, `profile` (None
+      unless asked for: {parameter: values, se_units, deviance, ci95, quadratic_ci95, agrees,
+      lower_cost}, `run.profile_likelihood`).
     - Not in JSON: `trajectories` (the model at the measurement times), `data`, `calibration`.
     """
 

@@ -7,6 +7,7 @@ import math
 import os
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +22,9 @@ from .sobol import sobol
 Z_95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable direction, in its standard errors
 COMBINATION_MIN = 0.1  # a parameter takes part in a direction where |v_j| ≥ this (unit vector)
+CHI2_1_95 = 3.841458820694124  # the 95 % quantile of χ² with 1 degree of freedom (= Z_95²)
+PROFILE_SE = (1.0, 2.0, 3.0)  # the profile's grid on each side of x̂, in standard errors
+PROFILE_AGREE = 0.2  # the quadratic interval is trusted where each profile end lies within 20 % of it
 _COMPILED: set = set()
 
 
@@ -61,7 +65,9 @@ def build(cal: Calibration, sigma: dict[str, float]) -> tuple[Spec, Arrays]:
     pw = np.array([1.0 / p.std if p else 0.0 for p in cal.priors])
     box = Box(low=jnp.asarray([v.low for v in cal.params]), high=jnp.asarray([v.high for v in cal.params]))
     f = lambda a: jnp.asarray(a, dtype=jnp.float64)
-    return spec, Arrays(batch=batch, ts=f(ts), y=f(y), w=f(w), tv=f(tv), tw=f(tw), pm=f(pm), pw=f(pw), box=box)
+    p = len(cal.params)
+    return spec, Arrays(batch=batch, ts=f(ts), y=f(y), w=f(w), tv=f(tv), tw=f(tw), pm=f(pm), pw=f(pw), box=box,
+                        pinned=jnp.zeros(p, dtype=bool), w_pinned=jnp.zeros(p))
 
 
 def starts(cal: Calibration, n: int) -> np.ndarray:
@@ -153,6 +159,58 @@ def name_combination(names, v, s, threshold) -> dict:
             "std_log": float(1.0 / s) if s > 0 else math.inf, "text": text}
 
 
+def profile_likelihood(cal: Calibration, spec: Spec, arrays: Arrays, fit, std: np.ndarray, which) -> dict:
+    """The profile likelihood of each parameter j in `which` (docs/calibration.md): x_j held at
+    x̂_j ± c·σ̂_j for c in PROFILE_SE (inside the box), the others refitted by LM from the
+    previous point outward (one compiled program: the pin is data), and the deviance
+    D(x_j) = ‖r‖² − ‖r̂‖² (= 2Δcost). Where the Gauss–Newton interval holds, D = c²; the profile's
+    95 % interval is where D ≤ χ²₁(0.95) = 1.96², located by linear interpolation of √D
+    between grid points. **Returns** {name: {"values", "deviance", "ci95" ([low, high], an end
+    None where D stays below 3.84 out to 3σ̂ or the bound), "quadratic_ci95", "agrees" (both
+    ends found, each within PROFILE_AGREE of the quadratic one in σ̂ units), "lower_cost"
+    (a point of lower cost than x̂ was found: x̂ is not the optimum)}}."""
+    names = [v.key.split(".")[-1] for v in cal.params]
+    x_hat = np.asarray(fit.x)
+    r2_hat = float(np.asarray(fit.r) @ np.asarray(fit.r))
+    out = {}
+    for j in which:
+        v = cal.params[j]
+        rows = [(0.0, float(x_hat[j]), 0.0)]
+        ends = []
+        for side in (-1.0, 1.0):
+            w_prev, c_prev, rd_prev, end = np.asarray(fit.w), 0.0, 0.0, None
+            for c in PROFILE_SE:
+                x = float(x_hat[j] + side * c * std[j])
+                z = v.to_unit(x)
+                if not 1e-9 < z < 1 - 1e-9:
+                    break  # beyond the box: the profile ends there
+                wj = float(_logit(z))
+                a = eqx.tree_at(lambda a: (a.pinned, a.w_pinned), arrays,
+                                (jnp.arange(len(names)) == j, jnp.zeros(len(names)).at[j].set(wj)))
+                f = jax.device_get(solve(jnp.asarray(w_prev).at[j].set(wj), a, spec))
+                r = np.asarray(f.r)
+                if np.any(r == FAILED_RESIDUAL):
+                    break  # a solve failed there: no profile beyond
+                D = float(r @ r) - r2_hat
+                rows.append((side * c, x, D))
+                rd = math.sqrt(max(D, 0.0))
+                if end is None and rd >= Z_95:
+                    c_end = c_prev + (Z_95 - rd_prev) * (c - c_prev) / (rd - rd_prev)
+                    end = float(x_hat[j] + side * c_end * std[j])
+                w_prev, c_prev, rd_prev = np.asarray(f.w), c, rd
+                if end is not None:
+                    break
+            ends.append(end)
+        rows.sort()
+        quad = [float(x_hat[j] - Z_95 * std[j]), float(x_hat[j] + Z_95 * std[j])]
+        agrees = all(e is not None for e in ends) and all(
+            abs(abs(e - x_hat[j]) / std[j] - Z_95) <= PROFILE_AGREE * Z_95 for e in ends)
+        out[names[j]] = {"values": [x for _, x, _ in rows], "se_units": [c for c, _, _ in rows],
+                         "deviance": [d for _, _, d in rows], "ci95": ends, "quadratic_ci95": quad,
+                         "agrees": bool(agrees), "lower_cost": bool(min(d for _, _, d in rows) < -1e-6 * max(r2_hat, 1.0))}
+    return out
+
+
 def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
     """Fit, estimate the noise (if asked), and analyse the optimum. **Returns** a `CalibrationRun`."""
     log = log or (lambda *a: None)
@@ -221,6 +279,11 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
     targets = {e.name: {k: {"value": v, "std": sd, "model": float(mv[i, spec.metrics.index(k)]),
                             "residual": (float(mv[i, spec.metrics.index(k)]) - v) / sd}
                         for k, (v, sd) in e.targets.items()} for i, e in enumerate(cal.experiments) if e.targets}
+    profile = None
+    if cfg.profile:
+        which = [j for j, n in enumerate(names) if ok_j[j]]
+        log(f"profile likelihood: {len(which)} parameter(s), up to {2 * len(PROFILE_SE)} refits each …")
+        profile = profile_likelihood(cal, spec, arrays, fit, std, which)
     n_res = int(np.sum(np.asarray(arrays.w) > 0) + np.sum(np.asarray(arrays.tw) > 0) + np.sum(np.asarray(arrays.pw) > 0))
     failed = bool(np.any(np.asarray(fit.r) == FAILED_RESIDUAL))
     units = {n: v.unit for n, v in zip(names, cal.params)}
@@ -253,6 +316,7 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
         timing={"total_s": time.perf_counter() - t_start},
         source=cal.source, config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         trajectories=trajectories, data=[{"t": e.t, **e.data} for e in cal.experiments], calibration=cal,
+        profile=profile,
     )
 
 

@@ -31,6 +31,9 @@ def add_parser(sub):
     )
     p.add_argument("--config", required=True, metavar="CAL.toml", help="calibration file (TOML): scenario tables + [calibrate]")
     p.add_argument("--n-starts", type=_int_at_least(1), default=None, metavar="N", help="starts (overrides calibrate.n_starts)")
+    p.add_argument("--profile", action="store_true", default=None,
+                   help="also the profile likelihood of each identifiable parameter (refits with it held at ±1, 2, 3 "
+                   "standard errors): says whether its quadratic 95 %% interval is trustworthy (calibrate.profile)")
     add_out(p, "calibrate")
     return p
 
@@ -54,6 +57,13 @@ def report(run) -> str:
                  + f" (threshold {run.identifiability_threshold:g})")
     for c in run.not_identifiable:
         lines.append(f"NOT IDENTIFIABLE: {c['text']}")
+    for n, pr in (run.profile or {}).items():
+        lo, hi = pr["ci95"]
+        f = lambda e, side: f"{e:.6g}" if e is not None else f"beyond {pr['values'][0 if side < 0 else -1]:.6g}"
+        lines.append(f"profile {n}: 95 % interval [{f(lo, -1)}, {f(hi, 1)}] {run.units[n]} vs quadratic "
+                     f"[{pr['quadratic_ci95'][0]:.6g}, {pr['quadratic_ci95'][1]:.6g}]: "
+                     + ("the quadratic interval holds" if pr["agrees"] else "the quadratic interval is NOT trustworthy")
+                     + ("; a lower cost was found on the profile: the fit is not at its optimum" if pr["lower_cost"] else ""))
     for s, v in run.residual_rms.items():
         lines.append(f"residual RMS {s}: {v:.4g} (noise σ {run.noise['sigma'].get(s, float('nan')):.4g}, {run.noise['mode']})")
     for e, per in run.targets.items():
@@ -67,7 +77,7 @@ def run(args) -> int:
     from .._calibrate import read_calibration, run_calibration
     from .._calibrate.outputs import write_outputs
 
-    cal = read_calibration(args.config, n_starts=args.n_starts)
+    cal = read_calibration(args.config, n_starts=args.n_starts, profile=args.profile)
     out = out_dir(args, "calibrate")
     result = run_calibration(cal, log=lambda msg: print(msg, file=sys.stderr))
     paths = write_outputs(result, out, source=args.config)
