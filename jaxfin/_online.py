@@ -283,7 +283,11 @@ def _peak_between_nodes(cl: ClosedLoop, step, u_nodes):
     """max |u| inside the step between the nodes: two steps of successive parabolic
     interpolation of |u(s)| from the best interior node and its neighbours, each vertex
     evaluated exactly (the controller on the dense state). The nodes alone sample |u| every
-    ~h/4 and miss a sharp peak by ~|u''|(h/4)²/8 (issue: 1.3 V at a 34-µs peak)."""
+    ~h/4 and miss a sharp peak by ~|u''|(h/4)²/8 (issue: 1.3 V at a 34-µs peak). A vertex that
+    is not new (not concave: the vertex is x1) is not evaluated again: its value is f1 (the
+    re-evaluation of the collapsed bracket x1 = x2 was mis-compiled by XLA:CPU's fusion
+    emitters in multi-lane programs, 0.2 % above the solution's peak:
+    tests/test_peaks.py::test_peak_voltage_of_a_sample_does_not_depend_on_its_batch)."""
     a = jnp.abs(jnp.stack(u_nodes))
     s_n = jnp.asarray(_NODES, dtype=a.dtype)
     j = jnp.clip(jnp.argmax(a), 1, 3)
@@ -299,7 +303,8 @@ def _peak_between_nodes(cl: ClosedLoop, step, u_nodes):
         xv = jnp.clip(x1 - 0.5 * num / jnp.where(den != 0.0, den, 1.0), x0, x2)
         xv = jnp.where(concave, xv, x1)
         t_v = jnp.minimum(step.t0 + xv * h, step.t1_left)
-        fv = jnp.abs(cl.signals(t_v, step.at(xv)).u)
+        # Not concave: the vertex is x1 itself, whose value is known (f1).
+        fv = jnp.where(concave, jnp.abs(cl.signals(t_v, step.at(xv)).u), f1)
         best = jnp.maximum(best, fv)
         # Keep the bracket around the better of (x1, xv).
         left = xv < x1

@@ -13,7 +13,9 @@ One short horizon (T = 5 ms: the spike and the first swing) keeps the compilatio
 
 import json
 import math
+from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +25,7 @@ from scipy.optimize import minimize_scalar
 
 import jaxfin
 from jaxfin._cli import main
+from jaxfin._online import no_derivatives, simulate_metrics
 from jaxfin._runs import run_case
 from jaxfin._tune import Constants, TuneConfig
 from jaxfin._tune.config import with_tuning_options
@@ -140,3 +143,29 @@ def test_peak_voltage_meets_the_standard_at_the_default_tolerances(tmp_path):
                                 0.002, rtol=1e-10, atol=1e-13)["peak_voltage"]
     assert 1300.0 < ref < 1340.0, ref  # the spike, not the end of the horizon
     assert abs(got - ref) <= 1e-5 * ref + 1e-3, (got, ref)
+
+
+def test_peak_voltage_of_a_sample_does_not_depend_on_its_batch():
+    """Two samples of the sweep's ensemble (examples/sweep_paper.toml's, 50 ms), solved alone
+    (a batch of one) and together (two lanes): the peak |u| must be the same, and must equal
+    the maximum of |u| on a 1-µs grid of the same solution to its sampling error. XLA:CPU's
+    fusion emitters (jax 0.10.2) once mis-evaluated the peak's refinement step in the
+    two-lane program where the parabola's bracket had collapsed (x₁ = x₂), reporting 76.09
+    and 74.88 V where the solution peaks at 75.99 and 74.72 V; the refinement now never
+    re-evaluates a point whose value it has (`_online._peak_between_nodes`)."""
+    import dataclasses
+
+    base = jaxfin.load_scenario(str(Path(__file__).resolve().parents[1] / "examples" / "sweep_paper.toml"))
+    base = dataclasses.replace(base, options=dataclasses.replace(base.options, T=0.05, n_save=50_001))
+    draws = [{"E_b": 68530503002.5906, "p_a": 0.028477075882762132, "zeta": 0.004640134317298896},
+             {"E_b": 72742278327.27643, "p_a": 0.022380356327097714, "zeta": 0.006778206668948098}]
+    scs = [jaxfin.apply_parameters(base, {k: jnp.asarray(v) for k, v in d.items()}) for d in draws]
+    both = jax.tree.map(lambda *xs: jnp.stack(xs) if eqx.is_array(xs[0]) else xs[0], *scs)
+    metrics = lambda s: simulate_metrics(no_derivatives(s), 2).metrics.peak_voltage
+    together = np.asarray(jax.jit(jax.vmap(metrics))(both))
+    alone = np.array([float(jax.jit(metrics)(s)) for s in scs])
+    np.testing.assert_allclose(together, alone, rtol=1e-9)
+    for s, p in zip(scs, alone):
+        u = np.abs(np.asarray(jaxfin.simulate(no_derivatives(s)).u))
+        # The accuracy standard for u (1e-5·max|u| + 1e-3 V); the 1-µs grid's own sampling error is ~1e-7 V.
+        assert abs(p - u.max()) <= 1e-5 * p + 1e-3, (p, u.max())
