@@ -35,7 +35,7 @@ from ._metrics import Metrics
 from ._scenario import Scenario
 from ._solver import AbstractObserver
 from ._solver.base import Outcome
-from ._solver.loop import SaveGrid
+from ._solver.loop import UNROLL, SaveGrid
 from ._solver.rodas4 import _msum
 from ._solver.rosenbrock import points_per_step
 
@@ -175,9 +175,11 @@ class MetricsObserver(AbstractObserver):
 
     def update(self, cl, st: MetricsState, step, accept):
         h = step.t1 - step.t0
-        nodes = [st.first]
-        for s in _NODES[1:-1]:
-            nodes.append(_node(cl, self._frac_scale, step.t0 + s * h, step.at(s)))
+        # The three interior nodes in one batched evaluation (one copy of the controller in
+        # the compiled step instead of three).
+        inner = jax.vmap(lambda s: _node(cl, self._frac_scale, step.t0 + s * h, step.at(s)))(
+            jnp.asarray(_NODES[1:-1], dtype=step.y0.dtype))
+        nodes = [st.first] + [jax.tree.map(lambda x: x[i], inner) for i in range(3)]
         last = _node(cl, self._frac_scale, step.t1_left, step.y1)
         nodes.append(last)
         # After a breakpoint the next step starts from the inputs' right value.
@@ -242,16 +244,22 @@ class MetricsObserver(AbstractObserver):
         # The coarse grid: θ exactly (cubic), u by the quartic through the node values.
         n = self.ts.shape[0]
         k0 = jnp.searchsorted(self.ts, step.t0, side="right")
-        theta_c, u_c = st.theta_c, st.u_c
-        for j in range(self.per_step):
+        def write(j, bufs):
+            theta_c, u_c = bufs
             k = k0 + j
             kc = jnp.minimum(k, n - 1)
             inside = (k < n) & (self.ts[kc] <= step.t1) & accept
             s = jnp.clip((self.ts[kc] - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
             u_s = sum(_lagrange(i, s) * nd.u for i, nd in enumerate(nodes))
-            theta_c = eqxi.buffer_at_set(theta_c, kc, theta(s), pred=inside)
-            u_c = eqxi.buffer_at_set(u_c, kc, u_s, pred=inside)
-        return eqx.tree_at(lambda m: (m.theta_c, m.u_c), new, (theta_c, u_c))
+            return eqxi.buffer_at_set(theta_c, kc, theta(s), pred=inside), eqxi.buffer_at_set(u_c, kc, u_s, pred=inside)
+
+        bufs = (st.theta_c, st.u_c)
+        if self.per_step <= UNROLL:  # a few points per step: unrolled; more: one loop (a smaller program)
+            for j in range(self.per_step):
+                bufs = write(j, bufs)
+        else:
+            bufs = jax.lax.fori_loop(0, self.per_step, write, bufs)
+        return eqx.tree_at(lambda m: (m.theta_c, m.u_c), new, bufs)
 
     def metrics(self, st: MetricsState, theta_final, done) -> Metrics:
         """The `Metrics` at the end of the run; a failed solve (`done` False) has none: NaN

@@ -370,4 +370,4 @@ class SaveGrid(AbstractObserver):
         return lax.fori_loop(0, self.per_step, write, ys)
 
 
-UNROLL = 32  # save points per step written unrolled; more: a fori_loop (fine grids)
+UNROLL = 4  # save points per step written unrolled; more: a fori_loop (a smaller program: compile time)
