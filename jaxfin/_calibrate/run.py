@@ -22,7 +22,6 @@ from .sobol import sobol
 Z_95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable direction, in its standard errors
 COMBINATION_MIN = 0.1  # a parameter takes part in a direction where |v_j| ≥ this (unit vector)
-CHI2_1_95 = 3.841458820694124  # the 95 % quantile of χ² with 1 degree of freedom (= Z_95²)
 PROFILE_SE = (1.0, 2.0, 3.0)  # the profile's grid on each side of x̂, in standard errors
 PROFILE_AGREE = 0.2  # the quadratic interval is trusted where each profile end lies within 20 % of it
 _COMPILED: set = set()
