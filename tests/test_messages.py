@@ -51,6 +51,36 @@ def test_flag_errors_name_the_subcommands_help(argv, command, capsys):
     assert err.startswith(f"jaxfin {command}: error: ") and err.rstrip().endswith(f"(see jaxfin {command} --help)")
 
 
+@pytest.mark.parametrize("typo, meant", [("simulat", "simulate"), ("worstcase", "worst-case"), ("calibarte", "calibrate")])
+def test_a_mistyped_command_gets_a_did_you_mean(typo, meant, capsys):
+    rc, out, err = run([typo], capsys)
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"jaxfin: error: unknown command '{typo}': did you mean '{meant}'? (choose from reproduce, ")
+    # Nothing close: no guess, the valid commands only.
+    rc, _, err = run(["xyzzy"], capsys)
+    assert rc == 2 and "did you mean" not in err and "unknown command 'xyzzy' (choose from" in err
+    # A mistyped choice of a flag gets the same help, with the flag named.
+    rc, _, err = run(["sweep", "--table", "cvs"], capsys)
+    assert rc == 2 and "argument --table: invalid choice: 'cvs': did you mean 'csv'?" in err
+
+
+def test_help_defaults_and_percent_signs(capsys):
+    """`sweep --batch-size` states the engine's defaults (not a literal copy); no help text
+    shows a doubled `%%` (argparse formats help strings but prints descriptions as written)."""
+    from jaxfin._sweep import BATCH_SIZE_BY_PLATFORM
+
+    rc, out, _ = run(["sweep", "--help"], capsys)
+    text = " ".join(out.split())
+    assert rc == 0 and f"(default {BATCH_SIZE_BY_PLATFORM['cpu']} on CPU, {BATCH_SIZE_BY_PLATFORM['gpu']} on GPU/TPU;" in text
+    assert BATCH_SIZE_BY_PLATFORM["cpu"] == 256  # the engine's CPU default the docs quote
+    for command in ("reproduce", "simulate", "modal", "tune", "codesign", "calibrate", "sweep", "compare",
+                    "sensitivity", "worst-case"):
+        rc, out, _ = run([command, "--help"], capsys)
+        assert rc == 0 and "%%" not in out, command
+    rc, out, _ = run(["calibrate", "--help"], capsys)
+    assert "95 % intervals" in " ".join(out.split())
+
+
 def test_sensitivity_help_shows_percent_and_whole_metric_names(capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "70")  # argparse wraps at the terminal width
     rc, out, _ = run(["sensitivity", "--help"], capsys)

@@ -9,8 +9,10 @@ finished chunks are kept: rerun every process with --resume).
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
+import re
 import signal
 import sys
 
@@ -26,7 +28,17 @@ class _OneLineParser(argparse.ArgumentParser):
     """Bad flags (`--n-samples 0`) exit 2 with one line, like every other input error."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+        message = " ".join(message.split())
+        # A mistyped choice (`jaxfin simulat`, `--table cvs`): name the closest valid one. The
+        # pattern reads argparse's wording with and without quotes around the choices (3.11-3.14).
+        bad = re.search(r"invalid choice: '?([^' ]*)'? \(choose from (.*)\)$", message)
+        if bad:
+            choices = [c.strip(" '") for c in bad.group(2).split(",")]
+            close = difflib.get_close_matches(bad.group(1), choices, n=1, cutoff=0.6)
+            head = (f"unknown command '{bad.group(1)}'" if message.startswith("argument COMMAND:")
+                    else message[: bad.start()] + f"invalid choice: '{bad.group(1)}'")
+            message = head + (f": did you mean '{close[0]}'?" if close else "") + f" (choose from {', '.join(choices)})"
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
     def parse_args(self, args=None, namespace=None):
         # Unrecognized flags are found by the top-level parser after the subcommand's parser

@@ -23,7 +23,7 @@ def add_parser(sub):
         "bounded coordinates, with forward-mode Jacobians through the closed loop (the model read from the dense "
         "output at the measurement times); n_starts starts (the initial values, then Sobol points of the box), the "
         "best kept; [calibrate] noise = { theta = ..., u = ... } (a std per signal) or \"estimate\". Reports the "
-        "Gauss-Newton covariance, standard errors, 95 %% intervals, correlations, the singular values of the "
+        "Gauss-Newton covariance, standard errors, 95 % intervals, correlations, the singular values of the "
         "scaled Jacobian and the parameter combinations that the data cannot identify (their intervals are not "
         "given). Writes calibrate.json, calibrate.png and posterior.toml (the scenario at the estimate with the "
         "fitted correlated normal as [uncertain]: jaxfin sweep --config DIR/posterior.toml). Exits 1 when the fit "

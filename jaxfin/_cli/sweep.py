@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from .._sweep.engine import BATCH_SIZE_BY_PLATFORM
 from ._common import (
     DEFAULT_STUDY,
     add_config,
@@ -53,7 +54,7 @@ def add_parser(sub):
     p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="C",
                    help="samples per checkpointed chunk (default 256; on --resume, the manifest's)")
     p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
-                   help="samples vmapped together per device (default 64; part of the sweep's identity; on --resume, "
+                   help=f"samples vmapped together per device (default {BATCH_SIZE_BY_PLATFORM['cpu']} on CPU, {BATCH_SIZE_BY_PLATFORM['gpu']} on GPU/TPU; part of the sweep's identity; on --resume, "
                    "the manifest's)")
     p.add_argument("--n-traj", type=_positive_int, default=None, metavar="K",
                    help="points of the coarse θ(t), u(t) grid kept per sample (default 101; on --resume, the manifest's)")
