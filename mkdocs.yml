@@ -1,7 +1,13 @@
 site_name: jaxfin
+# The documentation site (mkdocs + mkdocs-material + mkdocstrings, the `docs` extra). The test suite
+# builds it with `mkdocs build --strict` (tests/test_docs.py); `mkdocs serve` shows it locally.
 site_description: Differentiable JAX simulator of a piezoelectric smart projectile fin under CGT model reference adaptive control
 docs_dir: docs
 strict: true
+# Broken links and anchors fail the strict build.
+validation:
+  links:
+    anchors: warn
 theme:
   name: material
   features:
@@ -13,6 +19,7 @@ theme:
       primary: indigo
 markdown_extensions:
   - admonition
+  - attr_list
   - tables
   - toc:
       permalink: true
@@ -35,4 +42,29 @@ plugins:
             show_signature_annotations: true
             separate_signature: true
 nav:
-  - api.md
+  - Home: index.md
+  - Quickstart: quickstart.md
+  - Using jaxfin:
+      - Commands and outputs: commands.md
+      - "Single runs: simulate, reproduce, compare": simulate.md
+      - "Frequency domain: modal": frequency.md
+      - Monte Carlo sweeps: sweep.md
+      - Sensitivity and worst case: sensitivity.md
+      - Tuning: tune.md
+      - Co-design: codesign-study.md
+      - Calibration: calibrate.md
+      - Cluster runs: cluster.md
+      - Gallery: gallery.md
+  - Reference:
+      - File formats: formats.md
+      - Parameters: parameters.md
+      - API: api.md
+      - Reliability and exit codes: reliability.md
+      - Co-design method: codesign.md
+      - Calibration method: calibration.md
+  - How it works:
+      - The model: model.md
+      - Solvers and accuracy: solvers.md
+      - Gradients: gradients.md
+      - Architecture: architecture.md
+      - Validation: validation.md
