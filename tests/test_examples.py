@@ -1,5 +1,6 @@
-"""The gallery and the README run: every example file's first-line command, every Python
-snippet of the README and every `jaxfin …` command the README quotes.
+"""The gallery and the documentation run: every example file's first-line command, and every
+Python snippet and every `jaxfin …` command that the README or a page of the documentation
+site (docs/*.md) quotes.
 
 Everything runs in-process through `jaxfin._cli.main`. The single-run commands (simulate,
 compare, reproduce) run at their **full length** (the file's T: a gallery example that fails
@@ -36,6 +37,9 @@ from scripts import make_bench_data
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 README = (ROOT / "README.md").read_text()
+# The README and the site's pages: every command and snippet they show runs here.
+DOC_FILES = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
+DOCS = {p.relative_to(ROOT).as_posix(): p.read_text() for p in DOC_FILES}
 # Flags appended to each command (argparse: the last value wins), per subcommand; the
 # single-run commands run as written (full length).
 SHORT = {
@@ -250,8 +254,9 @@ def test_example_runs(path, tmp_path, capsys):
 
 
 def test_gallery_table_lists_every_example():
+    gallery = DOCS["docs/gallery.md"]
     for p in EXAMPLES:
-        assert f"examples/{p.name}" in README, f"README gallery does not list {p.name}"
+        assert f"`examples/{p.name}` |" in gallery, f"docs/gallery.md does not list {p.name}"
 
 
 # ---------------------------------------------------------------------------------------
@@ -259,7 +264,9 @@ def test_gallery_table_lists_every_example():
 
 
 def python_snippets() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    """The Python blocks of the README and the docs, each once (the tour is on two pages)."""
+    found = [s for text in DOCS.values() for s in re.findall(r"```python\n(.*?)```", text, flags=re.S)]
+    return list(dict.fromkeys(found))
 
 
 # Short forms of the README's Python snippets: (what the README says, what the test runs).
@@ -296,15 +303,16 @@ def test_readme_python_snippet_runs(i, capsys):
     s = SNIPPETS[i]
     for old, new in README_SHORT:
         s = s.replace(old, new)
-    exec(compile(s, "README.md", "exec"), {"__name__": "readme_snippet"})  # a fresh namespace
+    where = next(name for name, text in DOCS.items() if SNIPPETS[i] in text)
+    exec(compile(s, where, "exec"), {"__name__": "readme_snippet"})  # a fresh namespace
 
 
 def readme_commands() -> list[str]:
-    """Every `jaxfin …` command of the README: the lines of its shell blocks, and the inline
-    code spans that carry a flag; synopses with placeholders ([…], DIR, FILE, COMMAND) are
-    left out."""
+    """Every `jaxfin …` command of the README and the docs: the lines of their shell blocks,
+    and the inline code spans that carry a flag; synopses with placeholders ([…], DIR, FILE,
+    COMMAND) are left out."""
     cmds, fence = [], None
-    for line in README.splitlines():
+    for line in "\n".join(DOCS.values()).splitlines():
         if line.startswith("```"):
             fence = line[3:].strip() if fence is None else None
             continue
@@ -316,9 +324,13 @@ def readme_commands() -> list[str]:
             for part in line.split("#")[0].split("&&"):
                 if part.strip().startswith("jaxfin "):
                     cmds.append(part.strip())
-    cmds += [c for c in re.findall(r"`(jaxfin [^`]*)`", README) if "--" in c]
-    placeholder = re.compile(r"\[|…|\bDIR\b|FILE|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
-    return sorted({c for c in cmds if not placeholder.search(c)})
+    cmds += [c for text in DOCS.values() for c in re.findall(r"`(jaxfin [^`]*)`", text) if "--" in c]
+    placeholder = re.compile(r"\[|…|\bDIR\b|FILE|\bF\b|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
+    return sorted({c for c in cmds if not placeholder.search(c) and c not in FLAG_NAMES})
+
+
+# Inline spans that name a flag in prose rather than quote a command (its runs are examples).
+FLAG_NAMES = {"jaxfin codesign --pareto"}  # docs/codesign.md; examples/codesign_pareto.toml runs it
 
 
 def without_out(argv: list[str]) -> tuple[str, ...]:

@@ -363,7 +363,7 @@ def test_modal_json_reports_hz_and_spr_terms(paper, tmp_path, capsys):
     # Issue 28 item 21: written consistently (the margin, its dB value and its crossover all
     # null) and documented where the README states the JSON rule.
     assert written["loop"]["gain_margin_db"] is None and written["loop"]["phase_crossover_rad_s"] is None
-    readme = " ".join((ROOT / "README.md").read_text().split())
+    readme = " ".join((ROOT / "docs" / "commands.md").read_text().split())  # the site's "Files and JSON"
     assert "*infinite* for a stability margin with no crossover (`gain_margin`, `gain_margin_db`" in readme
     assert 90.0 < written["loop"]["phase_margin_deg"] < 91.0
     ss = np.load(out / "state_space.npz")

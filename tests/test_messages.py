@@ -242,9 +242,10 @@ def test_T_redraws_the_noise_for_the_new_horizon():
 
 
 def test_readme_and_examples_write_under_jaxfin_out():
-    """Every output folder the README or an example suggests is under jaxfin-out/ (ignored by
-    git), so following them leaves no untracked files (a cluster's /shared/... aside)."""
-    texts = [(ROOT / "README.md").read_text()] + [p.read_text() for p in (ROOT / "examples").glob("*.toml")]
+    """Every output folder the README, a docs page or an example suggests is under jaxfin-out/
+    (ignored by git), so following them leaves no untracked files (a cluster's /shared/... aside)."""
+    docs = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
+    texts = [p.read_text() for p in docs] + [p.read_text() for p in (ROOT / "examples").glob("*.toml")]
     outs = [m for t in texts for m in re.findall(r"--out[ =](\S+)", t) + re.findall(r"\bout=\"([^\"]+)\"", t)]
     outs = [o.strip("`]") for o in outs if o.strip("`]") not in ("DIR", "dir")]  # ([--out DIR]: a synopsis)
     assert len(outs) >= 20
