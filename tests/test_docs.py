@@ -53,6 +53,10 @@ def test_readme_opens_with_the_two_commands_and_stays_short():
 
 
 def test_the_site_builds_strictly(tmp_path):
+    # Offline: mkdocstrings reads the package from the tree (griffe, no import of remote
+    # inventories), and no plugin that fetches anything is configured.
+    config = (ROOT / "mkdocs.yml").read_text()
+    assert "inventories" not in config and "import:" not in config and "paths: [.]" in config
     # Not skipped when mkdocs is missing: the test extra installs the docs extra, and a suite
     # that silently skips the build proves nothing.
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
