@@ -49,7 +49,8 @@ nav:
       - "Single runs: simulate, reproduce, compare": simulate.md
       - "Frequency domain: modal": frequency.md
       - Monte Carlo sweeps: sweep.md
-      - Sensitivity and worst case: sensitivity.md
+      - Sensitivity: sensitivity.md
+      - Worst case: worst-case.md
       - Tuning: tune.md
       - Co-design: codesign-study.md
       - Calibration: calibrate.md

@@ -283,7 +283,8 @@ README_SHORT = [
 SNIPPETS = python_snippets()
 # The snippets that run ensembles (sweep; sensitivity and worst case) share the gallery's
 # compiled ensemble programs; the others share the single-run ones.
-SNIPPET_GROUPS = ["ensemble" if ("jaxfin.sweep(" in s or "jaxfin.sensitivity(" in s) else "single" for s in SNIPPETS]
+SNIPPET_GROUPS = ["ensemble" if any(f"jaxfin.{f}(" in s for f in ("sweep", "sensitivity", "worst_case")) else "single"
+                  for s in SNIPPETS]
 
 
 def test_readme_short_forms_still_match():
