@@ -180,7 +180,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
         cert, base = data["certificate"], data["baseline"]
         assert cert["certified"] is True and base["budget"]["baseline"] == base["budget"]["optimizer"]
         if "--config" in argv and Path(argv[argv.index("--config") + 1]).name in CODESIGN_ANSWERS:
-            # The README's claims, from the run: the paper's design is a feasible competitor
+            # The docs' claims, from the run: the paper's design is a feasible competitor
             # (under the tight run too), the co-design beats it, the random search does not.
             assert cert["initial"]["feasible"] and data["constraints_initial"]["field"]["satisfied"]
             assert cert["beats_initial"] and data["objective"]["final_val"] < data["objective"]["initial_val"]
@@ -191,7 +191,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
         assert r.kind == "calibrate" and list(df["param"]) == list(data["estimate"]) and data["converged"]
         assert (out / "posterior.toml").exists() and (out / "calibrate.png").exists()
         name = Path(argv[argv.index("--config") + 1]).name
-        if name in CALIBRATE_ANSWERS:  # the README's claims, from the run
+        if name in CALIBRATE_ANSWERS:  # the docs' claims, from the run
             CALIBRATE_ANSWERS[name](data)
     elif command in ("sensitivity", "worst-case"):
         name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
@@ -208,7 +208,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
 
 
 def _bench_answer(d):
-    """README "Calibration": the generating parameters (scripts/make_bench_data.py) lie inside
+    """docs/calibrate.md, "The bench example": the generating parameters (scripts/make_bench_data.py) lie inside
     the 95 % intervals; the two densities are the one non-identifiable combination."""
     truth = {k.split(".")[-1]: v for k, v in make_bench_data.TRUTH.items()}
     for k in ("d31", "J_f", "E_b"):
@@ -219,7 +219,7 @@ def _bench_answer(d):
 
 
 def _paper_voltage_answer(d):
-    """README "Calibration": d31 about 39 % below the paper's 1.8e-10 m/V matches the two
+    """docs/calibrate.md, "What would reproduce the paper's voltages?": d31 about 39 % below the paper's 1.8e-10 m/V matches the two
     voltages' mean, but not their asymmetry: both model voltages sit about 2.5 std from their
     targets, less than 20 V apart (the paper's differ by 250 V)."""
     m = {e: v["final_voltage"]["model"] for e, v in d["targets"].items()}
@@ -230,7 +230,7 @@ def _paper_voltage_answer(d):
 
 CALIBRATE_ANSWERS = {"calibrate_bench.toml": _bench_answer, "calibrate_paper_voltages.toml": _paper_voltage_answer}
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case", "codesign")
-# The README's co-design answer ("Co-design: the best fin at 1 and 2 kV/mm").
+# The co-design answer of docs/codesign-study.md ("The best fin at 1 and 2 kV/mm").
 CODESIGN_ANSWERS = ("codesign_1kv.toml", "codesign_2kv.toml")
 
 
@@ -269,7 +269,7 @@ def python_snippets() -> list[str]:
     return list(dict.fromkeys(found))
 
 
-# Short forms of the README's Python snippets: (what the README says, what the test runs).
+# Short forms of the Python snippets of the README and the docs: (what the README says, what the test runs).
 README_SHORT = [
     # the short form of the sweep example (test_example_runs): the same compiled batch
     ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
@@ -290,7 +290,7 @@ SNIPPET_GROUPS = ["ensemble" if any(f"jaxfin.{f}(" in s for f in ("sweep", "sens
 def test_readme_short_forms_still_match():
     assert len(SNIPPETS) >= 2
     for old, new in README_SHORT:
-        assert any(old in s for s in SNIPPETS), f"README no longer contains {old!r}: update README_SHORT"
+        assert any(old in s for s in SNIPPETS), f"no README or docs snippet contains {old!r} any more: update README_SHORT"
 
 
 @pytest.mark.parametrize(
