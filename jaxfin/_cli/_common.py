@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._types import int_at_least
+
 # Every command writes to its own directory by default, jaxfin-out/COMMAND.
 OUT_ROOT = "jaxfin-out"
 
@@ -25,13 +27,11 @@ def add_config(p: argparse.ArgumentParser, *, required: bool = True, what: str =
 def add_study_sizes(p: argparse.ArgumentParser, table: str, *, samples: str, val: str, steps: str = "optimizer steps ≥ 1") -> None:
     """`--steps`, `--n-samples`, `--n-val`, `--seed` of a gradient study (`tune`, `codesign`),
     each overriding the key of the same name in its `[table]`."""
-    from .sweep import _int_at_least
-
-    p.add_argument("--steps", type=_int_at_least(1), default=None, metavar="K", help=f"{steps} (overrides {table}.steps)")
-    p.add_argument("--n-samples", type=_int_at_least(1), default=None, metavar="N",
+    p.add_argument("--steps", type=int_at_least(1), default=None, metavar="K", help=f"{steps} (overrides {table}.steps)")
+    p.add_argument("--n-samples", type=int_at_least(1), default=None, metavar="N",
                    help=f"{samples} (overrides {table}.n_samples)")
-    p.add_argument("--n-val", type=_int_at_least(1), default=None, metavar="N", help=f"{val} (overrides {table}.n_val)")
-    p.add_argument("--seed", type=_int_at_least(0), default=None, metavar="S", help=f"seed of the ensembles (overrides {table}.seed)")
+    p.add_argument("--n-val", type=int_at_least(1), default=None, metavar="N", help=f"{val} (overrides {table}.n_val)")
+    p.add_argument("--seed", type=int_at_least(0), default=None, metavar="S", help=f"seed of the ensembles (overrides {table}.seed)")
 
 
 def add_horizon(p: argparse.ArgumentParser) -> None:

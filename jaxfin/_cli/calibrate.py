@@ -8,7 +8,7 @@ import io
 import sys
 
 from ._common import add_out, out_dir, print_table
-from .sweep import _int_at_least
+from ._types import int_at_least
 
 
 def add_parser(sub):
@@ -30,7 +30,7 @@ def add_parser(sub):
         "did not converge or a solve failed. docs/calibration.md.",
     )
     p.add_argument("--config", required=True, metavar="CAL.toml", help="calibration file (TOML): scenario tables + [calibrate]")
-    p.add_argument("--n-starts", type=_int_at_least(1), default=None, metavar="N", help="starts (overrides calibrate.n_starts)")
+    p.add_argument("--n-starts", type=int_at_least(1), default=None, metavar="N", help="starts (overrides calibrate.n_starts)")
     p.add_argument("--profile", action="store_true", default=None,
                    help="also the profile likelihood of each identifiable parameter (refits with it held at ±1, 2, 3 "
                    "standard errors): says whether its quadratic 95 %% interval is trustworthy (calibrate.profile)")

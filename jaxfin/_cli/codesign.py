@@ -6,19 +6,7 @@ pareto.csv, pareto.png, point_K/codesign.json, point_K/design.toml."""
 from __future__ import annotations
 
 from ._common import OUT_ROOT, add_config, add_out, add_study_sizes, out_dir, print_table
-
-
-def _positive_seconds(text: str) -> float:
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--T = {text!r}: must be a number of seconds > 0") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"--T = {text!r}: must be finite and > 0 [s]")
-    return v
+from ._types import positive_seconds
 
 
 def add_parser(sub):
@@ -49,7 +37,7 @@ def add_parser(sub):
     add_config(p, required=False, what="scenario + [design] + [codesign] (+ [uncertain])")
     add_study_sizes(p, "codesign", samples="training samples", val="validation samples",
                     steps="the step cap ≥ 1; the run stops earlier once converged (codesign.xtol, ftol, patience)")
-    p.add_argument("--T", type=_positive_seconds, default=None, metavar="SECONDS",
+    p.add_argument("--T", type=positive_seconds, default=None, metavar="SECONDS",
                    help="the horizon of every closed-loop run (overrides codesign.T, else [simulation] T)")
     p.add_argument("--pareto", default=None, metavar="LIMIT=LOW:HIGH:N",
                    help="a Pareto study: re-solve at N limits linearly spaced in [LOW, HIGH] of one [codesign] limit "
@@ -77,7 +65,7 @@ def print_pareto(result) -> None:
     rows = [[f"{p.limit:.5g}", f"{p.objective['train']:.5g}", f"{p.objective['val']:.5g}",
              "yes" if p.feasible else "NO", ", ".join(p.limiting) or "none", *[f"{p.design[k]:.4g}" for k in keys]]
             for p in sorted(result.points, key=lambda p: p.limit)]
-    from .._codesign.config import OBJECTIVE_UNITS
+    from .._plot.labels import OBJECTIVE_UNITS
 
     u = OBJECTIVE_UNITS.get(o["name"]) or "-"
     print_table(rows, [f"{result.limit} [{result.unit}]", f"objective (train) [{u}]", f"objective (val) [{u}]", "feasible", "limiting",
@@ -92,7 +80,7 @@ def _q(v, unit: str, digits: int = 5) -> str:
 def report(run) -> str:
     """The summary `jaxfin codesign` prints, from a `jaxfin._codesign.CodesignRun`. Units: SI
     throughout (m, V, V/m, 1/s, the objective's own), next to every number."""
-    from .._codesign.config import OBJECTIVE_UNITS
+    from .._plot.labels import OBJECTIVE_UNITS
 
     o = run.objective
     u = OBJECTIVE_UNITS.get(o["name"], "")
@@ -147,7 +135,7 @@ def run(args) -> int:
         DEFAULT_THETA_CMD_DEG,
         Codesigner,
         codesign_config_from_dict,
-        parse_design,
+        parse_param_box,
         run_codesign,
     )
     from .. import _interrupt
@@ -170,7 +158,7 @@ def run(args) -> int:
         design, table = DEFAULT_DESIGN, DEFAULT_CODESIGN
     overrides = dict(steps=args.steps, n_samples=args.n_samples, n_val=args.n_val, seed=args.seed, T=args.T)
     cfg = codesign_config_from_dict(table, **overrides)
-    dvars = parse_design(design, sc)
+    dvars = parse_param_box(design, sc)
     pcfg = _pareto_config(args, extras)
     if pcfg is not None:
         return _run_pareto(args, sc, dvars, cfg, extras.get("uncertain"), pcfg)

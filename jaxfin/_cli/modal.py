@@ -4,6 +4,7 @@ plant in the frequency domain (`--bode`, `--shapes`, `--loop`, state-space files
 from __future__ import annotations
 
 from ._common import add_config, add_horizon, print_table, read_scenario_part
+from ._types import nonneg_int, positive_int
 
 DEFAULT_OUT = "jaxfin-out/modal"
 
@@ -17,30 +18,6 @@ def _gains(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"--nu {text!r} is invalid: give three numbers NU1,NU2,NU3") from None
     if len(v) != 3:
         raise argparse.ArgumentTypeError(f"--nu {text!r} is invalid: give three numbers NU1,NU2,NU3 (got {len(v)})")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is invalid: must be an integer >= 1")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is invalid: must be an integer >= 0")
     return v
 
 
@@ -60,10 +37,10 @@ def add_parser(sub):
                    "frequency_response.csv/.npz")
     p.add_argument("--shapes", action="store_true", help="write mode_shapes.png and mode_shapes.npz (from the FE eigenvectors)")
     p.add_argument("--mat", action="store_true", help="also write state_space.mat (MATLAB level-5 MAT-file)")
-    p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--n-samples", type=positive_int, default=None, metavar="N",
                    help="with --bode and a sweep file: bands over the first N samples of its [uncertain] table "
                    "(the samples `jaxfin sweep` draws with the same --seed)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="the sweep's seed for --n-samples (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, metavar="S", help="the sweep's seed for --n-samples (default 0)")
     p.add_argument("--loop", action="store_true",
                    help="gain and phase margins of the loop with the controller's gains frozen at the end of a run "
                    "(or at --nu); a linear diagnostic of a nonlinear adaptive loop")

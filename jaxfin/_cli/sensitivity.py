@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
-from .sweep import _int_at_least
+from ._types import int_at_least
 
 _DEFAULT = "mu_star,spr_margin,settling_time,peak_voltage,ise_theta"
 # argparse wraps help text at spaces only: the list is shown with ", " so no name is split.
@@ -23,12 +23,12 @@ def add_parser(sub):
         f"Without --config: {DEFAULT_STUDY}.",
     )
     add_config(p, required=False, what="sweep")
-    p.add_argument("--n-base", type=_int_at_least(2), default=256, metavar="N", help="base samples N (default 256)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--n-base", type=int_at_least(2), default=256, metavar="N", help="base samples N (default 256)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--metrics", default=_DEFAULT, metavar="M1,M2", help=f"comma-separated metrics (default: {_DEFAULT_SHOWN})")
-    p.add_argument("--n-boot", type=_int_at_least(10), default=1000, metavar="B", help="bootstrap resamples (default 1000)")
+    p.add_argument("--n-boot", type=int_at_least(10), default=1000, metavar="B", help="bootstrap resamples (default 1000)")
     p.add_argument("--no-dgsm", action="store_true", help="skip the gradient runs (no DGSM)")
-    p.add_argument("--batch-size", type=_int_at_least(1), default=8, metavar="B", help="points vmapped per device (default 8)")
+    p.add_argument("--batch-size", type=int_at_least(1), default=8, metavar="B", help="points vmapped per device (default 8)")
     add_horizon(p)
     add_out(p, "sensitivity")
     p.add_argument("--progress", choices=("auto", "always", "never"), default="auto", help="progress bars on stderr")
@@ -36,7 +36,8 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from .._sensitivity import TABLE_HEADER, check_metrics, sensitivity, table_rows
+    from .._sensitivity import TABLE_HEADER, sensitivity, table_rows
+    from .._study.inputs import check_metrics
 
     scenario, spec = load_study(args.config)  # validate before any tracing
     scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run

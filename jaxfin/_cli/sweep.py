@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
-
 from ._common import (
     DEFAULT_STUDY,
     add_config,
@@ -15,25 +13,7 @@ from ._common import (
     with_horizon,
     with_solver,
 )
-
-
-def _int_at_least(low: int):
-    """An argparse type: an integer ≥ `low`, with a one-line error naming the value."""
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{v} is invalid: must be an integer >= {low}")
-        return v
-
-    return parse
-
-
-_positive_int = _int_at_least(1)
-_nonneg_int = _int_at_least(0)
+from ._types import nonneg_int, positive_int
 
 
 def add_parser(sub):
@@ -47,15 +27,15 @@ def add_parser(sub):
         f"Without --config: {DEFAULT_STUDY}.",
     )
     add_config(p, required=False, what="sweep")
-    p.add_argument("--n-samples", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--n-samples", type=positive_int, default=None, metavar="N",
                    help="number of samples (required, except on --resume: the manifest's)")
-    p.add_argument("--seed", type=_nonneg_int, default=None, metavar="S", help="random seed (default 0; on --resume, the manifest's)")
-    p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="C",
+    p.add_argument("--seed", type=nonneg_int, default=None, metavar="S", help="random seed (default 0; on --resume, the manifest's)")
+    p.add_argument("--chunk-size", type=positive_int, default=None, metavar="C",
                    help="samples per checkpointed chunk (default 256; on --resume, the manifest's)")
-    p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
+    p.add_argument("--batch-size", type=positive_int, default=None, metavar="B",
                    help="samples vmapped together per device (default 64; part of the sweep's identity; on --resume, "
                    "the manifest's)")
-    p.add_argument("--n-traj", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--n-traj", type=positive_int, default=None, metavar="K",
                    help="points of the coarse θ(t), u(t) grid kept per sample (default 101; on --resume, the manifest's)")
     p.add_argument("--out", default="jaxfin-out/sweep", metavar="DIR", help="output directory (default: jaxfin-out/sweep)")
     g = p.add_mutually_exclusive_group()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
 from .._params import UNCERTAIN
-from .sweep import _int_at_least
+from ._types import int_at_least
 
 
 def add_parser(sub):
@@ -24,10 +24,10 @@ def add_parser(sub):
     g = p.add_mutually_exclusive_group()
     g.add_argument("--minimize", action="store_true", help="find the smallest value")
     g.add_argument("--maximize", action="store_true", help="find the largest value")
-    p.add_argument("--starts", type=_int_at_least(1), default=8, metavar="K", help="starting points (default 8)")
-    p.add_argument("--steps", type=_int_at_least(0), default=30, metavar="S", help="ascent steps (default 30)")
+    p.add_argument("--starts", type=int_at_least(1), default=8, metavar="K", help="starting points (default 8)")
+    p.add_argument("--steps", type=int_at_least(0), default=30, metavar="S", help="ascent steps (default 30)")
     p.add_argument("--learning-rate", type=float, default=0.05, metavar="LR", help="Adam step in box units (default 0.05)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S", help="random seed (default 0)")
     add_horizon(p)
     add_out(p, "worst-case")
     return p
@@ -71,8 +71,9 @@ def search_report(r, starts: int, unit: str) -> list[str]:
 
 def run(args) -> int:
     from .._metrics import METRIC_UNITS
-    from .._sensitivity import check_metrics
-    from .._worst_case import uncertainty_box, worst_case
+    from .._study.box import uncertainty_box
+    from .._study.inputs import check_metrics
+    from .._worst_case import worst_case
 
     scenario, spec = load_study(args.config)  # validate before any tracing
     scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run
