@@ -2,7 +2,7 @@
 
 The estimators are pure functions of model outputs, so they are tested on analytic models
 (Ishigami, linear) without any ODE; `sensitivity` applies them to the fin through the
-ensemble runner (`_ensemble.run_points`) and `_sweep.evaluate_params`.
+ensemble runner (`_study.points.run_points`) and `_study.evaluate.evaluate_params`.
 
 **Sampling** (Saltelli 2002/2010). Two independent N × d matrices A, B of uniform variates
 are mapped through each input's inverse CDF (`Distribution.icdf`); AB⁽ⁱ⁾ is A with column i
@@ -36,14 +36,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._distributions import Distribution, UncertainSpec, parse_uncertain
-from ._ensemble import run_points
+from ._distributions import Distribution, UncertainSpec
 from ._io import ensure_writable_dir, write_figure, write_json
 from ._plot.studies import sensitivity_figure
-from ._metrics import SCALAR_METRICS
 from ._scenario import Scenario
-from ._sweep import SPR_VIOLATED, STATUS, _config_hash, evaluate_params, load_sweep_config
-from ._validate import check_int, did_you_mean, warn
+from ._study.gradients import FinValues, fin_gradients
+from ._study.inputs import DEFAULT_METRICS, METRIC_NAMES, check_metrics, load_study, run_key
+from ._study.points import run_points
+from ._study.status import STATUS
+from ._validate import check_int, warn
 
 LEVEL = 0.95
 
@@ -156,85 +157,6 @@ def analyze(f: Callable, dists: Sequence[Distribution], *, n_base: int, seed: in
 # The fin.
 
 
-def metric_value(r: dict, name: str):
-    """Metric `name` of an `evaluate_params` result (NaN unless the run finished)."""
-    if name in r["metrics"]:
-        return r["metrics"][name]
-    return jnp.where(r["status"] <= SPR_VIOLATED, r[name], jnp.nan)
-
-
-class FinValues(eqx.Module):
-    """Per-point function: the chosen metrics and the status (for `run_points`)."""
-
-    metrics: tuple[str, ...] = eqx.field(static=True)
-
-    def __call__(self, scenario, params):
-        r = evaluate_params(scenario, params, 2)
-        return {"values": jnp.stack([metric_value(r, m) for m in self.metrics]), "status": r["status"]}
-
-
-class FinGradients(eqx.Module):
-    """Per-point function: the metrics "values" (m,), their gradients "grad:<param>"
-    ∂metric/∂param (m,) and the status. `mode` "fwd": `jax.jacfwd` (d directions);
-    "rev": `jax.jacrev` (one pass per metric)."""
-
-    metrics: tuple[str, ...] = eqx.field(static=True)
-    mode: str = eqx.field(static=True, default="fwd")
-
-    def __call__(self, scenario, params):
-        def f(p):
-            r = evaluate_params(scenario, p, 2)
-            v = jnp.stack([metric_value(r, m) for m in self.metrics])
-            return v, (v, r["status"])
-
-        jac = jax.jacfwd if self.mode == "fwd" else jax.jacrev
-        g, (values, status) = jac(f, has_aux=True)(params)
-        # (jax orders a dict's keys: name the gradients, the caller stacks them in its order)
-        return {"values": values, "status": status, **{f"grad:{n}": g[n] for n in params}}
-
-
-def fin_gradients(metrics: tuple[str, ...], run: Callable) -> dict:
-    """Run `run(FinGradients)` in forward mode, or in reverse mode where the solver's loop
-    supports only that (a checkpointed loop is a custom_vjp: no jvp)."""
-    try:
-        return run(FinGradients(metrics, "fwd"))
-    except TypeError as e:
-        if "custom_vjp" not in str(e) and "forward-mode" not in str(e):
-            raise
-        return run(FinGradients(metrics, "rev"))
-
-
-DEFAULT_METRICS = ("mu_star", "spr_margin", "settling_time", "peak_voltage", "ise_theta")
-METRIC_NAMES = (*SCALAR_METRICS, "mu_star", "spr_margin")
-
-
-def check_metrics(metrics) -> tuple[str, ...]:
-    metrics = (metrics,) if isinstance(metrics, str) else tuple(metrics)
-    if not metrics:
-        raise ValueError("metrics is empty: give at least one of " + ", ".join(METRIC_NAMES))
-    for m in metrics:
-        if m not in METRIC_NAMES:
-            raise ValueError(f"metric {m!r} is invalid{did_you_mean(str(m), METRIC_NAMES)}: must be one of {', '.join(METRIC_NAMES)}")
-    return metrics
-
-
-def load_study(config, uncertain) -> tuple[Scenario, UncertainSpec]:
-    """(scenario, spec) from a sweep file path or a Scenario plus an `[uncertain]` table."""
-    if isinstance(config, Scenario):
-        if uncertain is None:
-            raise TypeError("with a Scenario, give the uncertain table as `uncertain=`")
-        return config, uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, config)
-    if isinstance(config, (str, os.PathLike)):
-        scenario, spec = load_sweep_config(config)
-        if uncertain is not None:
-            spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
-        return scenario, spec
-    raise TypeError(f"config = {config!r} is invalid: must be a sweep TOML path or a jaxfin.Scenario")
-
-
-def run_key(scenario, spec, fn, *, seed, n, batch_size) -> str:
-    """What the chunks of a study depend on (for `_ensemble.run_points`' resume)."""
-    return _config_hash(scenario, spec, seed=seed, n_samples=n, batch_size=batch_size, n_traj=2)[0] + repr(fn)
 
 
 class SensitivityResult(eqx.Module):

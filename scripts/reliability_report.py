@@ -66,7 +66,7 @@ def bad_inputs(subproc: bool) -> dict:
 def faults() -> dict:
     import numpy as np
 
-    from jaxfin._sweep import _read_chunk
+    from jaxfin._study.chunks import read_chunk
 
     injected = survived = lost = 0
     log = []
@@ -86,7 +86,7 @@ def faults() -> dict:
             for k in range(m["n_chunks"]):
                 idx = np.arange(k * c, min((k + 1) * c, n))
                 exp = np.concatenate([[-1], idx]) if k == 0 else idx
-                a = _read_chunk(out / "chunks" / f"chunk_{k:06d}.bin", m["config_hash"], exp)
+                a = read_chunk(out / "chunks" / f"chunk_{k:06d}.bin", m["config_hash"], exp)
                 if a is not None:
                     got[k] = a
             return got

@@ -200,22 +200,22 @@ def fault_argv(config: Path, out: Path, *, resume: bool = False) -> list[str]:
 _WRAPPER = r"""
 import os, signal, sys, time
 mode, target, argv = sys.argv[1], sys.argv[2], sys.argv[3:]
-import jaxfin._sweep.store as S  # the sweep writes its chunks through `store._write_chunk`
+import jaxfin._study.chunks as S  # the sweep writes its chunks through `chunks.write_chunk`
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
 if mode == "stall_before":
-    write = S._write_chunk
+    write = S.write_chunk
     def _write_chunk(path, *a, **k):
         if path.name == target:
             time.sleep(600)
         write(path, *a, **k)
-    S._write_chunk = _write_chunk
+    S.write_chunk = _write_chunk
 elif mode == "after_chunk":
-    write = S._write_chunk
+    write = S.write_chunk
     def _write_chunk(path, *a, **k):
         write(path, *a, **k)
         if path.name == target:
             die()
-    S._write_chunk = _write_chunk
+    S.write_chunk = _write_chunk
 elif mode == "before_rename":
     replace = os.replace
     def _replace(src, dst, *a, **k):
@@ -285,7 +285,7 @@ def finished_samples(out: Path) -> int:
 
     import numpy as np
 
-    from jaxfin._sweep import _read_chunk
+    from jaxfin._study.chunks import read_chunk
 
     manifest = json.loads((out / "manifest.json").read_text())
     n, c = manifest["n_samples"], manifest["chunk_size"]
@@ -293,6 +293,6 @@ def finished_samples(out: Path) -> int:
     for k in range(manifest["n_chunks"]):
         idx = np.arange(k * c, min((k + 1) * c, n))
         expected = np.concatenate([[-1], idx]) if k == 0 else idx
-        if _read_chunk(out / "chunks" / f"chunk_{k:06d}.bin", manifest["config_hash"], expected) is not None:
+        if read_chunk(out / "chunks" / f"chunk_{k:06d}.bin", manifest["config_hash"], expected) is not None:
             total += idx.size
     return total

@@ -39,13 +39,14 @@ from jaxfin._codesign import (
     masked_quantile,
     objective_value,
     pareto_config_from_dict,
-    parse_design,
+    parse_param_box,
     parse_pareto_flag,
     run_codesign,
 )
 from jaxfin._codesign.baseline import EQUAL_TOL, compare, random_search
 from jaxfin._codesign.certificate import tight_batch
-from jaxfin._codesign.problem import Q_NAMES, static_voltage, to_design
+from jaxfin._codesign.problem import Q_NAMES, static_voltage
+from jaxfin._study.param_box import from_unit_box
 from jaxfin._codesign.report import report as _report
 from jaxfin._io import load_scenario
 from jaxfin._plot.codesign import codesign_figure
@@ -59,7 +60,7 @@ def _example(design=None, **overrides):
     sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     table = dict(extras["codesign"], **overrides)
     cfg = codesign_config_from_dict(table)
-    dvars = parse_design(extras["design"] if design is None else design, sc)
+    dvars = parse_param_box(extras["design"] if design is None else design, sc)
     return Codesigner(sc, dvars, cfg, extras["uncertain"])
 
 
@@ -195,7 +196,7 @@ def test_bad_design_is_refused_before_tracing(design, fragment):
     sc, _ = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     traces = dict(TRACES)
     with pytest.raises(ValueError) as e:
-        parse_design(design, sc)
+        parse_param_box(design, sc)
     assert fragment in str(e.value) and "\n" not in str(e.value)
     assert TRACES == traces
 
@@ -210,7 +211,7 @@ def test_bad_codesign_table_and_cli_one_line(tmp_path, capsys):
     with pytest.raises(TypeError, match="codesign.steps = 2.5"):
         codesign_config_from_dict({"steps": 2.5})
     sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
-    dvars = parse_design({"mu": {"low": 0.05, "high": 2.0}}, sc)
+    dvars = parse_param_box({"mu": {"low": 0.05, "high": 2.0}}, sc)
     with pytest.raises(ValueError, match="samples mu, which \\[design\\] optimizes"):
         Codesigner(sc, dvars, codesign_config_from_dict({}), {"mu": {"dist": "uniform", "low": 0.1, "high": 0.2}})
     bad = tmp_path / "bad.toml"
@@ -255,7 +256,7 @@ def _certificate_catches_what_the_default_solver_misses(tmp_path, capsys):
     cfg_path = tmp_path / "certify.toml"
     cfg_path.write_text(text)
     sc, extras = load_scenario(cfg_path, extra_tables=("design", "codesign", "uncertain"))
-    d = Codesigner(sc, parse_design(extras["design"], sc), codesign_config_from_dict(extras["codesign"]), extras["uncertain"])
+    d = Codesigner(sc, parse_param_box(extras["design"], sc), codesign_config_from_dict(extras["codesign"]), extras["uncertain"])
     val, z0 = d.val_batch(), d.z0()
     h_p = float(sc.beam.h_p)
     fields = []
@@ -318,7 +319,7 @@ def _baseline_budget_choice_and_reproducibility():
         keys.append((fail["n_failed"] > 0, viol > 0, viol, F))  # usable first, then feasible, then the objective
         Fs.append(F)
     best = min(range(len(Z)), key=lambda k: keys[k])
-    x = np.asarray(to_design(jnp.asarray(Z[best]), d.spec, d.box))
+    x = np.asarray(from_unit_box(jnp.asarray(Z[best]), d.spec, d.box))
     np.testing.assert_allclose([b["design"][v.key] for v in d.dvars], x, rtol=1e-12)
     np.testing.assert_allclose(b["objective_train"], Fs[best], rtol=1e-10)
     assert b["n_train_feasible"] == sum(not k[0] and not k[1] for k in keys)

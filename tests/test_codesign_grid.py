@@ -31,7 +31,7 @@ import numpy as np
 import scipy.optimize
 
 from jaxfin import Beam, Scenario
-from jaxfin._codesign import Codesigner, codesign, codesign_config_from_dict, parse_design
+from jaxfin._codesign import Codesigner, codesign, codesign_config_from_dict, parse_param_box
 
 from . import reference as ref
 
@@ -116,7 +116,7 @@ def test_two_variable_codesign_matches_the_reference_grid_search():
     assert 1.5 * H_LOW < h_opt < H_HIGH / 1.5 and MU_LOW + 0.2 < mu_opt < MU_HIGH - 0.2
     sc = Scenario.paper(theta_cmd_deg=THETA_CMD_DEG, alpha_deg=ALPHA)
     sc = eqx.tree_at(lambda s: s.beam, sc, Beam(n_elements=2, zeta=ZETA))
-    batch = Codesigner(sc, parse_design(DESIGN, sc), codesign_config_from_dict(CODESIGN), UNCERTAIN).train_batch()
+    batch = Codesigner(sc, parse_param_box(DESIGN, sc), codesign_config_from_dict(CODESIGN), UNCERTAIN).train_batch()
     np.testing.assert_allclose(np.asarray(batch.beam.zeta), ZETA, rtol=1e-11)  # the nominal sample
     assert float(batch.alpha_deg[0]) == ALPHA
     run = codesign(sc, DESIGN, CODESIGN, UNCERTAIN)

@@ -31,7 +31,7 @@ from jaxfin._codesign import (
     codesign_config_from_dict,
     pareto,
     pareto_config_from_dict,
-    parse_design,
+    parse_param_box,
     parse_pareto_flag,
     run_codesign,
 )
@@ -74,7 +74,7 @@ def _front_is_monotone_warm_started_and_reproduces_the_loop():
         assert p.swept_limiting == ("field" in p.limiting)
     # Warm start: point 0 at the table's init; point k at the best training design evaluated
     # before it that meets its limits with the back-off: recomputed here from the histories.
-    for v in parse_design(START, sc):
+    for v in parse_param_box(START, sc):
         np.testing.assert_allclose(pts[0].initial[v.key], v.init, rtol=1e-12)
     assert pts[0].start is None
     backoff = run.config["backoff"]
@@ -114,7 +114,7 @@ def _front_is_monotone_warm_started_and_reproduces_the_loop():
     # start, with the study's SPR scale (the loop written out).
     design = {k: dict(v, init=pts[2].initial[f"beam.{k}" if k != "mu" else "controller.mu"]) for k, v in START.items()}
     cfg = codesign_config_from_dict(dict(table, steps=4, field_max=3.0e6))
-    ref = run_codesign(Codesigner(sc, parse_design(design, sc), cfg, extras["uncertain"]), progress=False,
+    ref = run_codesign(Codesigner(sc, parse_param_box(design, sc), cfg, extras["uncertain"]), progress=False,
                        mu_star_ref=run.spr_scale)
     for key, v in ref.design.items():
         np.testing.assert_allclose(pts[2].design[key], v, rtol=1e-12)

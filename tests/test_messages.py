@@ -18,7 +18,7 @@ from jaxfin._cli.tune import timing_line
 from jaxfin._cli.worst_case import search_report
 from jaxfin._params import BY_TOML, UNCERTAIN
 from jaxfin._metrics import METRIC_UNITS
-from jaxfin._sensitivity import METRIC_NAMES
+from jaxfin._study.inputs import METRIC_NAMES
 from jaxfin._sweep import DEFAULT_UNCERTAIN
 from jaxfin._tune.result import TuneTiming
 from jaxfin._worst_case import WorstCaseResult

@@ -14,9 +14,12 @@ import pytest
 
 from jaxfin._cli import main
 from jaxfin._distributions import Distribution
-from jaxfin._ensemble import run_points
-from jaxfin._sensitivity import FinValues, analyze, saltelli_points, sobol_indices
-from jaxfin._sweep import _chunk_path, evaluate_params, load_sweep_config
+from jaxfin._sensitivity import analyze, saltelli_points, sobol_indices
+from jaxfin._study.chunks import chunk_path
+from jaxfin._study.evaluate import evaluate_params
+from jaxfin._study.gradients import FinValues
+from jaxfin._study.inputs import load_sweep_config
+from jaxfin._study.points import run_points
 
 PI = math.pi
 U = lambda lo, hi: Distribution(kind="uniform", loc=lo, scale=hi - lo, low=lo, high=hi)
@@ -145,7 +148,7 @@ def test_ensemble_equals_loop_and_resumes(small, tmp_path):
         one = single({k: jnp.asarray(v[i]) for k, v in pts.items()})
         np.testing.assert_allclose(r["values"][i], [one["metrics"]["peak_voltage"], one["mu_star"]], rtol=1e-10)
     # A corrupt chunk is recomputed, an intact one is reused: the results are the same.
-    path = _chunk_path(store, 1)
+    path = chunk_path(store, 1)
     path.write_bytes(path.read_bytes()[:-10])
     again = run_points(fn, sc, pts, batch_size=2, store=store, chunk_size=2, key="k")
     np.testing.assert_array_equal(again["values"], r["values"])
@@ -211,7 +214,7 @@ def test_fin_gradients_vs_finite_differences(small):
     changes). Slow: the reverse-mode compile of the solve takes ~1 min of CPU."""
     import dataclasses
 
-    from jaxfin._sensitivity import fin_gradients
+    from jaxfin._study.gradients import fin_gradients
 
     sc, _ = load_sweep_config(small)
     pts = {"zeta": np.array([0.0045]), "p_a": np.array([0.31])}

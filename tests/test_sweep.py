@@ -299,7 +299,7 @@ def _synthetic_rows(n: int, n_traj: int = 11) -> dict:
 
 
 def _synthetic_sweep(out: Path, rows: dict, chunk_size: int) -> Path:
-    from jaxfin._sweep import _chunk_indices, _chunk_path, _write_chunk
+    from jaxfin._study.chunks import chunk_indices, chunk_path, write_chunk
 
     n = rows["index"].size - 1
     n_chunks = -(-n // chunk_size)
@@ -309,8 +309,8 @@ def _synthetic_sweep(out: Path, rows: dict, chunk_size: int) -> Path:
                 "n_traj": rows["theta"].shape[1], "batch_size": 8, "config": config}
     (out / "manifest.json").write_text(json.dumps(manifest))
     for k in range(n_chunks):
-        idx = _chunk_indices(k, chunk_size, n) + 1  # row 0 is the nominal (index −1)
-        _write_chunk(_chunk_path(out, k), {name: v[idx] for name, v in rows.items()}, "synthetic")
+        idx = chunk_indices(k, chunk_size, n) + 1  # row 0 is the nominal (index −1)
+        write_chunk(chunk_path(out, k), {name: v[idx] for name, v in rows.items()}, "synthetic")
     return out
 
 

@@ -11,7 +11,8 @@ import pytest
 from jaxfin._distributions import apply_parameters, parse_uncertain
 from jaxfin._modal import spr_certificate
 from jaxfin._sweep import load_sweep_config
-from jaxfin._worst_case import search_box, uncertainty_box, worst_case
+from jaxfin._study.box import search_box, uncertainty_box
+from jaxfin._worst_case import worst_case
 
 
 def test_interior_maximum():

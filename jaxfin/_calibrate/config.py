@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .._closed_loop import THETA_DIVERGED
-from .._codesign.config import DesignVar, parse_design
+from .._study.param_box import BoxedParameter, parse_param_box
 from .._distributions import parse_distribution
 from .._io import read_toml, scenario_from_dict
 from .._io.scenario_file import SCHEMA
@@ -93,7 +93,7 @@ class Calibration:
     file's raw scenario tables (for `posterior.toml`)."""
 
     base: object
-    params: tuple[DesignVar, ...]
+    params: tuple[BoxedParameter, ...]
     priors: tuple[Prior | None, ...]
     experiments: tuple[Experiment, ...]
     config: CalibrateConfig
@@ -268,7 +268,7 @@ def parse_calibration(data: dict, *, source: str = "calibration", folder: Path |
                          "d31 = { low = 1e-10, high = 3e-10 }")
     if not isinstance(table, dict):
         raise TypeError(f"[calibrate.parameters] in {source} must be a table, got {table!r}")
-    params = parse_design(table, base, registry=CALIBRATABLE, where="calibrate.parameters", role="calibratable",
+    params = parse_param_box(table, base, registry=CALIBRATABLE, where="calibrate.parameters", role="calibratable",
                           why="a controller gain, an option or a quantity the calibration does not estimate",
                           extra_keys=("prior",))
     if len(params) > MAX_PARAMETERS:

@@ -11,7 +11,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .._codesign.problem import apply_design
+from .._study.param_box import apply_values
 from .._io import atomic_write_bytes, scenario_to_toml, write_run_files
 from .._plot.calibrate import plot_calibration
 from .._version import __version__
@@ -28,7 +28,7 @@ def posterior_scenario(run: CalibrationRun):
     cal = run.calibration
     spec = Spec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=(),
                 has_data=False, has_targets=False, final_only=False, rtol=1.0, atol=1.0, max_steps=1)
-    return apply_design(cal.base, jnp.asarray([run.estimate[n] for n in run.estimate]), spec)
+    return apply_values(cal.base, jnp.asarray([run.estimate[n] for n in run.estimate]), spec)
 
 
 def posterior_uncertain(run: CalibrationRun) -> tuple[dict, list[str]]:

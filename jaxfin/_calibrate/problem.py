@@ -8,7 +8,7 @@ normal prior, r = (x_j − mean_j) / std_j. The cost is ½‖r‖².
 
 **Coordinates.** The parameters x live in the box [low, high]; the optimizer works in
 unbounded coordinates w: z = 1/(1 + e^{−w}) ∈ (0, 1), x = low + (high − low)·z (linear) or
-x = low·(high/low)^z (log) (`jaxfin._codesign.problem.to_design`, the co-design's mapping).
+x = low·(high/low)^z (log) (`jaxfin._study.param_box.from_unit_box`, the co-design's mapping).
 
 **Derivatives.** The residual function carries a `custom_jvp` whose rule is J(w)·ẇ, with
 J = ∂r/∂w computed by forward mode through the closed loop (`jax.jacfwd`: one batched
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._codesign.problem import apply_design, to_design
+from .._study.param_box import Box, apply_values, from_unit_box
 from .._online import _metrics_observer
 from .._solver import AbstractObserver
 from .observe import SampleObserver
@@ -46,7 +46,7 @@ FAILED_RESIDUAL = 1e4  # the residual of every entry of a failed solve (finite: 
 
 class Spec(eqx.Module):
     """What fixes the compiled program (all static): the parameters' field paths and scales
-    (`to_design`, `apply_design`), the target metrics' names, whether any experiment has data
+    (`from_unit_box`, `apply_values`), the target metrics' names, whether any experiment has data
     or targets, and the optimizer's tolerances and step cap."""
 
     paths: tuple[str, ...] = eqx.field(static=True)
@@ -58,11 +58,6 @@ class Spec(eqx.Module):
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-
-
-class Box(NamedTuple):
-    low: jax.Array  # (p,)
-    high: jax.Array  # (p,)
 
 
 class Arrays(eqx.Module):
@@ -106,7 +101,7 @@ class _Pair(AbstractObserver):
 
 def to_x(w, spec: Spec, box: Box):
     """Unbounded w → the parameters x in their box (module doc)."""
-    return to_design(jax.nn.sigmoid(w), spec, box)
+    return from_unit_box(jax.nn.sigmoid(w), spec, box)
 
 
 def dx_dw(w, spec: Spec, box: Box):
@@ -117,7 +112,7 @@ def dx_dw(w, spec: Spec, box: Box):
 def experiment_outputs(x, sc, ts, spec: Spec):
     """One experiment at parameters x: the (3, m) table of θ, θ̇, u at `ts`, the (K,) target
     metrics, and whether the solve succeeded."""
-    s = apply_design(sc, x, spec)
+    s = apply_values(sc, x, spec)
     opts = s.options
     cl = s.closed_loop()
     rtol, atol = opts.tolerances

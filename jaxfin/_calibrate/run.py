@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._online import forward_mode
-from .._tune.ensemble import stack_scenarios
+from .._study.scenarios import stack_scenarios
 from .config import SIGNALS, Calibration, parse_calibration, read_calibration
 from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
 from .result import CalibrationRun

@@ -54,7 +54,7 @@ cross to check the guard.
 masked out of the step (`where` on values and tangents) and counted per step; at the end,
 failed or SPR-uncertifiable validation samples are listed and make `feasible` false.
 
-Modules: `config` (`DesignVar`, `CodesignConfig`, parsers, defaults), `problem`
+Modules: `config` (`BoxedParameter`, `CodesignConfig`, parsers, defaults), `problem`
 (design ↔ scenario, per-sample quantities, objective, constraints, the Lagrangian),
 `optimizer` (`Codesigner`: the compiled step and evaluations), `report` (objective,
 constraints and feasibility of an evaluated ensemble), `certificate` (the tight Kvaerno5
@@ -71,15 +71,18 @@ from .config import (
     DEFAULT_THETA_CMD_DEG as DEFAULT_THETA_CMD_DEG,
     OBJECTIVES as OBJECTIVES,
     CodesignConfig as CodesignConfig,
-    DesignVar as DesignVar,
     codesign_config_from_dict as codesign_config_from_dict,
-    parse_design as parse_design,
+)
+from .._study.param_box import (
+    BoxedParameter as BoxedParameter,
+    apply_values as apply_values,
+    from_unit_box as from_unit_box,
+    parse_param_box as parse_param_box,
 )
 from .optimizer import TRACES as TRACES, Codesigner as Codesigner, Evaluation as Evaluation, StepInfo as StepInfo
 from .problem import (
     Q_NAMES as Q_NAMES,
     Constraint as Constraint,
-    apply_design as apply_design,
     augmented_lagrangian as augmented_lagrangian,
     constraint_value as constraint_value,
     masked_quantile as masked_quantile,
@@ -87,7 +90,6 @@ from .problem import (
     objective_value as objective_value,
     Spec as Spec,
     sample_quantities as sample_quantities,
-    to_design as to_design,
 )
 from .result import CodesignRun as CodesignRun, CodesignTrajectories as CodesignTrajectories
 from .run import codesign as codesign, run_codesign as run_codesign

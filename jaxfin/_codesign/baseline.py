@@ -35,7 +35,7 @@ import numpy as np
 
 from .config import CodesignConfig
 from .optimizer import Codesigner
-from .problem import to_design
+from .._study.param_box import from_unit_box
 from .report import report
 
 CANDIDATE_CHUNK = 16  # designs per compiled call (× n_samples lanes)
@@ -85,7 +85,7 @@ def random_search(designer: Codesigner, train, val, chunk: int, *, objective_val
         k = int(np.lexsort((score, np.where(usable, viol, np.inf)))[0])
     else:
         raise ValueError(f"random-search baseline: every one of its {m} designs had a failed training sample")
-    x = np.asarray(to_design(jnp.asarray(Z[k]), designer.spec, designer.box))
+    x = np.asarray(from_unit_box(jnp.asarray(Z[k]), designer.spec, designer.box))
     designer.update_box_points(Z[k])  # its SPR over the box, as the optimizer's design gets
     F, cons, feas, fail = report(designer.evaluate(Z[k], val, chunk), designer)
     result, rel = compare(sign, objective_val, feasible_val, F, feas)

@@ -18,28 +18,24 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import _spr_box
+from .._study import spr_box as _spr_box
 from .._distributions import apply_parameters, parse_uncertain
-from .._spr_box import BoxMuStar, search_mu_star
+from .._study.spr_box import BoxMuStar, search_mu_star
 from .._scenario import Scenario, SimulationOptions
-from .._tune.config import DEFAULT_UNCERTAIN, VAL_OFFSET
-from .._tune.ensemble import stack_scenarios, valid_samples
-from .config import CodesignConfig, DesignVar
+from .._study.scenarios import DEFAULT_TUNING_UNCERTAIN, VAL_OFFSET, stack_scenarios, valid_samples
+from .._study.param_box import Box, BoxedParameter, apply_values, box_of, from_unit_box
+from .config import CodesignConfig
 from .problem import (
-    Box,
     Constraint,
     Limits,
     Spec,
     Terms,
-    apply_design,
     augmented_lagrangian,
-    box_of,
     box_points_mu_star,
     constraints_of,
     limits_of,
     sample_quantities,
     spec_of,
-    to_design,
     with_box_points,
 )
 
@@ -160,7 +156,7 @@ class Codesigner:
     and for an `[uncertain]` key that `[design]` also names.
     """
 
-    def __init__(self, base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None = None):
+    def __init__(self, base: Scenario, dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, uncertain: dict | None = None):
         if not base.options.solver.supports_observers:
             raise ValueError("simulation.solver = 'kvaerno5' has no online metrics: jaxfin codesign needs the "
                              "'rosenbrock' solver (peak |u| over the dense output, forward-mode derivatives)")
@@ -171,7 +167,7 @@ class Codesigner:
         self.base = eqx.tree_at(lambda s: s.options, base, opts)
         design_names = {v.name for v in dvars}
         if uncertain is None:
-            table = {k: v for k, v in DEFAULT_UNCERTAIN.items() if k not in design_names}
+            table = {k: v for k, v in DEFAULT_TUNING_UNCERTAIN.items() if k not in design_names}
             self.sample_source = "default [uncertain] of jaxfin._tune (without the designed keys)"
         else:
             clash = sorted(design_names & set(uncertain))
@@ -184,7 +180,7 @@ class Codesigner:
         self.constraints: tuple[Constraint, ...] = ()
         self.spec = spec_of(dvars, cfg)
         # The SPR constraint's box points (`update_box_points`): until the first search, the
-        # nominal point with ζ at its lowest (`jaxfin._spr_box`).
+        # nominal point with ζ at its lowest (`jaxfin._study.spr_box`).
         lo, _ = _spr_box.spr_box(self.spec_table)
         nominal = np.where(np.isin(np.asarray(self.spec_table.names), _spr_box.MONOTONE_LOW), lo,
                            np.asarray(self.spec_table.nominal, dtype=float))
@@ -192,10 +188,10 @@ class Codesigner:
         self._spr = None
 
     def update_box_points(self, z, *, starts: int = _spr_box.STARTS, steps: int = _spr_box.STEPS) -> BoxMuStar:
-        """Search the box for the smallest μ* at the design z (`jaxfin._spr_box`, its last
+        """Search the box for the smallest μ* at the design z (`jaxfin._study.spr_box`, its last
         points as extra starts) and put the answer first among the SPR constraint's box
         points (the oldest drops out). Changes no compiled structure."""
-        s = apply_design(self.base, to_design(jnp.asarray(z, dtype=jnp.float64), self.spec, self.box), self.spec)
+        s = apply_values(self.base, from_unit_box(jnp.asarray(z, dtype=jnp.float64), self.spec, self.box), self.spec)
         r = search_mu_star(s, self.spec_table, starts=starts, steps=steps, seed=self.cfg.seed, extra_points=self.box_points)
         x = np.asarray([r.params[n] for n in self.spec_table.names])
         self.box_points = np.concatenate([x[None, :], self.box_points[:-1]])

@@ -49,12 +49,11 @@ from .._validate import check_field_unit, check_table, did_you_mean
 from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
-    OBJECTIVE_UNITS,
     CodesignConfig,
-    DesignVar,
     codesign_config_from_dict,
-    parse_design,
 )
+from .._plot.labels import OBJECTIVE_UNITS
+from .._study.param_box import BoxedParameter, parse_param_box
 from .optimizer import TRACES, Codesigner
 from .problem import Constraint, constraints_of, normalized
 from .result import CodesignRun
@@ -311,13 +310,13 @@ def best_start(pool: list[Candidate], cons: tuple[Constraint, ...], backoff: flo
     return min(ok, key=lambda c: sign * c.objective) if ok else None
 
 
-def _warm(dvars: tuple[DesignVar, ...], design: dict[str, float]) -> tuple[DesignVar, ...]:
+def _warm(dvars: tuple[BoxedParameter, ...], design: dict[str, float]) -> tuple[BoxedParameter, ...]:
     """The design variables started at `design` (clipped onto each box: the returned
     design is inside it up to the rounding of z ↔ x)."""
     return tuple(dataclasses.replace(v, init=min(max(float(design[v.key]), v.low), v.high)) for v in dvars)
 
 
-def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None,
+def run_pareto(base: Scenario, dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, uncertain: dict | None,
                pcfg: ParetoConfig, *, progress: bool | str | None = None, log: Callable[[str], None] | None = None,
                on_point: Callable[[ParetoRun, CodesignRun], None] | None = None) -> ParetoRun:
     """Re-solve the co-design at each limit of `pcfg` (tightest first, warm-started: module
@@ -402,6 +401,6 @@ def pareto(scenario: Scenario | str | os.PathLike | None = None, design: dict | 
         raise ValueError("pareto = None: give the [pareto] table, e.g. {'limit': 'field_max', 'low': 0.5e6, 'high': 4e6, 'n': 8}")
     pcfg = pareto if isinstance(pareto, ParetoConfig) else pareto_config_from_dict(pareto)
     sc = scenario
-    dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
+    dvars = parse_param_box(DEFAULT_DESIGN if design is None else design, sc)
     cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
     return run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=progress, log=log, on_point=on_point)

@@ -15,7 +15,8 @@ import numpy as np
 from .._online import forward_mode, simulate_metrics
 from .._params import get
 from .._scenario import Scenario
-from .config import CodesignConfig, DesignVar
+from .._study.param_box import Box, BoxedParameter, apply_values, from_unit_box
+from .config import CodesignConfig
 
 # The per-sample quantities, columns of Q: the objective's value, peak |u| over the run [V],
 # μ* [1/s], μ [1/s], ω_1 [rad/s], mass [kg], h_p [m], the static voltage that holds the final
@@ -76,7 +77,7 @@ class Spec(eqx.Module):
         return dataclasses.replace(self, constraints=())
 
 
-def spec_of(dvars: tuple[DesignVar, ...], cfg: CodesignConfig, cons: tuple[Constraint, ...] = ()) -> Spec:
+def spec_of(dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, cons: tuple[Constraint, ...] = ()) -> Spec:
     return Spec(paths=tuple(v.path for v in dvars), scales=tuple(v.scale for v in dvars), objective=cfg.objective,
                 statistic=cfg.statistic, quantile=cfg.quantile, direction=cfg.direction, n_traj=cfg.n_traj,
                 constraints=tuple((c.name, c.sense) for c in cons))
@@ -85,9 +86,9 @@ def spec_of(dvars: tuple[DesignVar, ...], cfg: CodesignConfig, cons: tuple[Const
 def box_points_mu_star(z, points: Scenario, spec: Spec, box: "Box"):
     """min_k μ*(design z, box point k) [1/s] (eq 28): `points` is a batch of K scenarios at
     points of the uncertainty box where the SPR constraint is imposed besides the samples
-    (issue 28 item 1; `Codesigner.update_box_points`, `jaxfin._spr_box`), one eigensolve each."""
-    x = to_design(z, spec, box)
-    return jnp.min(eqx.filter_vmap(lambda s: jnp.min(apply_design(s, x, spec).modal().damping))(points))
+    (issue 28 item 1; `Codesigner.update_box_points`, `jaxfin._study.spr_box`), one eigensolve each."""
+    x = from_unit_box(z, spec, box)
+    return jnp.min(eqx.filter_vmap(lambda s: jnp.min(apply_values(s, x, spec).modal().damping))(points))
 
 
 def with_box_points(Q, mu_box, dQ=None, dmu_box=None):
@@ -102,15 +103,6 @@ def with_box_points(Q, mu_box, dQ=None, dmu_box=None):
     return Q, dQ.at[:, i, :].set(jnp.where(use[:, None], dmu_box[None, :], dQ[:, i, :]))
 
 
-class Box(NamedTuple):
-    low: jax.Array  # (d,) in each field's unit
-    high: jax.Array  # (d,)
-
-
-def box_of(dvars: tuple[DesignVar, ...]) -> Box:
-    return Box(low=jnp.asarray([v.low for v in dvars], jnp.float64), high=jnp.asarray([v.high for v in dvars], jnp.float64))
-
-
 class Limits(NamedTuple):
     limit: jax.Array  # (n_c,) each in its constraint's unit
     scale: jax.Array  # (n_c,) normalizer of g
@@ -121,26 +113,6 @@ def limits_of(cons: tuple[Constraint, ...], backoff: float = 0.0) -> Limits:
     return Limits(limit=jnp.asarray([c.limit for c in cons], jnp.float64).reshape(-1),
                   scale=jnp.asarray([c.scale for c in cons], jnp.float64).reshape(-1),
                   backoff=jnp.asarray(backoff, jnp.float64))
-
-
-def to_design(z, spec: Spec, box: Box):
-    """Box coordinates z ∈ [0, 1]^d → design values x (each in its field's unit): linear,
-    x = low + (high − low)·z, or logarithmic, x = low·(high/low)^z."""
-    xs = []
-    for k, scale in enumerate(spec.scales):
-        lo, hi = box.low[k], box.high[k]
-        xs.append(lo * (hi / lo) ** z[k] if scale == "log" else lo + (hi - lo) * z[k])
-    return jnp.stack(xs)
-
-
-def apply_design(sc: Scenario, x, spec: Spec) -> Scenario:
-    """`sc` with the design values x at their registry field paths (a matrix gain as x·I).
-    `tree_at` skips `__check_init__`: the box keeps the values in their valid ranges."""
-    vals = []
-    for k, path in enumerate(spec.paths):
-        cur = get(sc, path)
-        vals.append(x[k] * jnp.eye(cur.shape[0]) if jnp.ndim(cur) == 2 else jnp.asarray(x[k], jnp.float64))
-    return eqx.tree_at(lambda s: [get(s, path) for path in spec.paths], sc, vals)
 
 
 def mass_of(sc: Scenario):
@@ -167,7 +139,7 @@ def sample_quantities(z, sc: Scenario, spec: Spec, box: Box):
     succeeded with finite values, whether it is SPR-certifiable at all (stable, every
     c_{0i}b_{1i} > 0), and the coarse θ(t), u(t). One eigensolve and one online solve
     (`simulate_metrics`: peak |u| over the dense output, never a save grid)."""
-    s = apply_design(sc, to_design(z, spec, box), spec)
+    s = apply_values(sc, from_unit_box(z, spec, box), spec)
     plant = s.modal()
     run = simulate_metrics(forward_mode(s), spec.n_traj, plant=plant)
     m = run.metrics

@@ -54,7 +54,7 @@ class CodesignRun:
       violated on the validation set (by either solver); `limiting_reasons` {name: why}
       (the training back-off binding, or a violation).
     - `holds_over` {constraint: over what its verdict holds}: SPR over the `[uncertain]` box
-      (ζ at its lowest value, exactly; the other parameters by a search, `jaxfin._spr_box`) and
+      (ζ at its lowest value, exactly; the other parameters by a search, `jaxfin._study.spr_box`) and
       the validation samples; the closed-loop constraints (field, peak voltage) over the
       validation samples only. `spr_box`: {design, initial}: the smallest μ* found over the
       box [1/s], where, `exact`, μ [1/s] and the margin μ* − μ [1/s].

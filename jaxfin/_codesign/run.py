@@ -11,24 +11,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _spr_box
+from .._study import spr_box as _spr_box
 from .._io import load_scenario
 from .._progress import Progress
 from .._scenario import Scenario
-from .._tune.ensemble import stack_scenarios
+from .._study.scenarios import stack_scenarios
 from .baseline import random_search
 from .certificate import certify
 from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
     DEFAULT_THETA_CMD_DEG,
-    OBJECTIVE_UNITS,
     CodesignConfig,
     codesign_config_from_dict,
-    parse_design,
 )
+from .._plot.labels import OBJECTIVE_UNITS
+from .._study.param_box import apply_values, from_unit_box, parse_param_box
 from .optimizer import TRACES, Codesigner
-from .problem import Q_NAMES, apply_design, objective_value, to_design
+from .problem import Q_NAMES, objective_value
 from .report import report as _report
 from .result import CodesignRun, CodesignTrajectories
 
@@ -132,7 +132,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         prev = bests[-1] if bests else math.inf
         bests.append(min(prev, sign * F) if feasible_k else prev)
         moved, improved = stationarity(zs, bests, cfg.patience)
-        x = np.asarray(to_design(z, designer.spec, designer.box))
+        x = np.asarray(from_unit_box(z, designer.spec, designer.box))
         history.append({
             "step": k,
             "design": {v.key: float(x[i]) for i, v in enumerate(dvars)},
@@ -151,7 +151,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
             candidates.append((viol, sign * F, k, z))
         # Multipliers (PHR): λ ← max(0, λ + ρ g) every `dual_every` steps; ρ grows when the
         # worst violation did not halve since the last update that saw one. The SPR
-        # constraint's box points follow the design (a box search, `jaxfin._spr_box`).
+        # constraint's box points follow the design (a box search, `jaxfin._study.spr_box`).
         if (k + 1) % cfg.dual_every == 0 and n_c:
             lam = np.maximum(0.0, lam + rho * g)
             if viol > 0.0 and viol > 0.5 * last_viol:
@@ -236,8 +236,8 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     nominal = stack_scenarios([designer.base] * chunk)
     nom0 = designer.evaluate(z0, nominal, chunk)
     nom1 = designer.evaluate(z_best, nominal, chunk)
-    x0 = np.asarray(to_design(z0, designer.spec, designer.box))
-    x1 = np.asarray(to_design(z_best, designer.spec, designer.box))
+    x0 = np.asarray(from_unit_box(z0, designer.spec, designer.box))
+    x1 = np.asarray(from_unit_box(z_best, designer.spec, designer.box))
     field_c = [c for c in designer.constraints if c.name == "field"]
     ts = np.linspace(0.0, float(designer.base.options.T), cfg.n_traj)
     ih = Q_NAMES.index("h_p")
@@ -282,7 +282,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         timing={"step_s": t_step, "first_step_incl_compile_s": t_compile,
                 "total_s": time.perf_counter() - t_start, "step_traces": TRACES["step"] - traces0},
         trajectories=trajectories,
-        scenario=apply_design(designer.base, jnp.asarray(x1), designer.spec),
+        scenario=apply_values(designer.base, jnp.asarray(x1), designer.spec),
         certificate=certificate,
         baseline=baseline,
     )
@@ -314,6 +314,6 @@ def codesign(scenario: Scenario | str | os.PathLike | None = None, design: dict 
     documented defaults (`DEFAULT_DESIGN`, `DEFAULT_CODESIGN`). Bad input raises
     `ValueError`/`TypeError` naming the key before anything is traced."""
     sc, design, codesign, uncertain, _ = read_tables(scenario, design, codesign, uncertain)
-    dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
+    dvars = parse_param_box(DEFAULT_DESIGN if design is None else design, sc)
     cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
     return run_codesign(Codesigner(sc, dvars, cfg, uncertain), progress=progress, log=log)

@@ -11,9 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from .._codesign.config import OBJECTIVE_UNITS
 from .._io import write_figure
-from .labels import quantity
+from .labels import OBJECTIVE_UNITS, quantity
 from .style import STYLE, legend_below
 
 

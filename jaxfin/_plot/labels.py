@@ -13,6 +13,10 @@ import math
 from .._metrics import METRIC_UNITS
 from .._params import BY_PATH, UNCERTAIN
 
+# The units of a co-design objective: a scalar metric's, or a structural quantity's (mass,
+# ω_1; μ* is a metric). Declared here, below the studies, so that the figures and the study share it.
+OBJECTIVE_UNITS = {**METRIC_UNITS, "mass": "kg", "omega1": "rad/s"}
+
 
 # The units that take an SI prefix; the prefixes, by power of 1000.
 _PREFIXABLE = ("Pa", "m", "V", "s", "N·m", "m/V", "V/m")

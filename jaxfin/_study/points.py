@@ -1,8 +1,8 @@
-"""A generic ensemble runner: a per-point function over a list of explicit parameter points.
+"""Explicit points: a per-point function over a list of parameter points the study chose.
 
 The sensitivity and worst-case studies evaluate points they chose themselves (Saltelli
 matrices, ascent iterates, a Monte Carlo over a box), not the sweep's seeded draws. This
-runs such a list through the sweep engine's helper (`_sweep.engine.DeviceBatches`): padded
+runs such a list through the device batching of the study layer (`device.DeviceBatches`): padded
 to a multiple of `batch_size × n_devices` (the padding repeats the last point and is cut off
 again), `vmap`ped over a microbatch per device, the same compiled program dispatched to every
 device. Each device runs its own solver loop.
@@ -30,10 +30,10 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ._progress import Progress, compile_notice
-from ._sweep.engine import DeviceBatches, pad_with_last
-from ._sweep.store import _chunk_path, _read_chunk, _write_chunk
-from ._validate import check_int
+from .._progress import Progress, compile_notice
+from .._validate import check_int
+from .chunks import chunk_path, read_chunk, write_chunk
+from .device import DeviceBatches, pad_with_last
 
 PointFn = Callable[..., dict]
 
@@ -103,8 +103,8 @@ def run_points(
     with Progress(n, label=label, unit="runs", enabled=progress) as bar:
         for k, start in enumerate(range(0, n, chunk_size)):
             index = np.arange(start, min(start + chunk_size, n), dtype=np.int64)
-            path = _chunk_path(Path(store), k) if store is not None else None
-            arrays = _read_chunk(path, run_key, index) if path is not None else None
+            path = chunk_path(Path(store), k) if store is not None else None
+            arrays = read_chunk(path, run_key, index) if path is not None else None
             if arrays is not None:
                 bar.skip(index.size)
             else:
@@ -112,7 +112,7 @@ def run_points(
                     arrays = {"index": index, **runner.run({p: v[index] for p, v in points.items()})}
                 if path is not None and jax.process_index() == 0:
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    _write_chunk(path, arrays, run_key)
+                    write_chunk(path, arrays, run_key)
                 bar.update(index.size)
             chunks.append(arrays)
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0] if k != "index"}

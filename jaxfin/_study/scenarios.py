@@ -1,4 +1,8 @@
-"""Batched ensembles of scenarios: stacking, indexing and the sweep's sample stream."""
+"""Stacked scenarios: an ensemble as one `Scenario` whose leaves carry a leading sample axis
+(stacking, indexing, the sweep's sample stream drawn into it, the valid samples of a range)
+and the disjoint index ranges of the training, validation and calibration sets.
+
+(Not `points.run_points`, which runs a list of explicit parameter points through one scenario.)"""
 
 from __future__ import annotations
 
@@ -9,6 +13,21 @@ import numpy as np
 
 from .._distributions import apply_parameters, parameters_valid, sample_parameters
 from .._scenario import Scenario
+
+
+# The plant uncertainty a controller is tuned (or a fin co-designed) over when the config has no
+# [uncertain] table: damping, angle of attack and fin inertia (the sweep's syntax; the sweep's own
+# default, `jaxfin._sweep.DEFAULT_SWEEP_UNCERTAIN`, is a different, structural table).
+DEFAULT_TUNING_UNCERTAIN = {
+    "zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
+    "alpha_deg": {"dist": "uniform", "low": -10.0, "high": 10.0},
+    "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1},
+}
+# Disjoint index ranges of the sweep's sample stream (jax.random.key(seed), sample i):
+# training starts at 0 (the sweep's own first samples), validation and the μ_max
+# calibration draw far away, so the held-out set never overlaps a training set.
+VAL_OFFSET = 1 << 30
+CALIB_OFFSET = 1 << 29
 
 
 def stack_scenarios(scenarios) -> Scenario:

@@ -1,13 +1,15 @@
-"""The SPR bound over the whole uncertainty box, not only over drawn samples (issue 28 item 1).
+"""The SPR bound over the whole uncertainty box, not only over drawn samples: a drawn ensemble
+can miss the box's worst corner, and the tuner's μ cap and the co-design's SPR constraint must
+hold there too.
 
-μ* = min_i 2ζ_iω_i (eq 28) over the box of the `[uncertain]` table (`_worst_case.uncertainty_box`:
+μ* = min_i 2ζ_iω_i (eq 28) over the box of the `[uncertain]` table (`box.uncertainty_box`:
 a uniform's bounds, a truncnormal's truncation, ±3σ for unbounded distributions):
 
 - **ζ, a monotone parameter, at its worst corner.** ω_i does not depend on ζ (the modal
   damping 2ζ_iω_i of eq 19 is added after the eigensolution), so μ* is proportional to a
   sampled ζ and smallest at the box's lowest ζ, exactly. The search below pins ζ there.
 - **The other parameters** (α through p_a, J_f, E_b, ...), whose effect on ω_1 need not be
-  monotone, by the worst-case search of `jaxfin worst-case` (`_worst_case.projected_ascent`:
+  monotone, by the worst-case search of `jaxfin worst-case` (`box.projected_ascent`:
   multi-start projected Adam descent in the box coordinates, every start and step evaluated
   with its exact gradient through the FE assembly and the eigensolution; no time integration).
   A search is not a proof: the result says `exact` only when every other dimension of the box is
@@ -29,14 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._distributions import UncertainSpec, apply_parameters
-from ._worst_case import projected_ascent, uncertainty_box
+from .._distributions import UncertainSpec, apply_parameters
+from .box import projected_ascent, uncertainty_box
 
 # Parameters that μ* is monotone increasing in, set at their box's low end (module doc).
 MONOTONE_LOW = ("zeta",)
 STARTS, STEPS, LEARNING_RATE = 8, 30, 0.1  # the search's defaults (box coordinates)
 METHOD = ("zeta at the box's lowest value (mu* is proportional to zeta), the other uncertain parameters by "
-          "multi-start projected gradient descent of mu* over their box (jaxfin._spr_box)")
+          "multi-start projected gradient descent of mu* over their box (jaxfin._study.spr_box)")
 
 
 class BoxMuStar(NamedTuple):

@@ -4,7 +4,7 @@
 them into the scenario with `eqx.tree_at`, then FE assembly → modal model → SPR
 certificate → closed-loop solve (`throw=False`) → metrics. That function is `vmap`ped over
 a *microbatch* of `batch_size` samples per device, and every device runs that same
-compiled program on its own microbatch (`engine.DeviceBatches`). Each device runs its own solver loop;
+compiled program on its own microbatch (`jaxfin._study.device.DeviceBatches`). Each device runs its own solver loop;
 there are no collectives in the time loop. Only the metrics and coarse θ(t), u(t) (on `n_traj` points)
 leave the device.
 
@@ -68,34 +68,33 @@ disk use. Ctrl-C raises `SweepInterrupted` at the next microbatch, chunk or fina
 `jaxfin._interrupt` handler remembers a SIGINT that Python swallowed in a gc callback), saying
 how many samples and chunks are kept.
 
-**Layout.** `status`: the `Status` codes. `engine`: the per-sample computation
-(`evaluate_params`) and the per-device dispatch (`DeviceBatches`, `_Engine`). `result`:
-`SweepResult`, `RunStats` and the summary statistics. `store`: the chunk format, the
-manifest, resume and the config hash. `stream`: `SweepView` and the streamed final files. `api`: `sweep()`, `load_sweep_config`, the default
-ensemble and the final files (the figures are `jaxfin._plot.sweep`; every file is written
+**Layout.** The study layer (`jaxfin._study`) holds what the sweep shares with the other
+studies: the `Status` codes (`status`), the per-sample computation (`evaluate.evaluate_params`),
+the per-device dispatch (`device.DeviceBatches`), the chunk format and the config hash
+(`chunks`) and the sweep file reader (`inputs.load_sweep_config`). Here: `engine`: the sweep's
+`_Engine` over sample indices. `result`: `SweepResult`, `RunStats` and the summary statistics.
+`store`: the manifest and resume. `stream`: `SweepView` and the streamed final files. `api`:
+`sweep()`, the default
+ensemble (`DEFAULT_SWEEP_UNCERTAIN`) and the final files (the figures are `jaxfin._plot.sweep`; every file is written
 by `jaxfin._io`).
 """
 
-from .api import DEFAULT_UNCERTAIN, SweepInterrupted, default_batch_size, load_sweep_config, sweep, write_outputs
-from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, DeviceBatches, _Engine, _one_sample, _run_on_one_device, evaluate_params
+from .._study.device import DeviceBatches
+from .._study.evaluate import evaluate_params
+from .._study.inputs import load_sweep_config
+from .._study.status import DIVERGED, INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
+from .api import DEFAULT_SWEEP_UNCERTAIN, SweepInterrupted, default_batch_size, sweep, write_outputs
+from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, _Engine, _one_sample, _run_on_one_device
 from .result import ENVELOPE_PERCENTILES, FLAG_COLUMNS, PERCENTILES, RunStats, SweepResult, _from_chunks, _metric_stats, _stats, _summary
-from .status import DIVERGED, INVALID, NONFINITE, OK, SOLVER_FAILED, SPR_VIOLATED, STATUS, UNSTABLE, Status
 from .stream import CSV_MAX_SAMPLES, TABLE_FORMATS, SweepView, table_files
-from .store import (
-    _MAGIC,
-    FINAL_FILES,
-    FORMAT,
-    _chunk_indices,
-    _chunk_path,
-    _config_difference,
-    _config_hash,
-    _read_chunk,
-    _write_chunk,
-)
+from .store import FINAL_FILES, FORMAT, _config_difference
+
+# The name the README and earlier releases use for the sweep's default ensemble.
+DEFAULT_UNCERTAIN = DEFAULT_SWEEP_UNCERTAIN
 
 __all__ = [
-    "DEFAULT_BATCH_SIZE", "DEFAULT_UNCERTAIN", "FINAL_FILES", "FORMAT", "INVALID", "NONFINITE", "OK", "PERCENTILES",
-    "RunStats", "DIVERGED", "SweepInterrupted", "SweepView", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status", "SweepResult",
-    "UNSTABLE", "DeviceBatches",
+    "DEFAULT_BATCH_SIZE", "DEFAULT_SWEEP_UNCERTAIN", "DEFAULT_UNCERTAIN", "FINAL_FILES", "FORMAT", "INVALID", "NONFINITE", "OK",
+    "PERCENTILES", "RunStats", "DIVERGED", "SweepInterrupted", "SweepView", "SOLVER_FAILED", "SPR_VIOLATED", "STATUS", "Status",
+    "SweepResult", "UNSTABLE", "DeviceBatches",
     "evaluate_params", "load_sweep_config", "sweep", "write_outputs",
 ]

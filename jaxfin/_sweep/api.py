@@ -16,17 +16,19 @@ from .._io import atomic_write_bytes, json_bytes, load_scenario
 from .._plot.sweep import plot_envelope, plot_histograms
 from .._progress import Progress, fmt_bytes, fmt_time
 from .._scenario import Scenario
+from .._study import chunks
+from .._study.chunks import chunk_indices, chunk_path, config_hash as hash_config
+from .._study.inputs import load_sweep_config
 from .._validate import check_int, warn
-from . import store
 from .engine import BATCH_SIZE_BY_PLATFORM, DEFAULT_BATCH_SIZE, _Engine
 from .result import RunStats, SweepResult, _from_chunks
 from .stream import SweepView, import_pyarrow, table_files, write_csv, write_parquet, write_trajectories
-from .store import _chunk_indices, _chunk_path, _config_hash, _open_out, _prepare_out, _read_manifest, _share_plan
+from .store import _open_out, _prepare_out, _read_manifest, _share_plan
 
 # The ensemble of `jaxfin sweep` without --config (the paper's scenario; the same table as
 # examples/sweep_paper.toml): modal damping 0.3 … 0.8 %, the CFD moment slope and offset
 # ±10 % (1σ), the substrate modulus ±5 % (1σ, truncated at ±15 %).
-DEFAULT_UNCERTAIN = {
+DEFAULT_SWEEP_UNCERTAIN = {
     "zeta": {"dist": "uniform", "low": 0.003, "high": 0.008},
     "p_a": {"dist": "normal", "rel_std": 0.10},
     "m_a0": {"dist": "normal", "rel_std": 0.10},
@@ -34,12 +36,6 @@ DEFAULT_UNCERTAIN = {
 }
 
 
-def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]:
-    """Read a sweep file (a scenario TOML plus an `[uncertain]` table) and validate both."""
-    scenario, extras = load_scenario(path, extra_tables=("uncertain",))
-    if "uncertain" not in extras:
-        raise ValueError(f"sweep file {str(path)!r} has no [uncertain] table: add one, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
-    return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))
 
 
 def write_outputs(r: SweepView, out: str | os.PathLike, *, save_trajectories: bool = False, title: str = "",
@@ -199,7 +195,7 @@ def sweep(
     table_files(table, n_samples)  # a bad `table` is an error before any work
     if out_path is not None and writer and "samples.parquet" in table_files(table, n_samples):
         import_pyarrow()
-    config_hash, config_dict = _config_hash(
+    config_hash, config_dict = hash_config(
         scenario, spec, seed=seed, n_samples=n_samples, batch_size=batch_size, n_traj=n_traj
     )
     nominal_cert = scenario.spr()
@@ -233,7 +229,7 @@ def sweep(
     engine = _Engine(scenario, spec, seed, n_traj, batch_size, devices)
     keep = out_path is None  # in memory: every chunk is kept; with `out`, the chunks on disk are the result
     chunks: list[dict] = []
-    reused_sizes = [int(np.sum(_chunk_indices(k, chunk_size, n_samples) >= 0)) for k in reused]
+    reused_sizes = [int(np.sum(chunk_indices(k, chunk_size, n_samples) >= 0)) for k in reused]
     n_reused, n_skipped = len(reused), sum(reused_sizes)
     n_done = n_skipped
     t_start = time.perf_counter()
@@ -243,7 +239,7 @@ def sweep(
     try:
         with bar:
             for k in range(n_chunks):
-                expected = _chunk_indices(k, chunk_size, n_samples)
+                expected = chunk_indices(k, chunk_size, n_samples)
                 idx = expected[expected >= 0]
                 if k not in reused:
                     try:
@@ -252,9 +248,9 @@ def sweep(
                         kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
                         raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
                     if out_path is not None and writer:
-                        # Through the module, so that a test can wrap `store._write_chunk`.
-                        path = _chunk_path(out_path, k)
-                        store._write_chunk(path, arrays, config_hash)
+                        # Through the module, so that a test can wrap `chunks.write_chunk`.
+                        path = chunk_path(out_path, k)
+                        chunks.write_chunk(path, arrays, config_hash)
                         estimate.chunk_written(path, expected.size)
                     bar.update(idx.size)
                     n_done += idx.size
@@ -297,8 +293,8 @@ def _kept_message(out: Path) -> str:
     if m is None:
         return f"interrupted before the sweep started: nothing is kept in {str(out)!r}"
     n, c, n_chunks = int(m["n_samples"]), int(m["chunk_size"]), int(m["n_chunks"])
-    kept = [j for j in range(n_chunks) if _chunk_path(out, j).is_file()]
-    n_kept = sum(int(np.sum(_chunk_indices(j, c, n) >= 0)) for j in kept)
+    kept = [j for j in range(n_chunks) if chunk_path(out, j).is_file()]
+    n_kept = sum(int(np.sum(chunk_indices(j, c, n) >= 0)) for j in kept)
     return (f"interrupted after {n_kept}/{n} samples ({len(kept)} chunk{'s' * (len(kept) != 1)} kept in "
             f"{str(out)!r}); rerun with --resume")
 

@@ -10,7 +10,7 @@ import numpy as np
 from .._io import json_float
 from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
 from .._io import import_pandas as _pandas
-from .status import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE
+from .._study.status import INVALID, OK, SPR_VIOLATED, STATUS, UNSTABLE
 from .store import FORMAT
 
 PERCENTILES = (1, 5, 50, 95, 99)

@@ -40,8 +40,8 @@ from .._metrics import SCALAR_METRICS
 from .._params import UNCERTAIN
 from .result import (ENVELOPE_PERCENTILES, FLAG_COLUMNS, RunStats, SweepRows, _envelope_quantiles, _summary, flag_cells,
                      table_columns, table_frame)
-from .status import INVALID
-from .store import _chunk_indices, _chunk_path, _read_chunk
+from .._study.status import INVALID
+from .._study.chunks import chunk_indices, chunk_path, read_chunk
 
 # The memory of one envelope pass (θ and u of the finished rows, a block of time points).
 ENVELOPE_BLOCK_BYTES = 128 * 2**20
@@ -89,13 +89,13 @@ class ChunkStore:
 
     def missing(self) -> list[int]:
         """The chunks whose files are absent (a stat each; nothing is read)."""
-        return [k for k in range(self.n_chunks) if not _chunk_path(self.path, k).is_file()]
+        return [k for k in range(self.n_chunks) if not chunk_path(self.path, k).is_file()]
 
     def read(self, k: int) -> dict[str, np.ndarray]:
         """Chunk k, verified (checksum, config, indices); its first row is the nominal for k = 0."""
-        arrays = _read_chunk(_chunk_path(self.path, k), self.config_hash, _chunk_indices(k, self.chunk_size, self.n_samples))
+        arrays = read_chunk(chunk_path(self.path, k), self.config_hash, chunk_indices(k, self.chunk_size, self.n_samples))
         if arrays is None:
-            raise ValueError(f"{str(_chunk_path(self.path, k))!r} is missing or corrupt: finish the sweep with "
+            raise ValueError(f"{str(chunk_path(self.path, k))!r} is missing or corrupt: finish the sweep with "
                              f"`jaxfin sweep --resume --out {self.path}`")
         return arrays
 
@@ -104,7 +104,7 @@ class ChunkStore:
 
         The chunk's checksum covers the whole file, so this partial read trusts the file:
         the sweep verified it when it wrote or resumed it, and `read` verifies."""
-        with open(_chunk_path(self.path, k), "rb") as f:
+        with open(chunk_path(self.path, k), "rb") as f:
             f.readline()  # the magic and checksum line; zipfile finds the archive after it
             with np.load(f, allow_pickle=False) as z:
                 out = {n: z[n] for n in names}
@@ -246,7 +246,7 @@ class SweepView(SweepRows):
 
     def _chunk_row_counts(self):
         for k in range(self.store.n_chunks):
-            idx = _chunk_indices(k, self.store.chunk_size, self.n_samples)
+            idx = chunk_indices(k, self.store.chunk_size, self.n_samples)
             yield idx[idx >= 0]
 
     # -- tables -------------------------------------------------------------------------

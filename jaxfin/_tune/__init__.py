@@ -50,18 +50,18 @@ Modules: `config` (`TuneConfig`, the `[tune]` parser, the default ensemble), `en
 """
 
 from .config import (
-    CALIB_OFFSET as CALIB_OFFSET,
-    DEFAULT_UNCERTAIN as DEFAULT_UNCERTAIN,
     GAMMA_MODES as GAMMA_MODES,
     OBJECTIVES as OBJECTIVES,
     OPTIMIZERS as OPTIMIZERS,
-    VAL_OFFSET as VAL_OFFSET,
     VOLTAGE_TERMS as VOLTAGE_TERMS,
     TuneConfig as TuneConfig,
     tune_config_from_dict as tune_config_from_dict,
     with_tuning_options as with_tuning_options,
 )
-from .ensemble import (
+from .._study.scenarios import (
+    CALIB_OFFSET as CALIB_OFFSET,
+    DEFAULT_TUNING_UNCERTAIN as DEFAULT_TUNING_UNCERTAIN,
+    VAL_OFFSET as VAL_OFFSET,
     batch_size as batch_size,
     index_batch as index_batch,
     sample_ensemble as sample_ensemble,

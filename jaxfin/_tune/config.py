@@ -141,18 +141,6 @@ def with_tuning_options(sc: Scenario, cfg: TuneConfig) -> Scenario:
     return eqx.tree_at(lambda s: s.options, sc, opts)
 
 
-# Used when the config has no [uncertain] table (same syntax as the sweep's).
-DEFAULT_UNCERTAIN = {
-    "zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
-    "alpha_deg": {"dist": "uniform", "low": -10.0, "high": 10.0},
-    "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1},
-}
-# Disjoint index ranges of the sweep's sample stream (jax.random.key(seed), sample i):
-# training starts at 0 (the sweep's own first samples), validation and the μ_max
-# calibration draw far away, so the held-out set never overlaps a training set.
-VAL_OFFSET = 1 << 30
-CALIB_OFFSET = 1 << 29
-
 def _objective(cfg: TuneConfig, sc: Scenario) -> str:
     if cfg.objective is not None:
         return cfg.objective

@@ -17,7 +17,7 @@ from .._modal import spr_certificate
 from .._online import forward_mode, simulate_metrics
 from .._scenario import Scenario
 from .config import TuneConfig, _objective
-from .ensemble import batch_size
+from .._study.scenarios import batch_size
 from .params import apply_gains, params_to_gains
 
 

@@ -10,7 +10,8 @@ import jax
 import numpy as np
 
 from .._progress import Progress, compile_notice
-from .config import CALIB_OFFSET, TuneConfig, _objective
+from .._study.scenarios import CALIB_OFFSET
+from .config import TuneConfig, _objective
 from .params import gains_to_user, params_for_gains
 from .result import TuneTiming, TuneTrajectories, TuningRun
 from .tuner import EnsembleEval, Tuner

@@ -18,9 +18,9 @@ from .._distributions import parse_uncertain
 from .._metrics import Metrics
 from .._online import OnlineResult, forward_mode, simulate_metrics
 from .._scenario import Scenario
-from .._spr_box import search_mu_star
-from .config import DEFAULT_UNCERTAIN, VAL_OFFSET, TuneConfig, with_tuning_options
-from .ensemble import batch_size, index_batch, valid_samples
+from .._study.spr_box import search_mu_star
+from .config import TuneConfig, with_tuning_options
+from .._study.scenarios import DEFAULT_TUNING_UNCERTAIN, VAL_OFFSET, batch_size, index_batch, valid_samples
 from .loss import (
     SampleTerms,
     _batch_sums,
@@ -62,7 +62,7 @@ class Tuner:
     def __init__(self, base: Scenario, cfg: TuneConfig, uncertain: dict | None = None, *, devices=None):
         self.cfg = cfg
         self.base = with_tuning_options(base, cfg)
-        table = DEFAULT_UNCERTAIN if uncertain is None else uncertain
+        table = DEFAULT_TUNING_UNCERTAIN if uncertain is None else uncertain
         if cfg.tune_mu and isinstance(table, dict) and "mu" in table:
             raise ValueError("[uncertain] samples mu, but [tune] tunes it (tune_mu = true): remove one of them")
         self.spec = parse_uncertain(table, self.base, source="[uncertain]")
@@ -154,7 +154,7 @@ class Tuner:
         if not certifiable.any():
             raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
         # The cap holds over the [uncertain] box, not only over the drawn samples (issue 28
-        # item 1): ζ at its lowest value, the other parameters by a search (`jaxfin._spr_box`).
+        # item 1): ζ at its lowest value, the other parameters by a search (`jaxfin._study.spr_box`).
         self.spr_box = search_mu_star(self.base, self.spec, seed=cfg.seed)
         mu_max = float(min(mu_star[certifiable].min(), self.spr_box.mu_star) * (1.0 - cfg.spr_margin))
         mu0 = cfg.mu_init if cfg.mu_init is not None else float(c.mu)
