@@ -48,7 +48,7 @@ from jaxfin._codesign.certificate import tight_batch
 from jaxfin._codesign.problem import Q_NAMES, static_voltage
 from jaxfin._study.param_box import from_unit_box
 from jaxfin._codesign.report import report as _report
-from jaxfin._io import load_scenario
+from jaxfin._io import read_scenario_tables
 from jaxfin._plot.codesign import codesign_figure
 
 from . import reference as ref
@@ -57,7 +57,7 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "codesign_field.tom
 
 
 def _example(design=None, **overrides):
-    sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    sc, extras = read_scenario_tables(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     table = dict(extras["codesign"], **overrides)
     cfg = codesign_config_from_dict(table)
     dvars = parse_param_box(extras["design"] if design is None else design, sc)
@@ -193,7 +193,7 @@ def test_masked_quantile_matches_numpy():
     ],
 )
 def test_bad_design_is_refused_before_tracing(design, fragment):
-    sc, _ = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    sc, _ = read_scenario_tables(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     traces = dict(TRACES)
     with pytest.raises(ValueError) as e:
         parse_param_box(design, sc)
@@ -210,7 +210,7 @@ def test_bad_codesign_table_and_cli_one_line(tmp_path, capsys):
         codesign_config_from_dict({"field_max": -1.0})
     with pytest.raises(TypeError, match="codesign.steps = 2.5"):
         codesign_config_from_dict({"steps": 2.5})
-    sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    sc, extras = read_scenario_tables(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     dvars = parse_param_box({"mu": {"low": 0.05, "high": 2.0}}, sc)
     with pytest.raises(ValueError, match="samples mu, which \\[design\\] optimizes"):
         Codesigner(sc, dvars, codesign_config_from_dict({}), {"mu": {"dist": "uniform", "low": 0.1, "high": 0.2}})
@@ -255,7 +255,7 @@ def _certificate_catches_what_the_default_solver_misses(tmp_path, capsys):
     text = text.replace("learning_rate = 0.05", "learning_rate = 1e-9\nbaseline = false")
     cfg_path = tmp_path / "certify.toml"
     cfg_path.write_text(text)
-    sc, extras = load_scenario(cfg_path, extra_tables=("design", "codesign", "uncertain"))
+    sc, extras = read_scenario_tables(cfg_path, extra_tables=("design", "codesign", "uncertain"))
     d = Codesigner(sc, parse_param_box(extras["design"], sc), codesign_config_from_dict(extras["codesign"]), extras["uncertain"])
     val, z0 = d.val_batch(), d.z0()
     h_p = float(sc.beam.h_p)
@@ -475,7 +475,7 @@ def test_codesign_spr_over_the_box_stop_reason_and_design_file(tmp_path, capsys,
 
 
 def test_codesign_file_in_every_reader_and_path_api(tmp_path, capsys):
-    """A co-design file is a scenario file for simulate/modal/load_scenario (its [design],
+    """A co-design file is a scenario file for simulate/modal/read_scenario_tables (its [design],
     [codesign], [pareto] tables skipped, as a sweep file's [uncertain]); `jaxfin.codesign`
     takes its path (errors in its tables raised before tracing)."""
     sc = jaxfin.load_scenario(EXAMPLE)

@@ -35,7 +35,7 @@ from jaxfin._codesign import (
     parse_pareto_flag,
     run_codesign,
 )
-from jaxfin._io import JOB_MARKER, load_scenario
+from jaxfin._io import JOB_MARKER, read_scenario_tables
 from jaxfin._plot.pareto import pareto_figure
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "codesign_field.toml"
@@ -51,7 +51,7 @@ START = {
 
 
 def _tables():
-    sc, extras = load_scenario(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
+    sc, extras = read_scenario_tables(EXAMPLE, extra_tables=("design", "codesign", "uncertain"))
     return sc, extras
 
 

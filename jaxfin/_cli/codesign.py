@@ -141,14 +141,14 @@ def run(args) -> int:
     from .. import _interrupt
     from .._codesign.outputs import write_outputs
     from .._codesign.run import CODESIGN_TABLES
-    from .._io import load_scenario
+    from .._io import read_scenario_tables
     from .._scenario import Scenario
 
     # Ctrl-C (issue 28 item 11): a co-design writes its files only at the end; say so.
     _interrupt.finished("interrupted: no result was written (a co-design writes its files at the end, and codesign has "
                         "no --resume); rerun with a smaller --steps cap for a shorter run")
     if args.config:
-        sc, extras = load_scenario(args.config, extra_tables=CODESIGN_TABLES)
+        sc, extras = read_scenario_tables(args.config, extra_tables=CODESIGN_TABLES)
         if "design" not in extras:
             raise ValueError(f"{args.config}: no [design] table: name the parameters to optimize, e.g. "
                              "h_p = { low = 1e-4, high = 1e-3 }")

@@ -26,12 +26,12 @@ def add_parser(sub):
 def run(args) -> int:
     import numpy as np
 
-    from .._io import load_scenario
+    from .._io import read_scenario_tables
     from .._runs import compare_table, run_case, variants, write_compare
     from .._scenario import Scenario
 
     if args.config:
-        sc, extra = load_scenario(args.config, extra_tables=("compare",))
+        sc, extra = read_scenario_tables(args.config, extra_tables=("compare",))
     else:
         sc, extra = Scenario.paper(), {}
     sc = with_horizon(sc, args.T)

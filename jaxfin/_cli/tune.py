@@ -71,13 +71,13 @@ def run(args) -> int:
 
     start_distributed(args)  # before anything initializes a JAX backend
     from .._distributed import is_writer
-    from .._io import load_scenario
+    from .._io import read_scenario_tables
     from .._scenario import Scenario
     from .._tune import Tuner, run_tuning, tune_config_from_dict
     from .._tune.outputs import write_outputs
 
     if args.config:
-        sc, extras = load_scenario(args.config, extra_tables=("tune", "uncertain"))
+        sc, extras = read_scenario_tables(args.config, extra_tables=("tune", "uncertain"))
     else:
         sc, extras = Scenario.paper(), {}
     sc = with_horizon(sc, args.T)  # --T: the horizon of every training and validation run

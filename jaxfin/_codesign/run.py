@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._study import spr_box as _spr_box
-from .._io import load_scenario
+from .._io import read_scenario_tables
 from .._progress import Progress
 from .._scenario import Scenario
 from .._study.scenarios import stack_scenarios
@@ -294,7 +294,7 @@ def read_tables(scenario, design, codesign, uncertain, pareto=None):
     tables fill the ones not given (None). **Raises:** `ValueError` for a file without
     `[design]` when none is given."""
     if isinstance(scenario, (str, os.PathLike)):
-        sc, extras = load_scenario(scenario, extra_tables=CODESIGN_TABLES)
+        sc, extras = read_scenario_tables(scenario, extra_tables=CODESIGN_TABLES)
         if design is None and "design" not in extras:
             raise ValueError(f"{os.fspath(scenario)}: no [design] table: name the parameters to optimize, e.g. "
                              "h_p = { low = 1e-4, high = 1e-3 }")

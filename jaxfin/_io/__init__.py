@@ -25,7 +25,7 @@ from .scenario_file import (
     SCHEMA as SCHEMA,
     SOLVERS as SOLVERS,
     check_plausible as check_plausible,
-    load_scenario as load_scenario,
+    read_scenario_tables as read_scenario_tables,
     read_scenario as read_scenario,
     read_toml as read_toml,
     scenario_from_dict as scenario_from_dict,

@@ -43,7 +43,7 @@ for _p in PARAMS:
 
 # [simulation] solver names -> the time integrator (the seam of `jaxfin/_solver`).
 SOLVERS = {"rosenbrock": RosenbrockSolver, "kvaerno5": DiffraxSolver}
-# The tables of the other file kinds that `load_scenario` skips (with a note).
+# The tables of the other file kinds that `read_scenario` (`jaxfin.load_scenario`) skips (with a note).
 OTHER_TABLES = ("uncertain", "tune", "compare", "design", "codesign", "pareto", "calibrate")
 
 
@@ -283,7 +283,7 @@ def read_toml(path: str | os.PathLike) -> dict:
         raise PermissionError(f"config file {str(p)!r} is not readable (permission denied)") from None
 
 
-def load_scenario(path: str | os.PathLike, *, extra_tables: tuple[str, ...] = ()) -> tuple[Scenario, dict]:
+def read_scenario_tables(path: str | os.PathLike, *, extra_tables: tuple[str, ...] = ()) -> tuple[Scenario, dict]:
     """Read and validate a scenario TOML file (the commands' reader: tables other than the
     scenario's and `extra_tables` are errors). See `scenario_from_dict`; the public
     `jaxfin.load_scenario` is `read_scenario`."""
@@ -368,7 +368,7 @@ def _finite_tree(v: Any) -> bool:
 
 
 def scenario_to_toml(sc: Scenario) -> str:
-    """The scenario as a TOML file that `load_scenario` reads back to the same scenario.
+    """The scenario as a TOML file that `read_scenario_tables` reads back to the same scenario.
 
     Keys whose value is not finite (`u_max = inf`: no limit) are left out, which means the
     same thing (their default)."""

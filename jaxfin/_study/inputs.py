@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 from .._distributions import UncertainSpec, parse_uncertain
-from .._io import load_scenario
+from .._io import read_scenario_tables
 from .._metrics import SCALAR_METRICS
 from .._scenario import Scenario
 from .._validate import did_you_mean
@@ -48,7 +48,7 @@ def run_key(scenario, spec, fn, *, seed, n, batch_size) -> str:
 
 def load_sweep_config(path: str | os.PathLike) -> tuple[Scenario, UncertainSpec]:
     """Read a sweep file (a scenario TOML plus an `[uncertain]` table) and validate both."""
-    scenario, extras = load_scenario(path, extra_tables=("uncertain",))
+    scenario, extras = read_scenario_tables(path, extra_tables=("uncertain",))
     if "uncertain" not in extras:
         raise ValueError(f"sweep file {str(path)!r} has no [uncertain] table: add one, e.g. zeta = {{ dist = \"uniform\", low = 0.003, high = 0.008 }}")
     return scenario, parse_uncertain(extras["uncertain"], scenario, source=str(path))

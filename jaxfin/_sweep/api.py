@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import _distributed as _dist, _interrupt
 from .._distributions import UncertainSpec, parse_uncertain
-from .._io import atomic_write_bytes, json_bytes, load_scenario
+from .._io import atomic_write_bytes, json_bytes, read_scenario_tables
 from .._plot.sweep import plot_envelope, plot_histograms
 from .._progress import Progress, fmt_bytes, fmt_time
 from .._scenario import Scenario
@@ -138,7 +138,7 @@ def sweep(
         if uncertain is None:
             scenario, spec = load_sweep_config(config)
         else:
-            scenario, _ = load_scenario(config, extra_tables=("uncertain",))
+            scenario, _ = read_scenario_tables(config, extra_tables=("uncertain",))
             spec = uncertain if isinstance(uncertain, UncertainSpec) else parse_uncertain(uncertain, scenario)
     else:
         raise TypeError(f"config = {config!r} is invalid: must be a sweep TOML path or a jaxfin.Scenario")
