@@ -34,7 +34,7 @@ from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
 from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
 from jaxfin._calibrate.run import Z_95, _logit, build, covariance, unpack
-from jaxfin._calibrate.sobol import sobol
+from jaxfin._calibrate.quasi_random import sobol_sequence
 from jaxfin._cli import main
 from jaxfin._distributions import sample_parameters
 from jaxfin._sweep import load_sweep_config
@@ -64,7 +64,7 @@ def bench():
 
 
 def test_sobol_points_match_scipy():
-    assert np.array_equal(sobol(33, 7, skip=1), scipy.stats.qmc.Sobol(7, scramble=False).random(64)[1:34])
+    assert np.array_equal(sobol_sequence(33, 7, skip=1), scipy.stats.qmc.Sobol(7, scramble=False).random(64)[1:34])
 
 
 def test_bench_fit_agrees_with_scipy_on_the_reference_model(bench):

@@ -10,7 +10,7 @@ experiments e (scenario overrides, a CSV of θ / θ̇ / u at times t_k, scalar t
 
 by Levenberg–Marquardt (optimistix) in unbounded coordinates w (x = box(sigmoid(w))), the
 Jacobian by forward mode through the closed loop (`problem`), from `n_starts` starts (the
-initial values, then Sobol points of the box: `sobol`); the best start is kept. With
+initial values, then Sobol points of the box: `quasi_random`); the best start is kept. With
 `noise = "estimate"` the σ_s are the residual standard deviations per signal, iterated.
 
 **Uncertainty.** At the optimum, the Gauss–Newton covariance (JᵀJ)⁻¹ of the weighted
@@ -21,7 +21,7 @@ combination moves the cost by less than ½) is reported as not identifiable, by 
 the intervals of its parameters are not given.
 
 Modules: `config` (the file), `observe` (`SampleObserver`: the signals at the measurement
-times from the dense output), `problem` (residuals, the compiled LM solve), `sobol`, `run`
+times from the dense output), `problem` (residuals, the compiled LM solve), `quasi_random` (the starts), `run`
 (`run_calibration`, `calibrate`), `result` (`CalibrationRun`), `outputs` (files; imported by
 the CLI only, as it draws).
 """

@@ -36,7 +36,7 @@ _SHARED = ("simulation", "beam.n_elements", "controller.reference", "controller.
 # (docs/calibration.md): a direction with s < 1 changes the cost by less than one unit (one
 # standard deviation of the data) for a relative change of 100 % of its parameter combination.
 IDENTIFIABILITY = 1.0
-MAX_PARAMETERS = 10  # the Sobol generator's dimensions (sobol.py)
+MAX_PARAMETERS = 10  # the Sobol generator's dimensions (quasi_random.py)
 
 
 @dataclass(frozen=True)

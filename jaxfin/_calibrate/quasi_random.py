@@ -1,5 +1,6 @@
-"""Unscrambled Sobol points (Joe & Kuo's direction numbers, `new-joe-kuo-6.21201`, the first
-10 dimensions), for the calibration's multi-start. Point 0 is the origin; `sobol(n, d, skip)`
+"""Quasi-random starting points: the unscrambled Sobol sequence (Joe & Kuo's direction numbers, `new-joe-kuo-6.21201`, the first
+10 dimensions), for the calibration's multi-start (not the Sobol
+variance indices of `jaxfin._sensitivity.sobol_indices`). Point 0 is the origin; `sobol_sequence(n, d, skip)`
 returns points skip .. skip + n − 1 (Gray-code order, as `scipy.stats.qmc.Sobol(scramble=False)`)."""
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def _directions(d: int) -> np.ndarray:
     return v
 
 
-def sobol(n: int, d: int, skip: int = 0) -> np.ndarray:
+def sobol_sequence(n: int, d: int, skip: int = 0) -> np.ndarray:
     """(n, d) Sobol points in [0, 1)^d, points `skip` .. `skip + n − 1`."""
     if not 1 <= d <= len(_JOE_KUO) + 1:
         raise ValueError(f"sobol: d = {d} dimensions: at most {len(_JOE_KUO) + 1}")

@@ -17,7 +17,7 @@ from .._study.scenarios import stack_scenarios
 from .config import SIGNALS, Calibration, parse_calibration, read_calibration
 from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
 from .result import CalibrationRun
-from .sobol import sobol
+from .quasi_random import sobol_sequence
 
 Z_95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable direction, in its standard errors
@@ -74,7 +74,7 @@ def starts(cal: Calibration, n: int) -> np.ndarray:
     z0 = np.array([v.to_unit(v.init) for v in cal.params])
     if n == 1:
         return z0[None]
-    return np.vstack([z0[None], sobol(n - 1, len(cal.params), skip=1)])
+    return np.vstack([z0[None], sobol_sequence(n - 1, len(cal.params), skip=1)])
 
 
 def unpack(r, arrays: Arrays):
