@@ -43,7 +43,7 @@ from ._scenario import Scenario
 from ._study.gradients import FinValues, fin_gradients
 from ._study.inputs import DEFAULT_METRICS, METRIC_NAMES, check_metrics, load_study, run_key
 from ._study.points import run_points
-from ._study.status import STATUS
+from ._study.status import SPR_VIOLATED, STATUS
 from ._validate import check_int, warn
 
 LEVEL = 0.95

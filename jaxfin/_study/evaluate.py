@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._distributions import apply_parameters, parameters_valid
+from .._distributions import apply_parameters, nominal_parameters, parameters_valid
 from .._metrics import NOT_REACHED_NAN, SCALAR_METRICS
 from .._modal import spr_certificate
 from .._online import forward_mode, no_derivatives, simulate_metrics
