@@ -15,7 +15,7 @@ from .._study.param_box import apply_values
 from .._io import atomic_write_bytes, scenario_to_toml, write_run_files
 from .._plot.calibrate import plot_calibration
 from .._version import __version__
-from .problem import Spec
+from .problem import CalibrationSpec
 from .result import CalibrationRun
 
 CALIBRATE_JSON = "calibrate.json"
@@ -26,7 +26,7 @@ POSTERIOR_TOML = "posterior.toml"
 def posterior_scenario(run: CalibrationRun):
     """The base scenario (the file's tables, without the experiments' overrides) at the estimate."""
     cal = run.calibration
-    spec = Spec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=(),
+    spec = CalibrationSpec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=(),
                 has_data=False, has_targets=False, final_only=False, rtol=1.0, atol=1.0, max_steps=1)
     return apply_values(cal.base, jnp.asarray([run.estimate[n] for n in run.estimate]), spec)
 

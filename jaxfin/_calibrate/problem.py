@@ -44,7 +44,7 @@ FINAL_VALUES = {"final_voltage": (2, 1.0), "theta_final_deg": (0, 180.0 / 3.1415
 FAILED_RESIDUAL = 1e4  # the residual of every entry of a failed solve (finite: LM rejects the step)
 
 
-class Spec(eqx.Module):
+class CalibrationSpec(eqx.Module):
     """What fixes the compiled program (all static): the parameters' field paths and scales
     (`from_unit_box`, `apply_values`), the target metrics' names, whether any experiment has data
     or targets, and the optimizer's tolerances and step cap."""
@@ -99,17 +99,17 @@ class _Pair(AbstractObserver):
         return (self.samples.update(cl, state[0], step, accept), self.online.update(cl, state[1], step, accept))
 
 
-def to_x(w, spec: Spec, box: Box):
+def to_x(w, spec: CalibrationSpec, box: Box):
     """Unbounded w → the parameters x in their box (module doc)."""
     return from_unit_box(jax.nn.sigmoid(w), spec, box)
 
 
-def dx_dw(w, spec: Spec, box: Box):
+def dx_dw(w, spec: CalibrationSpec, box: Box):
     """∂x_j/∂w_j (p,) (the mapping is diagonal)."""
     return jax.vmap(lambda e: jax.jvp(lambda v: to_x(v, spec, box), (w,), (e,))[1])(jnp.eye(w.shape[0])).diagonal()
 
 
-def experiment_outputs(x, sc, ts, spec: Spec):
+def experiment_outputs(x, sc, ts, spec: CalibrationSpec):
     """One experiment at parameters x: the (3, m) table of θ, θ̇, u at `ts`, the (K,) target
     metrics, and whether the solve succeeded."""
     s = apply_values(sc, x, spec)
@@ -146,12 +146,12 @@ def experiment_outputs(x, sc, ts, spec: Spec):
     return tab, mv, done
 
 
-def model_outputs(x, arrays: Arrays, spec: Spec):
+def model_outputs(x, arrays: Arrays, spec: CalibrationSpec):
     """All experiments (vmapped): tables (E, 3, m), metrics (E, K), ok (E,)."""
     return jax.vmap(lambda sc, ts: experiment_outputs(x, sc, ts, spec))(arrays.batch, arrays.ts)
 
 
-def residuals_x(x, arrays: Arrays, spec: Spec):
+def residuals_x(x, arrays: Arrays, spec: CalibrationSpec):
     """The weighted residual vector r(x) (module doc); a failed solve gives FAILED_RESIDUAL."""
     tab, mv, ok = model_outputs(x, arrays, spec)
     r_data = jnp.where(arrays.w > 0, (tab - arrays.y) * arrays.w, 0.0).reshape(-1)
@@ -167,14 +167,14 @@ def _residuals_w(w, arrays, spec):
     return residuals_x(to_x(w, spec, arrays.box), arrays, spec)
 
 
-def value_and_jacobian(w, arrays: Arrays, spec: Spec):
+def value_and_jacobian(w, arrays: Arrays, spec: CalibrationSpec):
     """(r(w), ∂r/∂w) by forward mode (one jvp per parameter, batched)."""
     f = lambda v: _residuals_w(v, arrays, spec)
     J, r = jax.jacfwd(lambda v: (f(v), f(v)), has_aux=True)(w)
     return r, J
 
 
-def _lm_residual(spec: Spec):
+def _lm_residual(spec: CalibrationSpec):
     @jax.custom_jvp
     def fn(w, arrays):
         return _residuals_w(w, arrays, spec)
@@ -200,7 +200,7 @@ class Fit(NamedTuple):
 
 
 @eqx.filter_jit
-def solve(w0, arrays: Arrays, spec: Spec) -> Fit:
+def solve(w0, arrays: Arrays, spec: CalibrationSpec) -> Fit:
     """Levenberg–Marquardt (optimistix) from w0; the residuals and Jacobian at the accepted
     optimum come from the solver's state (no extra solve)."""
     lm = optx.LevenbergMarquardt(rtol=spec.rtol, atol=spec.atol)

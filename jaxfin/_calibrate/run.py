@@ -15,7 +15,7 @@ import numpy as np
 from .._online import forward_mode
 from .._study.scenarios import stack_scenarios
 from .config import SIGNALS, Calibration, parse_calibration, read_calibration
-from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
+from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, CalibrationSpec, dx_dw, solve, to_x
 from .result import CalibrationRun
 from .quasi_random import sobol_sequence
 
@@ -32,13 +32,13 @@ def _logit(z):
     return np.log(z) - np.log1p(-z)
 
 
-def build(cal: Calibration, sigma: dict[str, float]) -> tuple[Spec, Arrays]:
+def build(cal: Calibration, sigma: dict[str, float]) -> tuple[CalibrationSpec, Arrays]:
     """The static spec and the data arrays of `cal`, with the noise stds `sigma` per signal."""
     exps = cal.experiments
     T = float(cal.base.options.T)
     metrics = tuple(sorted({k for e in exps for k in e.targets}))
     has_data = any(e.data for e in exps)
-    spec = Spec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=metrics,
+    spec = CalibrationSpec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=metrics,
                 has_data=has_data, has_targets=bool(metrics), final_only=bool(metrics) and set(metrics) <= set(FINAL_VALUES),
                 rtol=cal.config.rtol, atol=cal.config.atol,
                 max_steps=cal.config.max_steps)
@@ -158,7 +158,7 @@ def name_combination(names, v, s, threshold) -> dict:
             "std_log": float(1.0 / s) if s > 0 else math.inf, "text": text}
 
 
-def profile_likelihood(cal: Calibration, spec: Spec, arrays: Arrays, fit, std: np.ndarray, which) -> dict:
+def profile_likelihood(cal: Calibration, spec: CalibrationSpec, arrays: Arrays, fit, std: np.ndarray, which) -> dict:
     """The profile likelihood of each parameter j in `which` (docs/calibration.md): x_j held at
     x̂_j ± c·σ̂_j for c in PROFILE_SE (inside the box), the others refitted by LM from the
     previous point outward (one compiled program: the pin is data), and the deviance

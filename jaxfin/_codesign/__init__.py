@@ -69,7 +69,7 @@ from .config import (
     DEFAULT_CODESIGN as DEFAULT_CODESIGN,
     DEFAULT_DESIGN as DEFAULT_DESIGN,
     DEFAULT_THETA_CMD_DEG as DEFAULT_THETA_CMD_DEG,
-    OBJECTIVES as OBJECTIVES,
+    DESIGN_OBJECTIVES as DESIGN_OBJECTIVES,
     CodesignConfig as CodesignConfig,
     codesign_config_from_dict as codesign_config_from_dict,
 )
@@ -79,7 +79,7 @@ from .._study.param_box import (
     from_unit_box as from_unit_box,
     parse_param_box as parse_param_box,
 )
-from .optimizer import TRACES as TRACES, Codesigner as Codesigner, Evaluation as Evaluation, StepInfo as StepInfo
+from .optimizer import TRACES as TRACES, Codesigner as Codesigner, Evaluation as Evaluation, DesignStepInfo as DesignStepInfo
 from .problem import (
     Q_NAMES as Q_NAMES,
     Constraint as Constraint,
@@ -88,7 +88,7 @@ from .problem import (
     masked_quantile as masked_quantile,
     mass_of as mass_of,
     objective_value as objective_value,
-    Spec as Spec,
+    DesignSpec as DesignSpec,
     sample_quantities as sample_quantities,
 )
 from .result import CodesignRun as CodesignRun, CodesignTrajectories as CodesignTrajectories

@@ -13,17 +13,18 @@ from .._validate import check_field_unit, check_table, did_you_mean
 # The objective: a scalar metric of a run (`jaxfin.Metrics`, computed online) or a
 # structural quantity of the design (`mass` [kg], `omega1` [rad/s], `mu_star` [1/s]).
 STRUCTURAL = ("mass", "omega1", "mu_star")
-OBJECTIVES = tuple(k for k in SCALAR_METRICS if k != "settled") + STRUCTURAL
+DESIGN_OBJECTIVES = tuple(k for k in SCALAR_METRICS if k != "settled") + STRUCTURAL
 DIRECTIONS = ("minimize", "maximize")
 STATISTICS = ("mean", "quantile")
-OPTIMIZERS = ("adam", "sgd", "adabelief", "nadam")
+# The optimizers of the co-design step (a subset of `jaxfin._study.optim.OPTIMIZERS`).
+DESIGN_OPTIMIZERS = ("adam", "sgd", "adabelief", "nadam")
 
 
 class CodesignConfig(eqx.Module):
     """The `[codesign]` table (all static: it fixes the compiled step).
 
     **Fields:**
-    - `objective`: a scalar run metric (`OBJECTIVES`: `jaxfin.Metrics`' fields, online) or
+    - `objective`: a scalar run metric (`DESIGN_OBJECTIVES`: `jaxfin.Metrics`' fields, online) or
       `mass` [kg], `omega1` [rad/s], `mu_star` [1/s]; `direction`: `"minimize"`/`"maximize"`;
       `statistic`: `"mean"` over the ensemble or `"quantile"` (`quantile` q ∈ (0, 1), the
       linear-interpolation quantile of numpy).
@@ -83,8 +84,8 @@ class CodesignConfig(eqx.Module):
     baseline: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
-        for name, options in (("objective", OBJECTIVES), ("direction", DIRECTIONS), ("statistic", STATISTICS),
-                              ("optimizer", OPTIMIZERS)):
+        for name, options in (("objective", DESIGN_OBJECTIVES), ("direction", DIRECTIONS), ("statistic", STATISTICS),
+                              ("optimizer", DESIGN_OPTIMIZERS)):
             v = getattr(self, name)
             if v not in options:
                 raise ValueError(f"codesign.{name} = {v!r}{did_you_mean(str(v), options)}: must be one of {', '.join(map(repr, options))}")

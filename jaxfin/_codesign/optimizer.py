@@ -1,7 +1,7 @@
 """`Codesigner`: the compiled step (forward-mode derivatives of every sample, the augmented
 Lagrangian, a projected optax update) and the forward ensemble evaluation (package doc).
 
-The two programs are module-level `eqx.filter_jit` functions of a static `Spec` and array
+The two programs are module-level `eqx.filter_jit` functions of a static `DesignSpec` and array
 arguments (design, bounds, limits, multipliers, ensemble), so every `Codesigner` with the
 same structure (design keys and scales, objective, constraint names, optimizer, ensemble
 size, mesh, horizon) shares one compilation of each: a new box, new limits, a new start or
@@ -9,7 +9,6 @@ a new ensemble never recompile."""
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -23,12 +22,13 @@ from .._distributions import apply_parameters, parse_uncertain
 from .._study.spr_box import BoxMuStar, search_mu_star
 from .._scenario import Scenario, SimulationOptions
 from .._study.scenarios import DEFAULT_TUNING_UNCERTAIN, VAL_OFFSET, stack_scenarios, valid_samples
+from .._study.optim import make_optimizer, value_and_jacfwd
 from .._study.param_box import Box, BoxedParameter, apply_values, box_of, from_unit_box
 from .config import CodesignConfig
 from .problem import (
     Constraint,
     Limits,
-    Spec,
+    DesignSpec,
     Terms,
     augmented_lagrangian,
     box_points_mu_star,
@@ -46,16 +46,6 @@ N_BOX_POINTS = 2  # box points of the SPR constraint in the step (the last two s
 TRACES = {"step": 0, "forward": 0, "candidates": 0}
 
 
-def value_and_jacfwd(f, z):
-    """(f(z), ∂f/∂z as (d, n_q), aux) for a vector f with aux, in forward mode: one `jax.jvp`
-    per design variable, batched with `vmap` (the primal is shared), as the tuner does."""
-
-    def jvp(v):
-        return jax.jvp(f, (z,), (v,), has_aux=True)
-
-    return jax.vmap(jvp, out_axes=(None, 0, None))(jnp.eye(z.shape[0], dtype=z.dtype))
-
-
 class Evaluation(NamedTuple):
     """Per-sample results of an ensemble at one design (leading axis: samples)."""
 
@@ -66,7 +56,7 @@ class Evaluation(NamedTuple):
     u: jax.Array  # (n, n_traj) [V]
 
 
-class StepInfo(NamedTuple):
+class DesignStepInfo(NamedTuple):
     terms: Terms  # at the design before the update
     grad: jax.Array  # (d,) ∂L/∂z
     Q: jax.Array  # (n, n_q) per-sample quantities (failed samples: 0)
@@ -77,7 +67,7 @@ class StepInfo(NamedTuple):
 
 
 @eqx.filter_jit
-def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec, optimizer):
+def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limits, spec: DesignSpec, optimizer):
     TRACES["step"] += 1
 
     def one(sc):
@@ -97,12 +87,12 @@ def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limit
     grad = jnp.einsum("nq,nqd->d", dL_dQ, dQ)  # chain rule through the ensemble statistics
     updates, opt_state = optimizer.update(grad, opt_state, z)
     z_new = jnp.clip(optax.apply_updates(z, updates), 0.0, 1.0)  # projection onto the box
-    info = StepInfo(terms=terms, grad=grad, Q=Q, dQ=dQ, ok=ok, n_failed=jnp.sum(~ok), n_uncertifiable=jnp.sum(~cert))
+    info = DesignStepInfo(terms=terms, grad=grad, Q=Q, dQ=dQ, ok=ok, n_failed=jnp.sum(~ok), n_uncertifiable=jnp.sum(~cert))
     return z_new, opt_state, info
 
 
 @eqx.filter_jit
-def _forward(z, batch, spr: Scenario, box: Box, spec: Spec) -> Evaluation:
+def _forward(z, batch, spr: Scenario, box: Box, spec: DesignSpec) -> Evaluation:
     TRACES["forward"] += 1
     Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
     Q = with_box_points(Q, box_points_mu_star(z, spr, spec, box))
@@ -119,7 +109,7 @@ class CandidateTerms(NamedTuple):
 
 
 @eqx.filter_jit
-def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec) -> CandidateTerms:
+def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: DesignSpec) -> CandidateTerms:
     """The objective and constraints of m designs Z (m, d) over one ensemble: one forward solve
     per (design, sample), every pair in one batched program (vmap over designs of vmap over
     samples)."""
@@ -133,13 +123,6 @@ def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: Sp
         return CandidateTerms(objective=t.objective, values=t.values, g=t.g, n_failed=jnp.sum(~ok))
 
     return jax.vmap(one)(Z)
-
-
-@functools.lru_cache(maxsize=None)
-def make_optimizer(name: str) -> optax.GradientTransformation:
-    """The optax optimizer `name` with its learning rate in the state
-    (`inject_hyperparams`): one object per name, so the compiled step is shared."""
-    return optax.inject_hyperparams(getattr(optax, name))(learning_rate=1.0)
 
 
 def init_optimizer(name: str, learning_rate: float, z):

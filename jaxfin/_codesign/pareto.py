@@ -26,7 +26,7 @@ and the large end of a lower one (`omega1_min` [rad/s], `spr_margin_min` [1/s]).
 
 **One compilation.** The limits, the SPR scale, the start and the multipliers are array
 arguments of the compiled step (`optimizer`); the swept constraint is on at every point,
-so every point has the same constraint names and the same `Spec`: the step and the forward
+so every point has the same constraint names and the same `DesignSpec`: the step and the forward
 evaluation compile once for the study (each point's `step_traces` is 0 after the first).
 """
 

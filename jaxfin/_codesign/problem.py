@@ -57,7 +57,7 @@ def constraints_of(cfg: CodesignConfig, base: Scenario, mu_star_ref: float) -> t
     return tuple(out)
 
 
-class Spec(eqx.Module):
+class DesignSpec(eqx.Module):
     """What fixes the compiled programs (static): the design's field paths and scales, the
     objective, and the constraints' names and senses. Bounds, limits and scales are array
     arguments (`Box`, `Limits`), so changing them never recompiles."""
@@ -71,19 +71,19 @@ class Spec(eqx.Module):
     n_traj: int = eqx.field(static=True)
     constraints: tuple[tuple[str, str], ...] = eqx.field(static=True)  # (name, sense)
 
-    def without_constraints(self) -> "Spec":
+    def without_constraints(self) -> "DesignSpec":
         """The forward evaluation's spec (it computes no constraint): one compilation
         before and after the constraints are fixed."""
         return dataclasses.replace(self, constraints=())
 
 
-def spec_of(dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, cons: tuple[Constraint, ...] = ()) -> Spec:
-    return Spec(paths=tuple(v.path for v in dvars), scales=tuple(v.scale for v in dvars), objective=cfg.objective,
+def spec_of(dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, cons: tuple[Constraint, ...] = ()) -> DesignSpec:
+    return DesignSpec(paths=tuple(v.path for v in dvars), scales=tuple(v.scale for v in dvars), objective=cfg.objective,
                 statistic=cfg.statistic, quantile=cfg.quantile, direction=cfg.direction, n_traj=cfg.n_traj,
                 constraints=tuple((c.name, c.sense) for c in cons))
 
 
-def box_points_mu_star(z, points: Scenario, spec: Spec, box: "Box"):
+def box_points_mu_star(z, points: Scenario, spec: DesignSpec, box: "Box"):
     """min_k μ*(design z, box point k) [1/s] (eq 28): `points` is a batch of K scenarios at
     points of the uncertainty box where the SPR constraint is imposed besides the samples
     (issue 28 item 1; `Codesigner.update_box_points`, `jaxfin._study.spr_box`), one eigensolve each."""
@@ -134,7 +134,7 @@ def static_voltage(sc: Scenario):
     return (sc.controller.final_command * fe.L - x[fe.tip, 1] * sc.aero.m_a0 / fe.L) / x[fe.tip, 0]
 
 
-def sample_quantities(z, sc: Scenario, spec: Spec, box: Box):
+def sample_quantities(z, sc: Scenario, spec: DesignSpec, box: Box):
     """One sample at the design z: the quantities Q (`Q_NAMES`), whether its solve
     succeeded with finite values, whether it is SPR-certifiable at all (stable, every
     c_{0i}b_{1i} > 0), and the coarse θ(t), u(t). One eigensolve and one online solve
@@ -175,7 +175,7 @@ def masked_quantile(v, ok, q: float):
     return (1.0 - w) * vs[lo] + w * vs[hi]
 
 
-def objective_value(Q, ok, spec: Spec):
+def objective_value(Q, ok, spec: DesignSpec):
     """The ensemble objective: mean or quantile of Q[:, 0] over the finished samples."""
     v = Q[:, 0]
     if spec.statistic == "mean":
@@ -214,7 +214,7 @@ class Terms(NamedTuple):
     lagrangian: jax.Array  # () augmented Lagrangian
 
 
-def augmented_lagrangian(Q, ok, lam, rho, f0, spec: Spec, lim: Limits) -> Terms:
+def augmented_lagrangian(Q, ok, lam, rho, f0, spec: DesignSpec, lim: Limits) -> Terms:
     """L = σ·F/|F_0| + Σ_j [ (ρ/2)·max(0, g_j + λ_j/ρ)² − λ_j²/(2ρ) ] (Powell–Hestenes–
     Rockafellar form for inequalities g_j ≤ 0, here g_j = normalized violation + back-off;
     σ = ±1 by `direction`, F_0 the initial objective, so both parts are dimensionless)."""

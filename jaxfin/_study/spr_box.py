@@ -62,7 +62,7 @@ def spr_box(spec: UncertainSpec) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def mu_star_of(scenario, names: tuple[str, ...], x):
+def mu_star_at(scenario, names: tuple[str, ...], x):
     """μ* = min_i 2ζ_iω_i (eq 28) [1/s] of `scenario` with the parameters `names` at x (d,)."""
     return jnp.min(apply_parameters(scenario, {n: x[i] for i, n in enumerate(names)}).modal().damping)
 
@@ -70,7 +70,7 @@ def mu_star_of(scenario, names: tuple[str, ...], x):
 @eqx.filter_jit
 def _mu_star_value_and_grad(z, scenario, names: tuple[str, ...], lo, hi):
     """μ* and ∂μ*/∂z at K box points z (K, d), x = lo + z·(hi − lo)."""
-    return jax.vmap(jax.value_and_grad(lambda zz: mu_star_of(scenario, names, lo + zz * (hi - lo))))(z)
+    return jax.vmap(jax.value_and_grad(lambda zz: mu_star_at(scenario, names, lo + zz * (hi - lo))))(z)
 
 
 def search_mu_star(scenario, spec: UncertainSpec, *, starts: int = STARTS, steps: int = STEPS, seed: int = 0,
@@ -81,7 +81,7 @@ def search_mu_star(scenario, spec: UncertainSpec, *, starts: int = STARTS, steps
     lo, hi = spr_box(spec)
     free = hi > lo
     if not free.any():  # only monotone parameters: the corner is exact, no search
-        v = float(mu_star_of(scenario, names, jnp.asarray(lo)))
+        v = float(mu_star_at(scenario, names, jnp.asarray(lo)))
         return BoxMuStar(v, {n: float(lo[i]) for i, n in enumerate(names)}, True, 1)
     z0 = np.asarray(jax.random.uniform(jax.random.key(seed), (starts, len(names)), dtype=jnp.float64))
     if extra_points is not None and len(extra_points):

@@ -26,7 +26,7 @@ Parameterization (raw, unconstrained → user units):
 Failed samples: a sample whose solve did not succeed (diffrax `throw=False` result code) or
 whose loss or per-sample gradient is not finite is dropped from the mean by a mask (its
 gradient is zeroed with `where` on the gradient itself, so NaNs cannot leak) and counted
-in `StepInfo.n_failed`.
+in `TuneStepInfo.n_failed`.
 
 Devices and processes: with more than one device (`jax.devices()`: all local devices, and
 after `jax.distributed.initialize` those of every process) the ensembles are padded to a
@@ -51,13 +51,13 @@ Modules: `config` (`TuneConfig`, the `[tune]` parser, the default ensemble), `en
 
 from .config import (
     GAMMA_MODES as GAMMA_MODES,
-    OBJECTIVES as OBJECTIVES,
-    OPTIMIZERS as OPTIMIZERS,
+    TRACKING_OBJECTIVES as TRACKING_OBJECTIVES,
     VOLTAGE_TERMS as VOLTAGE_TERMS,
     TuneConfig as TuneConfig,
     tune_config_from_dict as tune_config_from_dict,
     with_tuning_options as with_tuning_options,
 )
+from .._study.optim import OPTIMIZERS as OPTIMIZERS
 from .._study.scenarios import (
     CALIB_OFFSET as CALIB_OFFSET,
     DEFAULT_TUNING_UNCERTAIN as DEFAULT_TUNING_UNCERTAIN,
@@ -69,16 +69,15 @@ from .._study.scenarios import (
 )
 from .loss import (
     SampleTerms as SampleTerms,
-    StepInfo as StepInfo,
+    TuneStepInfo as TuneStepInfo,
     combine as combine,
     loss_and_grad as loss_and_grad,
-    make_optimizer as make_optimizer,
     masked_mean as masked_mean,
-    mu_star_of as mu_star_of,
+    mu_star_and_certifiable as mu_star_and_certifiable,
     reduce_over_mesh as reduce_over_mesh,
     sample_terms as sample_terms,
     spr_penalty as spr_penalty,
-    value_and_jacfwd as value_and_jacfwd,
+    value_and_grad_forward as value_and_grad_forward,
 )
 from .params import (
     Constants as Constants,

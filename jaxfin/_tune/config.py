@@ -12,12 +12,12 @@ import equinox as eqx
 from .._scenario import Scenario, SimulationOptions
 from .._solver import DiffraxSolver
 from .._solver.rosenbrock import RosenbrockSolver
+from .._study.optim import OPTIMIZERS
 from .._validate import check_table
 
-OBJECTIVES = ("command", "reference")
+TRACKING_OBJECTIVES = ("command", "reference")
 VOLTAGE_TERMS = ("ise_u", "peak")
 GAMMA_MODES = ("diagonal", "scalar", "fixed")
-OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion", "nadam")
 
 # --------------------------------------------------------------------------- configuration
 
@@ -78,7 +78,7 @@ class TuneConfig(eqx.Module):
     solver: str = eqx.field(default="scenario", static=True)
 
     def __check_init__(self):
-        _choice("tune.objective", self.objective, OBJECTIVES + (None,))
+        _choice("tune.objective", self.objective, TRACKING_OBJECTIVES + (None,))
         _choice("tune.voltage", self.voltage, VOLTAGE_TERMS)
         _choice("tune.gamma", self.gamma, GAMMA_MODES)
         _choice("tune.optimizer", self.optimizer, OPTIMIZERS)

@@ -16,7 +16,8 @@ from .._metrics import Metrics
 from .._modal import spr_certificate
 from .._online import forward_mode, simulate_metrics
 from .._scenario import Scenario
-from .config import TuneConfig, _objective
+from .config import _objective
+from .._study.optim import value_and_jacfwd
 from .._study.scenarios import batch_size
 from .params import apply_gains, params_to_gains
 
@@ -53,17 +54,11 @@ def _sample_loss(params, consts, cfg, sc, plant=None):
     return _weighted(terms, consts, cfg), terms
 
 
-def value_and_jacfwd(f, params):
-    """(f(params), ∂f/∂params, aux) for scalar f with aux, in forward mode: one `jax.jvp` per
-    raw parameter, batched with `vmap` (the primal is shared). For the few tuned gains this is
-    several times cheaper than reverse mode through the checkpointed loop
-    (`benchmarks/README.md`)."""
+def value_and_grad_forward(f, params):
+    """(f(params), ∂f/∂params, aux) for scalar f with aux, in forward mode over the raveled
+    raw parameters (`jaxfin._study.optim.value_and_jacfwd`)."""
     flat, unravel = ravel_pytree(params)
-
-    def jvp(v):
-        return jax.jvp(lambda x: f(unravel(x)), (flat,), (v,), has_aux=True)
-
-    value, tangents, aux = jax.vmap(jvp, out_axes=(None, 0, None))(jnp.eye(flat.shape[0], dtype=flat.dtype))
+    value, tangents, aux = value_and_jacfwd(lambda x: f(unravel(x)), flat)
     return value, unravel(tangents), aux
 
 
@@ -79,7 +74,7 @@ def spr_penalty(params, consts, cfg, mu_star, certifiable):
     return tau * jax.nn.softplus(worst / tau)
 
 
-def mu_star_of(sc: Scenario, plant=None):
+def mu_star_and_certifiable(sc: Scenario, plant=None):
     """μ* = min 2ζ_iω_i and whether the sample is SPR-certifiable at all (stable, all
     c_{0i}b_{1i} > 0), for one unbatched sample (`plant`: its `modal()` if known)."""
     cert = spr_certificate(sc.modal() if plant is None else plant, sc.controller.mu)
@@ -99,7 +94,7 @@ def masked_mean(tree, ok):
     return jax.tree.map(lambda x: jnp.sum(jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0), axis=0) / n_ok, tree)
 
 
-class StepInfo(NamedTuple):
+class TuneStepInfo(NamedTuple):
     loss: jax.Array  # () total loss at the parameters before the update
     data_loss: jax.Array  # () tracking + voltage part
     penalty: jax.Array  # () SPR penalty (unweighted)
@@ -124,7 +119,7 @@ def _batch_sums(params, consts, cfg, batch, real) -> tuple[_Sums, jax.Array, jax
     latter two per sample (padding: not certifiable, so the penalty ignores it)."""
     def one(sc):
         plant = jax.lax.stop_gradient(sc.modal())  # the gains do not change the plant
-        J, g, terms = value_and_jacfwd(lambda p: _sample_loss(p, consts, cfg, sc, plant), params)
+        J, g, terms = value_and_grad_forward(lambda p: _sample_loss(p, consts, cfg, sc, plant), params)
         return (J, terms), g, spr_certificate(plant, sc.controller.mu)
 
     (J, terms), g, certs = eqx.filter_vmap(one)(batch)
@@ -141,7 +136,7 @@ def _batch_sums(params, consts, cfg, batch, real) -> tuple[_Sums, jax.Array, jax
     return sums, mu_star, certifiable & real
 
 
-def _finish(params, consts, cfg, sums: _Sums, mu_star, certifiable, mu_fixed) -> StepInfo:
+def _finish(params, consts, cfg, sums: _Sums, mu_star, certifiable, mu_fixed) -> TuneStepInfo:
     """The ensemble loss and gradient from the (global) sums and per-sample certificates."""
     n_ok = jnp.maximum(sums.n_ok, 1)
     g_data = jax.tree.map(lambda x: x / n_ok, sums.grad)
@@ -151,7 +146,7 @@ def _finish(params, consts, cfg, sums: _Sums, mu_star, certifiable, mu_fixed) ->
     loss = data + cfg.w_spr * pen  # = combine(J, ok, pen, cfg)
     gains = params_to_gains(params, consts, cfg, mu_fixed)
     gn = optax.global_norm(grad)
-    return StepInfo(loss=loss, data_loss=data, penalty=pen, n_failed=sums.n_failed, grad=grad, grad_norm=gn, gains=gains)
+    return TuneStepInfo(loss=loss, data_loss=data, penalty=pen, n_failed=sums.n_failed, grad=grad, grad_norm=gn, gains=gains)
 
 
 def _mu_fixed(cfg, batch):
@@ -184,9 +179,3 @@ def reduce_over_mesh(params, consts, cfg, per_device, mu_fixed, mesh):
     f = jax.shard_map(reduce, mesh=mesh, in_specs=P("s"), out_specs=P(), check_vma=False)
     sums, mu_star, certifiable = f(*per_device)
     return _finish(params, consts, cfg, sums, mu_star.reshape(-1), certifiable.reshape(-1), mu_fixed)
-
-
-def make_optimizer(cfg: TuneConfig) -> optax.GradientTransformation:
-    opt = getattr(optax, cfg.optimizer)(cfg.learning_rate)
-    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), opt) if cfg.clip_norm > 0 else opt
-

@@ -28,12 +28,12 @@ from .loss import (
     _weighted,
     combine,
     loss_and_grad,
-    make_optimizer,
-    mu_star_of,
+    mu_star_and_certifiable,
     reduce_over_mesh,
     sample_terms,
     spr_penalty,
 )
+from .._study.optim import make_optimizer
 from .params import Constants, _logit, apply_gains, params_to_gains
 
 
@@ -67,7 +67,7 @@ class Tuner:
             raise ValueError("[uncertain] samples mu, but [tune] tunes it (tune_mu = true): remove one of them")
         self.spec = parse_uncertain(table, self.base, source="[uncertain]")
         self.sample_source = "default [uncertain] of jaxfin._tune" if uncertain is None else "[uncertain] of the config"
-        self.optimizer = make_optimizer(cfg)
+        self.optimizer = make_optimizer(cfg.optimizer, cfg.learning_rate, clip_norm=cfg.clip_norm)
         self.trace_count = 0
         self.forward_trace_count = 0
 
@@ -100,7 +100,7 @@ class Tuner:
                 plant = sc.modal()  # one eigensolve per sample
                 terms, m, run = sample_terms(params, consts, cfg, sc, plant)  # one solve per sample
                 J = _weighted(terms, consts, cfg)
-                ms, cert = mu_star_of(sc, plant)
+                ms, cert = mu_star_and_certifiable(sc, plant)
                 return J, terms, m, ms, cert, run.t, run.theta, run.u
 
             return EnsembleEval(*eqx.filter_vmap(one)(batch))  # on a mesh: one device's shard
@@ -147,9 +147,9 @@ class Tuner:
         """Initial raw parameters, constants and optimizer state. μ_max comes from the
         certifiable samples of the training batch and of `calib` (if given)."""
         cfg, c = self.cfg, self.base.controller
-        mu_star, certifiable = (np.asarray(x) for x in eqx.filter_vmap(mu_star_of)(train))
+        mu_star, certifiable = (np.asarray(x) for x in eqx.filter_vmap(mu_star_and_certifiable)(train))
         if calib is not None:
-            ms_c, cert_c = (np.asarray(x) for x in eqx.filter_vmap(mu_star_of)(calib))
+            ms_c, cert_c = (np.asarray(x) for x in eqx.filter_vmap(mu_star_and_certifiable)(calib))
             mu_star, certifiable = np.concatenate([mu_star, ms_c]), np.concatenate([certifiable, cert_c])
         if not certifiable.any():
             raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
