@@ -13,7 +13,7 @@ import pytest
 
 import jaxfin
 from jaxfin._cli import build_parser, main
-from jaxfin._cli._common import load_study, with_solver
+from jaxfin._cli._common import load_cli_study, with_solver
 from jaxfin._cli.tune import timing_line
 from jaxfin._cli.worst_case import search_report
 from jaxfin._params import BY_TOML, UNCERTAIN
@@ -69,7 +69,7 @@ def test_every_command_runs_without_config(command):
 
 
 def test_the_default_study_is_the_sweeps_default_ensemble():
-    sc, spec = load_study(None)
+    sc, spec = load_cli_study(None)
     assert set(spec.names) == set(DEFAULT_UNCERTAIN)
     assert float(sc.controller.mu) == 0.5 and float(sc.options.T) == 10.0
 

@@ -115,10 +115,11 @@ DEFAULT_STUDY = ("the paper's scenario and the default ensemble jaxfin._sweep.DE
                  "0.003..0.008, p_a and m_a0 normal ±10 %, E_b truncated normal ±5 %), as in examples/sweep_paper.toml")
 
 
-def load_study(config: str | None):
+def load_cli_study(config: str | None):
     """(scenario, spec) of a sweep file, or of the default study (`DEFAULT_STUDY`) without one;
     validated before any tracing."""
-    from .._sweep import DEFAULT_UNCERTAIN, load_sweep_config
+    from .._study.inputs import load_sweep_config
+    from .._sweep import DEFAULT_SWEEP_UNCERTAIN
 
     if config:
         return load_sweep_config(config)
@@ -126,7 +127,7 @@ def load_study(config: str | None):
     from .._scenario import Scenario
 
     scenario = Scenario.paper()
-    return scenario, parse_uncertain(DEFAULT_UNCERTAIN, scenario, source="the default ensemble")
+    return scenario, parse_uncertain(DEFAULT_SWEEP_UNCERTAIN, scenario, source="the default ensemble")
 
 
 # Spellings of --solver before the names became the [simulation] solver names.

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
+from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_cli_study, out_dir, print_table, with_horizon
 from ._types import int_at_least
 
 _DEFAULT = "mu_star,spr_margin,settling_time,peak_voltage,ise_theta"
@@ -39,7 +39,7 @@ def run(args) -> int:
     from .._sensitivity import TABLE_HEADER, sensitivity, table_rows
     from .._study.inputs import check_metrics
 
-    scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario, spec = load_cli_study(args.config)  # validate before any tracing
     scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run
     metrics = check_metrics([m.strip() for m in args.metrics.split(",") if m.strip()])
     args.out = str(out_dir(args, "sensitivity"))

@@ -8,7 +8,7 @@ from ._common import (
     add_distributed,
     add_horizon,
     add_solver,
-    load_study,
+    load_cli_study,
     start_distributed,
     with_horizon,
     with_solver,
@@ -63,7 +63,7 @@ def run(args) -> int:
 
     from .._sweep import sweep
 
-    scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario, spec = load_cli_study(args.config)  # validate before any tracing
     scenario = with_solver(with_horizon(scenario, args.T), args.solver)
     progress = {"auto": None, "always": True, "never": False}[args.progress]
     r = sweep(

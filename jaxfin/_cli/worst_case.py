@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_study, out_dir, print_table, with_horizon
+from ._common import DEFAULT_STUDY, add_config, add_horizon, add_out, load_cli_study, out_dir, print_table, with_horizon
 from .._params import UNCERTAIN
 from ._types import int_at_least
 
@@ -75,7 +75,7 @@ def run(args) -> int:
     from .._study.inputs import check_metrics
     from .._worst_case import worst_case
 
-    scenario, spec = load_study(args.config)  # validate before any tracing
+    scenario, spec = load_cli_study(args.config)  # validate before any tracing
     scenario = with_horizon(scenario, args.T)  # --T: the horizon of every run
     (metric,) = check_metrics((args.metric,))
     lo, hi = uncertainty_box(spec)
