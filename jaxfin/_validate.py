@@ -34,7 +34,7 @@ FIELD_HINT_V_PER_M = 1e4  # a drive-field limit below this is implausible in V/m
 
 
 def check_field_unit(where: str, v) -> None:
-    """Warn when a field limit [V/m] looks typed in kV/mm (issue 28 item 4): below
+    """Warn when a field limit [V/m] looks typed in kV/mm: below
     `FIELD_HINT_V_PER_M`, "entered in kV/mm? 2 kV/mm is 2e6 V/m"."""
     if v is not None and math.isfinite(float(v)) and 0 < float(v) < FIELD_HINT_V_PER_M:
         v = float(v)

@@ -73,7 +73,7 @@ def print_pareto(result) -> None:
 
 
 def _q(v, unit: str, digits: int = 5) -> str:
-    """A number with its unit (issue 28 item 14: every number of the text output has one)."""
+    """A number with its unit (every number of the text output has one)."""
     return f"{v:.{digits}g} {unit}".rstrip()
 
 
@@ -144,7 +144,7 @@ def run(args) -> int:
     from .._io import read_scenario_tables
     from .._scenario import Scenario
 
-    # Ctrl-C (issue 28 item 11): a co-design writes its files only at the end; say so.
+    # Ctrl-C: a co-design writes its files only at the end; say so.
     _interrupt.finished("interrupted: no result was written (a co-design writes its files at the end, and codesign has "
                         "no --resume); rerun with a smaller --steps cap for a shorter run")
     if args.config:

@@ -1,4 +1,4 @@
-"""The random-search baseline of `jaxfin codesign` (issue 21 item 5): designs drawn uniformly
+"""The random-search baseline of `jaxfin codesign`: designs drawn uniformly
 in the box coordinates z ∈ [0, 1]^d, as many closed-loop solves on the same training samples
 as the optimizer spent, the best training-feasible one kept (the optimizer's rule) and
 evaluated on the validation set like the optimizer's design.

@@ -1,4 +1,4 @@
-"""The certificate of `jaxfin codesign` (issue 21 item 5, as `jaxfin worst-case` certifies
+"""The certificate of `jaxfin codesign` (as `jaxfin worst-case` certifies
 its point): the returned design and the initial one re-simulated on every validation sample
 with an independent solver at tight tolerances, diffrax Kvaerno5 at `jaxfin._scenario.TIGHT`
 (`tight_options`), instead of the optimizer's RODAS4 at its defaults.

@@ -1,6 +1,5 @@
 """The files of `jaxfin codesign`: `codesign.json` (`CodesignRun.to_dict()`), `codesign.png`
-and `design.toml` (the scenario at the returned design, which every command reads: issue 28
-item 9). Not imported by `jaxfin._codesign` itself: it draws with matplotlib."""
+and `design.toml` (the scenario at the returned design, which every command reads). Not imported by `jaxfin._codesign` itself: it draws with matplotlib."""
 
 from __future__ import annotations
 

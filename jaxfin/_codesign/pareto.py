@@ -143,7 +143,7 @@ def pareto_config_from_dict(table: dict) -> ParetoConfig:
         raise ValueError(f"[pareto] needs limit, low, high and n; missing: {', '.join(missing)} "
                          f"(e.g. limit = \"field_max\", low = 0.5e6, high = 4e6, n = 8)")
     cfg = ParetoConfig(**data)
-    if cfg.limit == "field_max":  # issue 28 item 4: V/m, not kV/mm
+    if cfg.limit == "field_max":  # V/m, not kV/mm
         check_field_unit("pareto field_max low", cfg.low)
     return cfg
 
@@ -360,7 +360,7 @@ def run_pareto(base: Scenario, dvars: tuple[BoxedParameter, ...], cfg: CodesignC
     try:
         for k, (value, cfg_k) in enumerate(zip(values, cfgs)):
             t0 = time.perf_counter()
-            # The point's "compiling …" (first point only) and "stopped: …" lines (issue 28 items 2, 10).
+            # The point's "compiling …" (first point only) and "stopped: …" lines.
             point_log = lambda m: say(m if m.startswith("compiling") else f"pareto point_{k}: {m}") \
                 if m.startswith(("compiling", "stopped")) else None
             run = run_codesign(Codesigner(base, dv, cfg_k, uncertain), progress=False, mu_star_ref=spr_scale, log=point_log)

@@ -86,7 +86,7 @@ def spec_of(dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, cons: tuple[
 def box_points_mu_star(z, points: Scenario, spec: DesignSpec, box: "Box"):
     """min_k μ*(design z, box point k) [1/s] (eq 28): `points` is a batch of K scenarios at
     points of the uncertainty box where the SPR constraint is imposed besides the samples
-    (issue 28 item 1; `Codesigner.update_box_points`, `jaxfin._study.spr_box`), one eigensolve each."""
+    (`Codesigner.update_box_points`, `jaxfin._study.spr_box`), one eigensolve each."""
     x = from_unit_box(z, spec, box)
     return jnp.min(eqx.filter_vmap(lambda s: jnp.min(apply_values(s, x, spec).modal().damping))(points))
 

@@ -38,7 +38,7 @@ _COMPILED: set = set()  # structures whose programs this process has compiled (t
 
 
 def stationarity(zs: list, bests: list, window: int) -> tuple[float, float]:
-    """The stationarity measures over the last `window` steps (issue 28 item 2): how far the
+    """The stationarity measures over the last `window` steps: how far the
     design moved, max_k ‖z_k − z_now‖_∞ in box coordinates, and the relative improvement of
     the best training-feasible objective, (best_then − best_now)/|best_now| (inf while no
     feasible iterate is that old). The loop stops when both are small."""
@@ -81,7 +81,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     chunk = cfg.n_samples
     z0 = designer.z0()
     structure = (designer.spec.without_constraints(), chunk, float(designer.base.options.T), designer.base.beam.n_elements)
-    if structure not in _COMPILED:  # issue 28 item 10: say so once, before the silent minute
+    if structure not in _COMPILED:  # say so once, before the silent minute
         _COMPILED.add(structure)
         log("compiling the co-design step and evaluation (first run of this structure) …")
     designer.update_box_points(z0)
@@ -165,7 +165,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
             bar.bar.skip(1)
         elif bar is not None:
             bar.update(F, viol)
-        # Convergence (issue 28 item 2): a training-feasible iterate (with the back-off), and over
+        # Convergence: a training-feasible iterate (with the back-off), and over
         # the last `patience` steps the design moved less than xtol and the best feasible
         # objective improved by less than ftol.
         if feasible_k and moved <= cfg.xtol and improved <= cfg.ftol:

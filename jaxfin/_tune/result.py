@@ -70,7 +70,7 @@ class TuningRun:
     - `objective` (`"command"` or `"reference"`), `reference` (the controller's reading),
       `ensemble` (where the `[uncertain]` table came from), `uncertain` (its description).
     - `mu_max` [1/s]: the cap of the μ map, min μ*·(1 − margin) over the training and
-      calibration samples and over the `[uncertain]` box (issue 28 item 1: `spr_box`, the
+      calibration samples and over the `[uncertain]` box (`spr_box`, the
       smallest μ* found there, `jaxfin._study.spr_box`: ζ at its lowest value, the other parameters
       by a search; `spr_over`: over what the cap makes SPR hold). `normalizers`: `E0` [rad²·s] and `U0` ([V²·s] or [V]).
     - `scenario_gains`, `initial`, `tuned`: gains in user units (`gains_to_user`: `mu`

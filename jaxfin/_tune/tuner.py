@@ -153,8 +153,8 @@ class Tuner:
             mu_star, certifiable = np.concatenate([mu_star, ms_c]), np.concatenate([certifiable, cert_c])
         if not certifiable.any():
             raise ValueError("no training sample is SPR-certifiable (unstable or some c0i*b1i <= 0): μ cannot be tuned")
-        # The cap holds over the [uncertain] box, not only over the drawn samples (issue 28
-        # item 1): ζ at its lowest value, the other parameters by a search (`jaxfin._study.spr_box`).
+        # The cap holds over the [uncertain] box, not only over the drawn samples
+        # (a draw can miss the worst corner): ζ at its lowest value, the other parameters by a search (`jaxfin._study.spr_box`).
         self.spr_box = search_mu_star(self.base, self.spec, seed=cfg.seed)
         mu_max = float(min(mu_star[certifiable].min(), self.spr_box.mu_star) * (1.0 - cfg.spr_margin))
         mu0 = cfg.mu_init if cfg.mu_init is not None else float(c.mu)
