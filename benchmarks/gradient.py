@@ -3,7 +3,7 @@
 loss(μ, log Γ₁₁, log Γ₂₂, log Γ₃₃) = mean over the ensemble of ∫(θ − θ_cmd)² dt, computed
 online (`jaxfin.simulate_metrics` with the solver in forward mode, `jaxfin.forward_mode`),
 differentiated with `jax.jacfwd` (4 tangent directions batched with vmap, the primal shared),
-as `jaxfin._tune.value_and_jacfwd` does. Checked against central finite differences.
+as `jaxfin._study.optim.value_and_jacfwd` does for the tuner. Checked against central finite differences.
 `--reverse` also times `jax.value_and_grad` through `simulate` + `compute_metrics` (the
 checkpointed reverse-mode loop that plain `jax.grad` of `simulate` uses).
 Usage: PYTHONPATH=. python benchmarks/gradient.py [--smoke] [--n N] [--reverse]
