@@ -16,7 +16,7 @@ from .._io import atomic_write_bytes, json_bytes, read_scenario_tables
 from .._plot.sweep import plot_envelope, plot_histograms
 from .._progress import Progress, fmt_bytes, fmt_time
 from .._scenario import Scenario
-from .._study import chunks
+from .._study import chunks as chunk_format
 from .._study.chunks import chunk_indices, chunk_path, config_hash as hash_config
 from .._study.inputs import load_sweep_config
 from .._validate import check_int, warn
@@ -248,9 +248,9 @@ def sweep(
                         kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
                         raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
                     if out_path is not None and writer:
-                        # Through the module, so that a test can wrap `chunks.write_chunk`.
+                        # Through the module, so that a test can wrap `jaxfin._study.chunks.write_chunk`.
                         path = chunk_path(out_path, k)
-                        chunks.write_chunk(path, arrays, config_hash)
+                        chunk_format.write_chunk(path, arrays, config_hash)
                         estimate.chunk_written(path, expected.size)
                     bar.update(idx.size)
                     n_done += idx.size
