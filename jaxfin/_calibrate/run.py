@@ -13,11 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._online import forward_mode
-from .._tune.ensemble import stack_scenarios
+from .._study.scenarios import stack_scenarios
 from .config import SIGNALS, Calibration, parse_calibration, read_calibration
-from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
+from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, CalibrationSpec, dx_dw, solve, to_x
 from .result import CalibrationRun
-from .sobol import sobol
+from .quasi_random import sobol_sequence
 
 Z_95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable direction, in its standard errors
@@ -32,13 +32,13 @@ def _logit(z):
     return np.log(z) - np.log1p(-z)
 
 
-def build(cal: Calibration, sigma: dict[str, float]) -> tuple[Spec, Arrays]:
+def build(cal: Calibration, sigma: dict[str, float]) -> tuple[CalibrationSpec, Arrays]:
     """The static spec and the data arrays of `cal`, with the noise stds `sigma` per signal."""
     exps = cal.experiments
     T = float(cal.base.options.T)
     metrics = tuple(sorted({k for e in exps for k in e.targets}))
     has_data = any(e.data for e in exps)
-    spec = Spec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=metrics,
+    spec = CalibrationSpec(paths=tuple(v.path for v in cal.params), scales=tuple(v.scale for v in cal.params), metrics=metrics,
                 has_data=has_data, has_targets=bool(metrics), final_only=bool(metrics) and set(metrics) <= set(FINAL_VALUES),
                 rtol=cal.config.rtol, atol=cal.config.atol,
                 max_steps=cal.config.max_steps)
@@ -74,7 +74,7 @@ def starts(cal: Calibration, n: int) -> np.ndarray:
     z0 = np.array([v.to_unit(v.init) for v in cal.params])
     if n == 1:
         return z0[None]
-    return np.vstack([z0[None], sobol(n - 1, len(cal.params), skip=1)])
+    return np.vstack([z0[None], sobol_sequence(n - 1, len(cal.params), skip=1)])
 
 
 def unpack(r, arrays: Arrays):
@@ -158,7 +158,7 @@ def name_combination(names, v, s, threshold) -> dict:
             "std_log": float(1.0 / s) if s > 0 else math.inf, "text": text}
 
 
-def profile_likelihood(cal: Calibration, spec: Spec, arrays: Arrays, fit, std: np.ndarray, which) -> dict:
+def profile_likelihood(cal: Calibration, spec: CalibrationSpec, arrays: Arrays, fit, std: np.ndarray, which) -> dict:
     """The profile likelihood of each parameter j in `which` (docs/calibration.md): x_j held at
     x̂_j ± c·σ̂_j for c in PROFILE_SE (inside the box), the others refitted by LM from the
     previous point outward (one compiled program: the pin is data), and the deviance
