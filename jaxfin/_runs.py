@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from ._closed_loop import THETA_DIVERGED, U_DIVERGED, Solution
-from ._io import scenario_to_dict, write_csv, write_json, write_npz, write_scenario_toml
-from ._io.scenario_file import _check_keys, _check_type
+from ._io import check_keys, check_type, scenario_to_dict, write_csv, write_json, write_npz, write_scenario_toml
 from ._metrics import metrics_to_dict
 from ._modal import SPRCertificate, warn_if_unsafe
 from ._online import no_derivatives, simulate_with_metrics
@@ -227,11 +226,11 @@ COMPARE_KEYS = {
 def compare_table(extra: dict) -> dict:
     """The validated `[compare]` table of a comparison file, defaults filled in."""
     t = dict(extra.get("compare", {}))
-    _check_keys("[compare]", t, COMPARE_KEYS)
+    check_keys("[compare]", t, COMPARE_KEYS)
     out = {}
     for k, (typ, default, _) in COMPARE_KEYS.items():
         v = t.get(k, default)
-        _check_type(f"compare.{k}", v, (int, float) if typ is float else typ)
+        check_type(f"compare.{k}", v, (int, float) if typ is float else typ)
         out[k] = v
     return out
 

@@ -24,7 +24,9 @@ from .files import (
 from .scenario_file import (
     SCHEMA as SCHEMA,
     SOLVERS as SOLVERS,
+    check_keys as check_keys,
     check_plausible as check_plausible,
+    check_type as check_type,
     read_scenario_tables as read_scenario_tables,
     read_scenario as read_scenario,
     read_toml as read_toml,

@@ -62,7 +62,9 @@ def solver_name(solver) -> str:
     return type(solver).__name__
 
 
-def _check_keys(where: str, given: dict, allowed) -> None:
+def check_keys(where: str, given: dict, allowed) -> None:
+    """Refuse a key of the table `given` that is not in `allowed` (`ValueError` naming the key,
+    `where` it is, a close match and the valid keys)."""
     for key in given:
         if key not in allowed:
             raise ValueError(
@@ -70,7 +72,10 @@ def _check_keys(where: str, given: dict, allowed) -> None:
             )
 
 
-def _check_type(name: str, value: Any, types) -> None:
+def check_type(name: str, value: Any, types) -> None:
+    """Refuse a `value` of the key `name` that is not one of `types` (a bool is never a number;
+    `TypeError` naming the key, the value and its type); a list must hold finite numbers,
+    except a registry entry of kind `pairs` (checked by `_schedule`)."""
     types = types if isinstance(types, tuple) else (types,)
     if isinstance(value, bool) or not isinstance(value, types):
         if types == (int,):
@@ -147,10 +152,10 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
             raise TypeError(f"[{table}] in {source} must be a table, got {content!r}")
     sec = {t: dict(data.get(t, {})) for t in SCHEMA}
     for table, keys in SCHEMA.items():
-        _check_keys(f"[{table}] of {source}", sec[table], keys)
+        check_keys(f"[{table}] of {source}", sec[table], keys)
         for key, value in sec[table].items():
             try:
-                _check_type(f"{table}.{key}", value, keys[key])
+                check_type(f"{table}.{key}", value, keys[key])
             except TypeError as e:  # name the file, as every other message of this reader does
                 raise TypeError(f"{e} (in {source})") from None
     try:

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._distributions import UncertainSpec, _draw_one, nominal_parameters
+from .._distributions import UncertainSpec, draw_sample, nominal_parameters
 from .._scenario import Scenario
 from .._study.device import DeviceBatches, pad_with
 from .._study.evaluate import evaluate_params
@@ -32,7 +32,7 @@ BATCH_SIZE_BY_PLATFORM = {"cpu": DEFAULT_BATCH_SIZE, "gpu": 2048, "cuda": 2048, 
 def _one_sample(scenario: Scenario, spec: UncertainSpec, key, n_traj: int, index) -> dict:
     """Sample `index` of the sweep (`index < 0`: the nominal scenario), evaluated."""
     nominal = nominal_parameters(scenario, spec.names)
-    drawn = _draw_one(spec, key, jnp.maximum(index, 0))
+    drawn = draw_sample(spec, key, jnp.maximum(index, 0))
     is_nominal = index < 0
     params = {n: jnp.where(is_nominal, nominal[n], drawn[n]) for n in spec.names}
     return evaluate_params(scenario, params, n_traj, derivatives=False)
