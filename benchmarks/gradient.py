@@ -6,7 +6,7 @@ differentiated with `jax.jacfwd` (4 tangent directions batched with vmap, the pr
 as `jaxfin._study.optim.value_and_jacfwd` does for the tuner. Checked against central finite differences.
 `--reverse` also times `jax.value_and_grad` through `simulate` + `compute_metrics` (the
 checkpointed reverse-mode loop that plain `jax.grad` of `simulate` uses).
-Usage: PYTHONPATH=. python benchmarks/gradient.py [--smoke] [--n N] [--reverse]
+Usage: python -m benchmarks.gradient [--smoke] [--n N] [--reverse]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common as C
+from benchmarks import _common as C
 import jaxfin
 
 

@@ -1,6 +1,6 @@
 """The sweep's marginal cost per sample for one (microbatch, lanes) configuration.
 
-    PYTHONPATH=. python benchmarks/microbatch.py B N1 N2 [CHUNK [N_LANES]]
+    python -m benchmarks.microbatch B N1 N2 [CHUNK [N_LANES]]
 
 `jaxfin.sweep` (the public API `jaxfin sweep` runs) of the benchmark ensemble (`_common.py`,
 T = 10 s) with `batch_size = B` and `RosenbrockSolver(n_lanes=N_LANES)`: one 1-sample sweep
@@ -28,8 +28,7 @@ import numpy as np  # noqa: E402
 
 import jaxfin  # noqa: E402
 
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
-import _common as C  # noqa: E402
+from benchmarks import _common as C  # noqa: E402
 
 
 def main(argv):

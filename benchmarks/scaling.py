@@ -4,8 +4,8 @@ to a temporary folder) up to N = 10⁶: samples/s per device after compilation, 
 the sweep and of its final files, peak RSS (`/usr/bin/time -v`), disk.
 
 Each configuration runs in a fresh subprocess so that peak RSS is its own.
-Usage: python benchmarks/scaling.py [--smoke] [--ns 1,16,256,4096] [--elements 2,5,10,20]
-       python benchmarks/scaling.py --sweep-ns 1000,10000,100000,1000000
+Usage: python -m benchmarks.scaling [--smoke] [--ns 1,16,256,4096] [--elements 2,5,10,20]
+       python -m benchmarks.scaling --sweep-ns 1000,10000,100000,1000000
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-import _common as C
+from benchmarks import _common as C
 
 
 def one(N, n_el, T, n_save, rep):
@@ -101,8 +101,8 @@ def main(argv=None):
     cfgs = [(n, 5) for n in ns] + [(Ne, e) for e in els if e != 5 or Ne not in ns]
     rows = []
     for N, e in cfgs:
-        cmd = [sys.executable, __file__, "--child", f"{N},{e}"] + (["--smoke"] if a.smoke else [])
-        res = subprocess.run(cmd, capture_output=True, text=True)
+        cmd = [sys.executable, "-m", "benchmarks.scaling", "--child", f"{N},{e}"] + (["--smoke"] if a.smoke else [])
+        res = subprocess.run(cmd, cwd=C.ROOT, capture_output=True, text=True)
         if res.returncode:
             raise RuntimeError(res.stderr[-3000:])
         rows.append(json.loads([l for l in res.stdout.splitlines() if l.startswith("RESULT")][0][6:]))

@@ -1,7 +1,7 @@
 """jaxfin's structured RODAS4 vs plain diffrax Kvaerno5 (vmapped, and a per-sample loop).
 
 Same samples, same save grid; Kvaerno5 at SimulationOptions' default tolerances (1e-7, 1e-9).
-Usage: python benchmarks/vs_diffrax.py [--smoke] [--n N] [--n-loop M]
+Usage: python -m benchmarks.vs_diffrax [--smoke] [--n N] [--n-loop M]
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import time
 import jax
 import numpy as np
 
-import _common as C
+from benchmarks import _common as C
 import jaxfin
 
 

@@ -22,7 +22,7 @@ Gradient: value + Jacobian of the ensemble mean ISE ∫(θ − θ_cmd)² dt w.r.
 `jtimes` through the rosenbrock integrator, the ISE a quadrature state) at the tolerance
 chosen above, both checked against central differences of CasADi rosenbrock at rtol 1e-10.
 
-Usage: PYTHONPATH=. python benchmarks/vs_peers.py [--smoke] [--n N] [--n1 N1] [--n2 N2]
+Usage: python -m benchmarks.vs_peers [--smoke] [--n N] [--n1 N1] [--n2 N2]
 Needs casadi (`pip install .[bench]`); a benchmark, not run by the test suite.
 """
 
@@ -38,12 +38,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common as C
-import gradient as G
+from benchmarks import _common as C
+from benchmarks import gradient as G
 import jaxfin
 from jaxfin._sweep import DEFAULT_BATCH_SIZE
 from tests import reference as R
-from vs_scipy import scipy_run, timed_sweep
+from benchmarks.vs_scipy import scipy_run, timed_sweep
 
 LADDER = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8)
 JAXFIN_LADDER = (1e-4, 3e-4, 1e-3, 3e-3)  # jaxfin's default rtol first

@@ -11,7 +11,7 @@ M samples), with Radau (analytic Jacobian) and LSODA at tolerances that meet the
 standard. Both sides are checked against scipy Radau at rtol 1e-10 on those samples, on the
 sweep's coarse θ(t), u(t) grid.
 
-Usage: PYTHONPATH=. python benchmarks/vs_scipy.py [--smoke] [--n1 N1] [--n2 N2] [--n-scipy M]
+Usage: python -m benchmarks.vs_scipy [--smoke] [--n1 N1] [--n2 N2] [--n-scipy M]
        [--batch-size B]
 """
 
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-import _common as C
+from benchmarks import _common as C
 import jaxfin
 from jaxfin._sweep import DEFAULT_BATCH_SIZE
 from tests import reference as R

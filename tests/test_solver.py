@@ -185,9 +185,13 @@ def test_diffrax_path_of_the_same_method():
 # and scaling.py are run by hand (benchmarks/README.md): the suite's 10-minute budget.
 @pytest.mark.parametrize("script", ["vs_scipy.py", "gradient.py"])
 def test_benchmark_smoke(script, tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAXFIN_BENCHMARK_RESULTS=str(tmp_path))
+    # As benchmarks/README.md runs them: `python -m benchmarks.NAME` from the repository root,
+    # which puts the root (this tree's jaxfin, benchmarks, tests) first on the path.
+    env = dict(os.environ, JAXFIN_BENCHMARK_RESULTS=str(tmp_path))
+    env.pop("PYTHONPATH", None)
     res = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / script), "--smoke"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
+        [sys.executable, "-m", "benchmarks." + script.removesuffix(".py"), "--smoke"], cwd=ROOT, env=env,
+        capture_output=True, text=True, timeout=900,
     )
     assert res.returncode == 0, res.stderr[-3000:]
     data = json.loads((tmp_path / (script.replace(".py", "") + "_smoke.json")).read_text())
