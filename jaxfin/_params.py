@@ -174,6 +174,9 @@ PARAMS: tuple[Param, ...] = (
     _P("controller.measurement.seed", "measurement.noise_seed", "-", 0, "seed of the noise sequence", kind="int", low=0),
     _P("controller.measurement.dt", "measurement.noise_dt", "s", 1e-3, "noise sample spacing", low=0.0),
     _P("controller.measurement.delay", "measurement.delay", "s", 0.0, "measurement delay τ (Padé)", low=0.0, low_open=False),
+    _P("controller.measurement.pade_order", "measurement.pade_order", "-", None,
+       "order of the delay's Padé approximant (default: phase error ≤ 1° up to the plant's highest mode)",
+       kind="int", low=1, high=32),  # 32: the roots of Q_n stay accurate (jaxfin._measurement)
 )
 
 BY_PATH: dict[str, Param] = {p.path: p for p in PARAMS}

@@ -55,7 +55,8 @@ def with_horizon(sc, T: float | None):
     m = sc.controller.measurement
     if m is not None and m.horizon != float(T):
         m = Measurement(noise_theta=m.noise_theta, noise_theta_dot=m.noise_theta_dot, delay=m.delay, seed=m.seed,
-                        dt=m.dt, horizon=float(T), delay_states=m.delay_states)
+                        dt=m.dt, horizon=float(T), delay_states=m.delay_states,
+                        pade_order=m.pade_order)
         sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
     return sc
 

@@ -11,6 +11,7 @@ Files out go through `jaxfin._io.files`; the scenario's TOML form is written her
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -199,13 +200,24 @@ def _build(sec: dict[str, dict]) -> Scenario:
     if "solver" in opts:
         opts["solver"] = solver_from_name(opts["solver"])
     options = SimulationOptions(**opts)
-    if kw["controller.measurement"]:
-        ctrl["measurement"] = Measurement(**kw["controller.measurement"], horizon=float(options.T))
+    meas = kw["controller.measurement"]
+    if meas:
+        ctrl["measurement"] = Measurement(**meas, horizon=float(options.T))
     controller = CGTController(**ctrl, ref=ReferenceModel(**kw["controller.ref"]))
-    return Scenario(
+    sc = Scenario(
         beam=Beam(**kw["beam"]), alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options,
         maneuver=maneuver,
     )
+    m = controller.measurement
+    if m is not None and m.delay_states and "pade_order" not in meas:
+        # No [measurement] pade_order: the order that keeps the delay's phase error ≤ 1° up to
+        # this plant's highest mode (`pade_order_for`), so the simulated loop's delay is
+        # accurate wherever the loop has gain.
+        omega = np.asarray(sc.modal().omega)
+        omega = omega[np.isfinite(omega) & (omega > 0)]  # (an unstable plant is reported elsewhere)
+        m = Measurement(**meas, horizon=float(options.T), omega_max=float(omega.max()) if omega.size else None)
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(controller, measurement=m))
+    return sc
 
 
 # Aerodynamic data: the two CFD points of the default polynomial (docs/model.md §3).
@@ -324,8 +336,8 @@ def scenario_to_dict(sc: Scenario) -> dict:
         if p.kind == "pairs":
             continue  # below
         v = get(sc, p.path)
-        if p.path in ("options.rtol", "options.atol") and v is None:
-            continue
+        if p.path in ("options.rtol", "options.atol", "controller.measurement.pade_order") and v is None:
+            continue  # (a measurement without delay states has no Padé order)
         if p.path == "beam.field_max" and math.isinf(v):
             continue  # no design limit: left out, so the forms (and sweep hashes) of older scenarios stay as they were
         if p.path == "options.solver":
