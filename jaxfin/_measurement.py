@@ -212,7 +212,7 @@ class Measurement(eqx.Module):
             w2 = w.reshape(2, -1)  # (channel, state)
             has = tau > 0
             # ẇ = (Â w + B̂ x)/τ per channel (the realization in normalized time t/τ).
-            w_dot = (w2 @ A.T + x[:, None] * B[:, 0]) / jnp.where(has, tau, 1.0)
+            w_dot = (w2 @ A.T + x[:, None] * B[None, :, 0]) / jnp.where(has, tau, 1.0)
             w_dot = jnp.where(has, w_dot.reshape(-1), jnp.zeros_like(w))
             out = jnp.where(has, w2 @ C[0] + D[0, 0] * x, x)
             theta, theta_dot = out[0], out[1]

@@ -256,6 +256,10 @@ def test_delay_margins_match_python_control_pade(paper):
                                     rel=1e-8)
 
 
+def sc_order(cfg):
+    return jaxfin.load_scenario(cfg, note=lambda m: None).controller.measurement.pade_order
+
+
 def test_noise_delay_example_margin_has_the_delay(tmp_path, capsys):
     """Issue 28 item 3: `modal --loop` on examples/noise_delay.toml (20 µs) prints a phase
     margin that differs from the delay-free one, says what the loop includes, and writes both."""
@@ -268,7 +272,11 @@ def test_noise_delay_example_margin_has_the_delay(tmp_path, capsys):
     assert abs(lp["phase_margin_deg"] - lp["without_delay"]["phase_margin_deg"]) > 1.0
     assert f"phase margin {lp['phase_margin_deg']:.4g}°" in text and "without the measurement delay" in text
     assert "the loop includes: measurement delay" in text
-    assert np.load(out / "loop_state_space.npz")["states"][-1] == "w_delay"
+    # The exported loop holds the simulator's delay: at 5 elements ω_max·τ = 0.64 and the
+    # first-order approximant is 1.2° short there, so the order is 2 (tests/test_delay.py).
+    assert lp["as_simulated"]["pade_order"] == 2 == sc_order(cfg)
+    assert list(np.load(out / "loop_state_space.npz")["states"][-2:]) == ["w_delay1", "w_delay2"]
+    assert "as simulated (the delay as its Padé approximant of order 2" in text
     sc = jaxfin.load_scenario(cfg)
     no_delay = eqx.tree_at(lambda c: c.measurement, sc.controller, None)
     ref_pm = jaxfin.frozen_loop(sc.modal(), no_delay, [540.0, 3000.0, 3000.0]).margins().pm

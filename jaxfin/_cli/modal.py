@@ -129,8 +129,16 @@ def _loop(args, sc, modal):
            "included": list(fl.included), "left_out": list(fl.left_out),
            "caveat": "the adaptive loop is nonlinear and time-varying: these are the margins of the linear loop "
            "with the gains frozen, not a guarantee for the adaptive one"}
+    notes = [f"{'exact-delay ' if float(fl.delay) > 0 else ''}{n}" for n in fl.mesh_notes(m)]
     if float(fl.delay) > 0:
         rec["without_delay"] = _margin_fields(fl.margins(delay=False))
+        if fl.pade_order:
+            # The loop as simulated (and written to loop_state_space.npz): the delay as its Padé
+            # approximant; it agrees with the exact one where the approximant's phase is (≤ 1°).
+            ms = fl.simulated_margins()
+            rec["as_simulated"] = {**_margin_fields(ms), "pade_order": fl.pade_order}
+            notes += [f"simulated {n}" for n in fl.mesh_notes(ms)]
+    rec["mesh_notes"] = notes
     return rec, fl, m
 
 
@@ -227,6 +235,7 @@ def _write(args, out, sc, modal, cert, data, loop) -> list[str]:
 
 def run(args) -> int:
     import json
+    import sys
     from pathlib import Path
 
     from .._io import prepare_out_dir, to_jsonable
@@ -267,12 +276,21 @@ def run(args) -> int:
     print(f"μ = {data['mu']:.4g}, μ* = {data['mu_star']:.6g}, margin μ* − μ = {data['spr_margin']:+.4g} 1/s: {verdict}")
     if args.loop:
         lp = data["loop"]
+        delayed = "without_delay" in lp
         print(f"frozen loop (ν̂ = {', '.join(f'{x:.5g}' for x in lp['nu_hat'])} from {lp['gains_from']}): "
-              f"k = {lp['loop_gain_k']:.5g} V·s/rad, {_margin_text(lp)}")
+              f"k = {lp['loop_gain_k']:.5g} V·s/rad, {'with the exact delay e^(−jωτ): ' if delayed else ''}"
+              f"{_margin_text(lp)}")
+        if "as_simulated" in lp:
+            sim = lp["as_simulated"]
+            print(f"as simulated (the delay as its Padé approximant of order {sim['pade_order']}, the loop of "
+                  f"loop_state_space.npz and `jaxfin simulate`): {_margin_text(sim)}")
         print(f"the loop includes: {'; '.join(lp['included']) or 'no amplifier lag and no measurement delay (none modelled)'}"
               f"; left out: {', '.join(lp['left_out'])}")
-        if "without_delay" in lp:
+        if delayed:
             print(f"without the measurement delay: {_margin_text(lp['without_delay'])}")
+        if lp["mesh_notes"]:
+            print(f"warning: not mesh-converged: {'; '.join(lp['mesh_notes'])}; the top FE modes are discretization: "
+                  "refine [beam] n_elements or add the amplifier's lag", file=sys.stderr)
         print(f"note: {lp['caveat']}")
     if written:
         print(f"wrote {', '.join(written)} in {out}")

@@ -123,8 +123,8 @@ class FrozenLoop(eqx.Module):
         return stability_margins(self.loop, w)
 
     def mesh_notes(self, m: Margins) -> tuple[str, ...]:
-        """One sentence per crossover of `m` that sets a margin and lies at the mesh's top modes
-        (above the geometric midpoint of mode ⌈N/2⌉ and the next, N = 2·n_elements modes;
+        """One phrase per crossover of `m` that sets a margin and lies at the mesh's top modes
+        (above the geometric midpoint of mode k = ⌈N/2⌉ and the next, N = 2·n_elements modes;
         `MESH_CONVERGED_FRACTION`): a margin that moves with the mesh (empty: none does)."""
         om = np.sort(np.asarray(self.omega, dtype=float).ravel())
         om = om[np.isfinite(om) & (om > 0)]
@@ -133,12 +133,12 @@ class FrozenLoop(eqx.Module):
         k = max(1, int(math.ceil(MESH_CONVERGED_FRACTION * om.size)))  # modes 1 … k converged
         edge = math.sqrt(om[k - 1] * om[min(k, om.size - 1)])
         out = []
-        for what, wc in (("phase crossover that sets the gain margin", m.wcg),
-                         ("gain crossover that sets the phase margin", m.wcp)):
+        for what, wc in (("gain margin", m.wcg), ("phase margin", m.wcp)):
             if math.isfinite(wc) and wc > edge:
                 i = int(np.argmin(np.abs(np.log(om / wc))))
-                out.append(f"the {what} ({wc:.5g} rad/s) lies at mode {i + 1} of {om.size} ({om[i]:.5g} rad/s), "
-                           f"above mode {k} ({om[k - 1]:.5g} rad/s), the last the mesh resolves")
+                where = f"above mode {om.size}" if wc > om[-1] * 1.1 else f"at mode {i + 1}"
+                out.append(f"{what} at {wc:.5g} rad/s ({where} of {om.size}; the mesh resolves modes 1-{k}, "
+                           f"to {om[k - 1]:.5g} rad/s)")
         return tuple(out)
 
 
