@@ -131,6 +131,7 @@ def test_file_order_follows_the_plant_and_round_trips(tmp_path):
             assert np.degrees(control_phase_error(want - 1, np.array([x]))[0]) > 1.0
         d = scenario_to_dict(sc)
         assert d["measurement"]["pade_order"] == want
+        d = {t: {k: v for k, v in tab.items() if v is not None} for t, tab in d.items()}  # (as the TOML writer)
         assert scenario_from_dict(d)[0].controller.measurement.pade_order == want
     given = noise_delay_file(tmp_path, 10)
     given.write_text(given.read_text().replace("delay = 2e-5", "delay = 2e-5\npade_order = 6"))
@@ -157,9 +158,16 @@ def test_ten_elements_margins_match_python_control_and_the_exported_loop(tmp_pat
     sc = jaxfin.load_scenario(str(cfg), note=lambda m: None)
     fl = jaxfin.frozen_loop(sc.modal(), sc.controller, [540.0, 3000.0, 3000.0])
     r, w0 = fl.rational, 1e5
-    gm, pm, wcg, wcp = control.margin(control.series(_scaled(r.A, r.B, r.C, r.D, w0), control.tf(*control.pade(TAU * w0, 10))))
+    Lct = control.series(_scaled(r.A, r.B, r.C, r.D, w0), control.tf(*control.pade(TAU * w0, 10)))
+    gm, pm, wcg, wcp = control.margin(Lct)
     assert lp["gain_margin"] == pytest.approx(gm, rel=1e-6) and lp["phase_crossover_rad_s"] == pytest.approx(wcg * w0, rel=1e-6)
-    assert lp["phase_margin_deg"] == pytest.approx(pm, rel=1e-4) and lp["gain_crossover_rad_s"] == pytest.approx(wcp * w0, rel=1e-6)
+    assert lp["gain_crossover_rad_s"] == pytest.approx(wcp * w0, rel=1e-5)
+    # python-control's polynomial phase margin of this 53rd-order loop is 16.18° (its
+    # conditioning); its own evaluation of L at the crossover gives |L| = 1 and jaxfin's 16.20°.
+    assert lp["phase_margin_deg"] == pytest.approx(pm, abs=0.05)
+    L_gc = complex(np.squeeze(Lct(1j * lp["gain_crossover_rad_s"] / w0)))
+    assert abs(L_gc) == pytest.approx(1.0, rel=1e-8)
+    assert lp["phase_margin_deg"] == pytest.approx(np.degrees(np.angle(L_gc)) + 180.0, abs=1e-6)
     assert lp["gain_margin"] < 1.0  # the exact delay: unstable at ν̂₁ = 540
     # The exported loop: its states, its margins (python-control) and its poles.
     npz = np.load(out / "loop_state_space.npz")
@@ -177,3 +185,31 @@ def test_ten_elements_margins_match_python_control_and_the_exported_loop(tmp_pat
     assert f"gain margin {sim['gain_margin']:.4g}" in text
     warn = [ln for ln in cap.err.splitlines() if ln.startswith("warning: not mesh-converged")]
     assert len(warn) == 1 and "at mode 20 of 20" in warn[0] and "refine [beam] n_elements" in warn[0]
+
+
+def test_the_simulated_closed_loop_and_modal_agree_on_stability(tmp_path):
+    """The vector field `jaxfin simulate` integrates, linearized with ν̂ frozen (Γ = 0, noise
+    off; eigenvalues of its Jacobian by numpy), is unstable exactly where the frozen loop's
+    gain margins (exact delay and as simulated) are below 1: at 10 elements, not at 5. With
+    the old first-order delay the 10-element vector field read stable."""
+    import dataclasses
+
+    for n_el in (5, 10):
+        sc = jaxfin.load_scenario(str(noise_delay_file(tmp_path, n_el)), note=lambda m: None)
+        m0 = sc.controller.measurement
+        fl = jaxfin.frozen_loop(sc.modal(), sc.controller, [540.0, 3000.0, 3000.0])
+        gms = (fl.margins().gm, fl.simulated_margins().gm)
+
+        def max_re(order):
+            m = jaxfin.Measurement(noise_theta=0.0, noise_theta_dot=0.0, delay=m0.delay, delay_states=True,
+                                   pade_order=order)
+            c = dataclasses.replace(sc.controller, Gamma=np.zeros((3, 3)), nu0=np.array([540.0, 3000.0, 3000.0]),
+                                    measurement=m)
+            cl = dataclasses.replace(sc, controller=c).closed_loop()
+            ev = np.linalg.eigvals(np.asarray(jax.jacfwd(lambda y: cl(0.0, y))(cl.init())))
+            return ev[np.abs(ev) > 1e-6].real.max()
+
+        unstable = max_re(m0.pade_order) > 0
+        assert unstable == (n_el == 10) and all((g < 1) == unstable for g in gms)
+        if n_el == 10:
+            assert max_re(1) < 0  # the first-order approximant hid it
