@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._params import BY_PATH, check_fields, default
-from ._validate import as_float, check_int, check_range, is_tracer
+from ._validate import as_float, check_int, check_range, is_tracer, warn
 
 # The largest Padé order offered (the registry's range of `[measurement] pade_order`): up to it
 # the roots of Q_n (below) are accurate to ~1e-15 relative (the phase from the roots matches
@@ -57,7 +57,7 @@ def pade_phase_error(order: int, x) -> np.ndarray:
 def pade_order_for(delay: float, omega_max: float, *, max_error_deg: float = PADE_PHASE_ERROR_DEG) -> int:
     """The smallest Padé order n ≤ `PADE_ORDER_MAX` whose phase error ε(ωτ) stays ≤
     `max_error_deg` for ω ∈ [0, `omega_max`] [rad/s] (τ = `delay` [s]); `PADE_ORDER_MAX` when
-    none does (the caller says so). The plant's highest modal frequency is the bound: above
+    none does (`Measurement` then warns). The plant's highest modal frequency is the bound: above
     it |G_y| rolls off, so the loop has no gain left for the phase error to matter."""
     x = np.linspace(0.0, float(delay) * float(omega_max), 257)
     for n in range(1, PADE_ORDER_MAX + 1):
@@ -183,6 +183,12 @@ class Measurement(eqx.Module):
         elif pade_order is None:
             tau = None if is_tracer(delay) else float(np.max(np.asarray(delay, dtype=float)))
             pade_order = 1 if omega_max is None or tau is None else pade_order_for(tau, float(omega_max))
+            if omega_max is not None and tau is not None:
+                err = math.degrees(float(pade_phase_error(pade_order, tau * float(omega_max))))
+                if err > PADE_PHASE_ERROR_DEG:
+                    warn(f"controller.measurement: the delay τ = {tau:g} s up to the plant's highest mode "
+                         f"{float(omega_max):.5g} rad/s (ωτ = {tau * float(omega_max):.3g}) needs a Padé order above "
+                         f"{PADE_ORDER_MAX}: order {pade_order} is {err:.3g}° short there")
         self.pade_order = None if pade_order is None else int(pade_order)
         self.unit_noise = jnp.asarray(np.random.default_rng(self.seed).standard_normal((n_k, 2)))
 

@@ -402,14 +402,16 @@ def test_a_delay_the_loop_does_not_tolerate_is_reported_as_diverged(tmp_path, ca
     lines = [ln for ax in fig.axes for ln in ax.get_lines()
              if np.size(ln.get_xdata()) == 2 and np.allclose(ln.get_xdata(), [t_stop, t_stop])]
     assert len(lines) == 4 and any(ln.get_label().startswith("diverged at t = ") for ln in lines)
-    # The reference for "unstable": with the gains frozen at the run's ν̂(0.5 s), the linear
+    # The reference for "unstable": with the gains frozen at the run's ν̂ halfway to t_stop, the linear
     # loop (noise off, Γ = 0) has an eigenvalue in the right half plane with this delay and none
     # with the example's own 20 µs (eigenvalues of the Jacobian of the closed loop, by numpy).
-    nu = traj["nu"][np.searchsorted(t, 0.5)]
+    # (ν̂ halfway to the divergence; each delay with the Padé order the file reader gives it.)
+    nu = traj["nu"][np.searchsorted(t, 0.5 * t_stop)]
     sc = jaxfin.load_scenario(str(cfg), note=lambda m: None)
+    omega_max = float(np.max(np.asarray(sc.modal().omega)))
 
     def max_re(delay):
-        m = Measurement(noise_theta=0.0, noise_theta_dot=0.0, delay=delay, delay_states=True)
+        m = Measurement(noise_theta=0.0, noise_theta_dot=0.0, delay=delay, delay_states=True, omega_max=omega_max)
         c = dataclasses.replace(sc.controller, Gamma=np.zeros((3, 3)), nu0=nu, measurement=m)
         cl = dataclasses.replace(sc, controller=c).closed_loop()
         J = np.asarray(jax.jacfwd(lambda y: cl(0.0, y))(cl.init()))
