@@ -4,7 +4,6 @@ order chosen from the plant's highest mode, the simulator's states against pytho
 
 import json
 import math
-import re
 from pathlib import Path
 
 import control
