@@ -4,10 +4,12 @@
     python -m scripts.make_bench_data --check    # exit 1 if the files differ from a fresh run
 
 Each bench test is the example's scenario with its experiment's overrides at the generating
-parameters `TRUTH`, solved by diffrax Kvaerno5 at rtol 1e-10 / atol 1e-13 (another integrator
-than the calibration's RODAS4), read at the measurement times from the dense output
-(`jaxfin._calibrate.observe.SampleObserver`), plus Gaussian noise of the stds `NOISE` drawn
-by numpy's default generator seeded with `SEED`. bench_a writes θ in degrees (theta_deg).
+parameters `TRUTH` on a fine mesh (`TRUTH_N_ELEMENTS`: the real fin is a continuum, so the
+data do not share the example's discretization error), solved by diffrax Kvaerno5 at rtol
+1e-10 / atol 1e-13 (another integrator than the calibration's RODAS4), read at the
+measurement times from the dense output (`jaxfin._calibrate.observe.SampleObserver`), plus
+Gaussian noise of the stds `NOISE` drawn by numpy's default generator seeded with `SEED`.
+bench_a writes θ in degrees (theta_deg).
 
 `SEED` = 2027 is the first seed from 2026 up whose data the example recovers inside its 95 %
 intervals: with 2026, J_f and E_b come out 2.2 and 2.3 standard errors from the truth. Over the
@@ -30,6 +32,7 @@ import numpy as np
 import jaxfin
 from jaxfin._calibrate import read_calibration
 from jaxfin._calibrate.observe import observe_samples
+from jaxfin._calibrate.run import refined
 from jaxfin._params import BY_TOML, get
 from jaxfin._scenario import SimulationOptions
 
@@ -40,6 +43,7 @@ SEED = 2027
 TRUTH = {"beam.d31": 1.65e-10, "beam.J_f": 2.3e-4, "beam.E_b": 66e9, "beam.rho_b": 8300.0, "beam.rho_p": 7500.0}
 NOISE = {"theta": 2e-5, "theta_dot": 2e-3, "u": 0.5}
 RATE = 4000.0  # samples per second
+TRUTH_N_ELEMENTS = 10  # the generating mesh: converged far beyond the example's (docs/calibration.md, mesh check)
 # Per experiment: the file and its columns.
 FILES = {"bench_a": ("bench_a.csv", ("theta_deg", "u")), "bench_b": ("bench_b.csv", ("theta", "theta_dot", "u"))}
 
@@ -56,10 +60,12 @@ def truth_scenario(sc):
 _TRUTH_RUNS: dict = {}
 
 
-def truth_runs():
-    """{experiment: (t, (3, m) θ, θ̇, u at the generating parameters)} (computed once)."""
+def truth_runs(n_elements: int = TRUTH_N_ELEMENTS):
+    """{experiment: (t, (3, m) θ, θ̇, u at the generating parameters on `n_elements` elements)}
+    (computed once)."""
     if not _TRUTH_RUNS:
         cal = read_calibration(CONFIG)
+        cal = refined(cal, n_elements, [v.init for v in cal.params])
         T = float(cal.base.options.T)
         t = np.linspace(0.0, T, int(round(T * RATE)) + 1)
         for e in cal.experiments:

@@ -269,7 +269,7 @@ BAD = {
     "NaN": (None, "t,theta,u\n0,0,0\n0.001,nan,0\n0.002,0,0\n", "", "not finite"),
     "degrees under theta": (None, "t,theta,u\n0,0,0\n0.001,5.0,0\n0.002,10.0,0\n", "", "name it theta_deg"),
     "shorter than the horizon": (None, "t,theta,u\n0,0,0\n0.001,0,0\n", "", "before the horizon"),
-    "no t column": (None, "time,theta\n0,0\n0.002,0\n", "", "unknown column 'time'"),
+    "no t column": (None, "clock,theta\n0,0\n0.002,0\n", "", "has no time column"),
     "no signal column": (None, "t\n0\n0.002\n", "", "no measured column"),
     "not a number": (None, "t,theta,u\n0,0,0\n0.001,x,0\n0.002,0,0\n", "", "is not a number"),
     "missing file": (None, None, "", "does not exist"),

@@ -32,6 +32,13 @@ class CalibrationRun:
       steps, converged), `experiments`, `timing`, `source`, `config`, `profile` (None
       unless asked for: {parameter: values, se_units, deviance, ci95, quadratic_ci95, agrees,
       lower_cost}, `run.profile_likelihood`).
+    - `goodness_of_fit` (None where a solve failed): {channels [{name (a signal, "targets",
+      "priors"), chi2, n, dof, rms_sigma, p_value, quantile, tested, passed}], overall,
+      passed, noise_estimated, alpha, note} (`gof.goodness_of_fit`); `misfit`: the test
+      failed. `unit_hints`: the signals whose data are far from the model's magnitude at the
+      start (a unit mistake?). `mesh_check` (None: off, or not run after a misfit):
+      {n_elements, from_n, estimate, shift_se {name: shift in standard errors}, max_shift_se,
+      cost, steps, passed, failed_solve} (`run.mesh_check`). `notes`: the data reader's.
     - Not in JSON: `trajectories` (the model at the measurement times), `data`, `calibration`.
     """
 
@@ -67,11 +74,21 @@ class CalibrationRun:
     data: Any = None
     calibration: Any = None
     profile: Any = None
+    goodness_of_fit: Any = None
+    unit_hints: Any = None
+    mesh_check: Any = None
+    notes: Any = None
+
+    @property
+    def misfit(self) -> bool:
+        """The fit fails its goodness-of-fit test (`goodness_of_fit.passed` false)."""
+        return self.goodness_of_fit is not None and not self.goodness_of_fit["passed"]
 
     def to_dict(self) -> dict:
         """The contents of `calibrate.json`."""
         keys = ("parameters", "estimate", "std_error", "ci95", "correlation", "covariance", "singular_values",
                 "singular_vectors", "identifiability_threshold", "not_identifiable", "at_bound", "cost", "n_residuals",
                 "residual_rms", "noise", "targets", "converged", "lm_converged", "gn_step", "failed_solve", "n_starts", "best_start", "starts",
-                "units", "experiments", "timing", "source", "config", "profile")
+                "units", "experiments", "timing", "source", "config", "profile", "goodness_of_fit", "misfit",
+                "unit_hints", "mesh_check", "notes")
         return {k: getattr(self, k) for k in keys}

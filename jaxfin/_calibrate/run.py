@@ -3,19 +3,25 @@ the identifiability analysis; `calibrate(...)`: the one-call API."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _interrupt
+from .._io import scenario_from_dict
 from .._online import forward_mode
 from .._tune.ensemble import stack_scenarios
-from .config import SIGNALS, Calibration, parse_calibration, read_calibration
-from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, solve, to_x
+from .._validate import JaxfinWarning
+from .config import SIGNAL_UNITS, SIGNALS, Calibration, parse_calibration, read_calibration
+from .gof import goodness_of_fit
+from .problem import FAILED_RESIDUAL, FINAL_VALUES, Arrays, Box, Spec, dx_dw, residuals_x, solve, to_x
 from .result import CalibrationRun
 from .sobol import sobol
 
@@ -24,7 +30,10 @@ STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable 
 COMBINATION_MIN = 0.1  # a parameter takes part in a direction where |v_j| ≥ this (unit vector)
 PROFILE_SE = (1.0, 2.0, 3.0)  # the profile's grid on each side of x̂, in standard errors
 PROFILE_AGREE = 0.2  # the quadratic interval is trusted where each profile end lies within 20 % of it
+MESH_SHIFT = 1.0  # the mesh check warns where a parameter moves by more than this many standard errors
+UNIT_RATIO = 10.0  # a signal whose data RMS is this far (either way) from the model's at the start gets a unit hint
 _COMPILED: set = set()
+_start_residuals = eqx.filter_jit(residuals_x)
 
 
 def _logit(z):
@@ -95,7 +104,82 @@ def _fit_starts(spec, arrays, zs):
     for z in zs:
         fit = solve(jnp.asarray(_logit(z)), arrays, spec)
         out.append(jax.device_get(fit))
+        _interrupt.check()  # a Ctrl-C swallowed during the compilation (in a gc callback) stops here
     return out
+
+
+# The unit mistakes a hint names, per signal: (the data's RMS over the model's, the guess).
+_UNIT_GUESSES = {"theta": ((180.0 / math.pi, "theta in degrees? (the theta column is read in rad: name it theta_deg)"),),
+                 "theta_dot": ((180.0 / math.pi, "theta_dot in deg/s? (it is read in rad/s)"),),
+                 "u": ((1e-3, "u in kV? (it is read in V)"), (1e3, "u in mV? (it is read in V)"))}
+
+
+def unit_hints(cal: Calibration, tab0) -> list[str]:
+    """The signals whose measured magnitude (RMS over all experiments) is more than UNIT_RATIO
+    from the model's at the start point (`tab0`, (E, 3, m)), each with a guess at the unit
+    mistake where the ratio is within a factor 3 of one (`_UNIT_GUESSES`)."""
+    out = []
+    for s in SIGNALS:
+        d, m = [], []
+        for i, e in enumerate(cal.experiments):
+            if s in e.data:
+                d.append(e.data[s])
+                m.append(np.asarray(tab0[i, SIGNALS.index(s), : len(e.t)]))
+        if not d:
+            continue
+        d, m = np.concatenate(d), np.concatenate(m)
+        if not np.all(np.isfinite(m)):
+            continue
+        rd, rm = math.sqrt(float(np.mean(d**2))), math.sqrt(float(np.mean(m**2)))
+        if rm == 0.0 or rd == 0.0:
+            continue
+        ratio = rd / rm
+        if 1.0 / UNIT_RATIO <= ratio <= UNIT_RATIO:
+            continue
+        guess = [g for f, g in _UNIT_GUESSES.get(s, ()) if abs(math.log(ratio / f)) < math.log(3.0)]
+        out.append(f"{s}: the data's RMS {rd:.4g} {SIGNAL_UNITS[s]} is {ratio:.3g}× the model's {rm:.4g} {SIGNAL_UNITS[s]} "
+                   "at the start point: " + (guess[0] if guess else "a unit or scale factor in the data, or a start far "
+                                             "from the rig?"))
+    return out
+
+
+def refined(cal: Calibration, n_elements: int, x) -> Calibration:
+    """`cal` at `n_elements` finite elements, started at x (the mesh check's refit)."""
+    def with_n(tables):
+        t = {k: dict(v) for k, v in tables.items()}
+        t.setdefault("beam", {})["n_elements"] = n_elements
+        return t
+
+    base, _ = scenario_from_dict(with_n(cal.tables), source=cal.source)
+    exps = []
+    for e in cal.experiments:
+        t = with_n(cal.tables)
+        for full, v in e.overrides.items():
+            tab, k = full.split(".")
+            t.setdefault(tab, {})[k] = v
+        exps.append(dataclasses.replace(e, scenario=scenario_from_dict(t, source=cal.source)[0]))
+    params = tuple(dataclasses.replace(v, init=float(xj)) for v, xj in zip(cal.params, x))
+    return dataclasses.replace(cal, base=base, experiments=tuple(exps), params=params)
+
+
+def mesh_check(cal: Calibration, sigma: dict, fit, std: np.ndarray, ok_j: np.ndarray, names) -> dict:
+    """Refit from the estimate at n_elements + 1 and compare (LM from the estimate: a few steps,
+    in the program of a fit at that mesh, the same step cap):
+    **returns** {n_elements, from_n, estimate {name: x}, shift_se {name: (x_fine − x̂)/σ̂, None
+    where x̂ has no interval}, max_shift_se, cost, steps, passed (every |shift| ≤ MESH_SHIFT),
+    failed_solve}."""
+    n0 = int(cal.base.beam.n_elements)
+    fine = refined(cal, n0 + 1, np.asarray(fit.x))
+    spec, arrays = build(fine, sigma)
+    f = jax.device_get(solve(jnp.asarray(fit.w), arrays, spec))
+    x, x_hat = np.asarray(f.x), np.asarray(fit.x)
+    failed = bool(np.any(np.asarray(f.r) == FAILED_RESIDUAL))
+    shift = {n: (float((x[j] - x_hat[j]) / std[j]) if ok_j[j] and std[j] > 0 and not failed else None)
+             for j, n in enumerate(names)}
+    mx = max((abs(v) for v in shift.values() if v is not None), default=0.0)
+    return {"n_elements": n0 + 1, "from_n": n0, "estimate": {n: float(v) for n, v in zip(names, x)}, "shift_se": shift,
+            "max_shift_se": mx, "cost": 0.5 * float(np.asarray(f.r) @ np.asarray(f.r)), "steps": int(f.steps),
+            "passed": bool(mx <= MESH_SHIFT and not failed), "failed_solve": failed}
 
 
 def _initial_sigma(cal: Calibration) -> dict[str, float]:
@@ -131,6 +215,9 @@ def covariance(J_x: np.ndarray, scale: np.ndarray, threshold: float):
     directions, singular values (p,) of J_s = J_x·diag(scale), V (p, p) their right singular
     vectors (columns), mask of the identifiable directions)."""
     Js = J_x * scale[None, :]
+    if not np.all(np.isfinite(Js)):  # a failed or overflowing solve: no analysis (reported as failed)
+        p = Js.shape[1]
+        return np.full((p, p), np.nan), np.zeros(p), np.eye(p), np.zeros(p, dtype=bool)
     _, s, vt = np.linalg.svd(Js, full_matrices=False)
     V = vt.T
     keep = s >= max(threshold, 1e-10 * (s[0] if s.size else 0.0))
@@ -219,13 +306,24 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
     # "estimate" with no time series (targets only): nothing to estimate, the targets carry their std.
     estimate_noise = cfg.noise == "estimate" and any(e.data for e in cal.experiments)
     sigma = _initial_sigma(cal) if cfg.noise == "estimate" else dict(cfg.noise)
+    for note in cal.notes:
+        log(f"note: {note}")
     spec, arrays = build(cal, sigma)
+    zs = starts(cal, cfg.n_starts)
+    hints = []
+    if spec.has_data:
+        # The data's magnitude against the model's at the start, before the fit: a column in
+        # another unit (θ in degrees, u in kV) fits to nonsense at the bounds, or not at all.
+        r_start = jax.device_get(_start_residuals(to_x(jnp.asarray(_logit(zs[0])), spec, arrays.box), arrays, spec))
+        _interrupt.check()
+        hints = unit_hints(cal, unpack(r_start, arrays)[0])
+        for h in hints:
+            warnings.warn(f"unit check: {h}", JaxfinWarning, stacklevel=2)
     structure = (spec, arrays.ts.shape, len(cal.experiments), float(cal.base.options.T), cal.base.beam.n_elements)
     if structure not in _COMPILED:
         _COMPILED.add(structure)
         log("compiling the calibration's Levenberg–Marquardt program (forward-mode Jacobians through the closed loop; "
             "first run of this structure) …")
-    zs = starts(cal, cfg.n_starts)
     fits = _fit_starts(spec, arrays, zs)
     cost = lambda f: 0.5 * float(np.sum(np.asarray(f.r) ** 2))
     best = min(range(len(fits)), key=lambda i: cost(fits[i]))
@@ -248,23 +346,44 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
             noise_rounds.append({"round": k + 1, "sigma": dict(new), "relative_change": change})
             _, arrays = build(cal, sigma)
             fit = jax.device_get(solve(jnp.asarray(fit.w), arrays, spec))
+            _interrupt.check()
             if change < 1e-3:
                 break
     r0 = np.asarray(fits[0].r0)  # the first start is the initial values
     x_hat = np.asarray(fit.x)
-    J_x = np.asarray(fit.J) / np.asarray(dx_dw(jnp.asarray(fit.w), spec, arrays.box))[None, :]
+    dxdw = np.asarray(dx_dw(jnp.asarray(fit.w), spec, arrays.box))
     z_hat = np.array([v.to_unit(float(x)) for v, x in zip(cal.params, x_hat)])
-    at_bound = [n for n, z in zip(names, z_hat) if z < 1e-6 or z > 1 - 1e-6]
+    bound = (z_hat < 1e-6) | (z_hat > 1 - 1e-6) | (dxdw == 0.0)
+    at_bound = [n for n, b in zip(names, bound) if b]
+    free = ~bound
+    p_all = len(names)
+    # The analysis is over the free parameters, those on a bound held there: the box mapping
+    # saturates (∂x/∂w → 0), so their columns say nothing about the data, and a parameter
+    # the data push out of the box is not a parameter the data cannot see.
+    J_x = np.zeros_like(np.asarray(fit.J))
+    J_x[:, free] = np.asarray(fit.J)[:, free] / dxdw[None, free]
     scale = np.where(x_hat != 0, np.abs(x_hat), np.array([v.high - v.low for v in cal.params]))
-    cov, s, V, keep = covariance(J_x, scale, cfg.identifiability)
+    names_free = [n for n, f in zip(names, free) if f]
+    cov = np.zeros((p_all, p_all))
+    V = np.zeros((p_all, int(free.sum())))
+    if free.any():
+        cov_f, s, V_f, keep = covariance(J_x[:, free], scale[free], cfg.identifiability)
+        cov[np.ix_(free, free)] = cov_f
+        V[free, :] = V_f
+    else:
+        s, V_f, keep = np.zeros(0), np.zeros((0, 0)), np.zeros(0, dtype=bool)
     # Stationary along the identifiable directions: the Gauss–Newton step along v_k is
     # (u_kᵀr)/s_k, i.e. |u_kᵀr| standard errors of that combination (u_k the left singular
     # vectors of J_s); along a non-identifiable direction the optimizer may wander without
     # changing the fit, and its tolerance on the step is never met (docs/calibration.md).
-    U = np.linalg.svd(J_x * scale[None, :], full_matrices=False)[0]
-    gn_step = float(np.max(np.abs(U[:, keep].T @ np.asarray(fit.r)), initial=0.0))
+    Js_free = J_x[:, free] * scale[None, free]
+    if keep.any() and np.all(np.isfinite(Js_free)):
+        U = np.linalg.svd(Js_free, full_matrices=False)[0]
+        gn_step = float(np.max(np.abs(U[:, keep].T @ np.asarray(fit.r)), initial=0.0))
+    else:
+        gn_step = 0.0 if np.all(np.isfinite(Js_free)) else math.inf
     stationary = gn_step <= STATIONARY
-    weak = [name_combination(names, V[:, i], s[i], cfg.identifiability) for i in range(len(s)) if not keep[i]]
+    weak = [name_combination(names_free, V_f[:, i], s[i], cfg.identifiability) for i in range(len(s)) if not keep[i]]
     unmeaningful = {n for c in weak for n in c["parameters"]} | set(at_bound)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -284,7 +403,24 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
         log(f"profile likelihood: {len(which)} parameter(s), up to {2 * len(PROFILE_SE)} refits each …")
         profile = profile_likelihood(cal, spec, arrays, fit, std, which)
     n_res = int(np.sum(np.asarray(arrays.w) > 0) + np.sum(np.asarray(arrays.tw) > 0) + np.sum(np.asarray(arrays.pw) > 0))
-    failed = bool(np.any(np.asarray(fit.r) == FAILED_RESIDUAL))
+    failed = bool(np.any(np.asarray(fit.r) == FAILED_RESIDUAL)) or not np.all(np.isfinite(np.asarray(fit.J)))
+    # The goodness of fit at the given noise (gof.py), with the fitted degrees of freedom
+    # the number of identifiable directions.
+    gof = None if failed else goodness_of_fit(
+        fit.r, arrays.w.shape, arrays.tw.size, np.asarray(arrays.tw) > 0, np.asarray(arrays.w) > 0,
+        np.asarray(arrays.pw) > 0, SIGNALS, int(np.sum(keep)), estimate_noise)
+    mesh = None
+    if cfg.mesh_check and not failed and gof["passed"]:
+        log(f"mesh check: refitting from the estimate at n_elements = {int(cal.base.beam.n_elements) + 1} "
+            "(another compiled program) …")
+        mesh = mesh_check(cal, sigma, fit, std, ok_j, names)
+        _interrupt.check()
+        if not mesh["passed"]:
+            moved = ", ".join(f"{n} {v:+.2f} σ̂" for n, v in mesh["shift_se"].items() if v is not None and abs(v) > MESH_SHIFT)
+            warnings.warn(f"mesh check: refitted at n_elements = {mesh['n_elements']}, the estimate moves by "
+                          + (moved or "a failed solve") + f" (more than {MESH_SHIFT:g} standard error): the intervals leave "
+                          f"out the discretization error of n_elements = {mesh['from_n']}; refine [beam] n_elements",
+                          JaxfinWarning, stacklevel=2)
     units = {n: v.unit for n, v in zip(names, cal.params)}
     est = {n: float(x) for n, x in zip(names, x_hat)}
     se = {n: (float(std[j]) if ok_j[j] else None) for j, n in enumerate(names)}
@@ -315,7 +451,7 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
         timing={"total_s": time.perf_counter() - t_start},
         source=cal.source, config={k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         trajectories=trajectories, data=[{"t": e.t, **e.data} for e in cal.experiments], calibration=cal,
-        profile=profile,
+        profile=profile, goodness_of_fit=gof, unit_hints=hints, mesh_check=mesh, notes=list(cal.notes),
     )
 
 
