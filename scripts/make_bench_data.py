@@ -62,17 +62,19 @@ _TRUTH_RUNS: dict = {}
 
 def truth_runs(n_elements: int = TRUTH_N_ELEMENTS):
     """{experiment: (t, (3, m) θ, θ̇, u at the generating parameters on `n_elements` elements)}
-    (computed once)."""
-    if not _TRUTH_RUNS:
+    (computed once per mesh)."""
+    if n_elements not in _TRUTH_RUNS:
         cal = read_calibration(CONFIG)
         cal = refined(cal, n_elements, [v.init for v in cal.params])
         T = float(cal.base.options.T)
         t = np.linspace(0.0, T, int(round(T * RATE)) + 1)
+        runs = {}
         for e in cal.experiments:
             tab, ok = observe_samples(truth_scenario(e.scenario), jnp.asarray(t))
             assert bool(ok), f"{e.name}: the truth run failed"
-            _TRUTH_RUNS[e.name] = (t, np.asarray(tab))
-    return _TRUTH_RUNS
+            runs[e.name] = (t, np.asarray(tab))
+        _TRUTH_RUNS[n_elements] = runs
+    return _TRUTH_RUNS[n_elements]
 
 
 def render(seed: int = SEED) -> dict[str, str]:

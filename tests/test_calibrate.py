@@ -280,6 +280,12 @@ BAD = {
     "m_a0 across angles": ("m_a0 = { low = -0.01, high = 0.01 }", _OK_CSV,
                            'alpha_deg = 5.0\n[[calibrate.experiment]]\ndata = "d.csv"\nalpha_deg = -5.0', "cannot hold"),
     "a shared key overridden": (None, _OK_CSV, "n_elements = 3", "cannot differ between experiments"),
+    "no header row": (None, "0,0,0\n0.001,0.001,1\n0.002,0.002,2\n", "", "has no header row"),
+    "t0 neither first nor a number": (None, _OK_CSV, 't0 = "last"', 'must be "first"'),
+    "a column map to a missing column": (None, _OK_CSV, 'columns = { u = "V_amp" }', "has no column 'V_amp'"),
+    "a column map of an unknown column": (None, _OK_CSV, 'columns = { volts = "u" }', "unknown column 'volts'"),
+    "logger clock": (None, "t,theta\n12.5,0\n12.502,0.001\n", "", 't0 = "first"'),
+    "study file missing": (None, _OK_CSV, "", "calibrate.study"),
 }
 
 
@@ -287,13 +293,17 @@ BAD = {
 def test_bad_input_exits_2_with_one_line(case, tmp_path, capsys):
     params, csv, extra, phrase = BAD[case]
     params = params or "d31 = { low = 1e-10, high = 3e-10 }"
-    (tmp_path / "c.toml").write_text(_SCEN + _CAL.format(params=params, extra=extra))
+    cal = _CAL.format(params=params, extra=extra)
+    if case == "study file missing":
+        cal = cal.replace("[calibrate]\n", '[calibrate]\nstudy = "nowhere.toml"\n')
+    (tmp_path / "c.toml").write_text(_SCEN + cal)
     if csv is not None:
         (tmp_path / "d.csv").write_text(csv)
     rc = main(["calibrate", "--config", str(tmp_path / "c.toml"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert rc == 2, err
     assert len(err.strip().splitlines()) == 1 and phrase in err, err
+    assert "np.float64" not in err and "float64(" not in err, err  # numbers as %g, never a numpy repr
 
 
 def test_correlation_table_is_validated_and_refused_by_independent_studies():
@@ -311,3 +321,73 @@ def test_correlation_table_is_validated_and_refused_by_independent_studies():
         jaxfin.sensitivity(sc, uncertain=spec)
     with pytest.raises(ValueError, match="assumes independent inputs"):
         jaxfin.worst_case(sc, uncertain=spec)
+
+
+# ---------------------------------------------------------------------------------------
+# The bench-data reader: column maps, extra columns, NaN rows, clock offsets, separators.
+
+from jaxfin._calibrate.config import DataFormat, read_data  # noqa: E402
+
+_ROWS = [(0.0, 0.0, 0.0), (0.001, 0.0015, 1.25), (0.002, 0.0025, 2.5)]
+
+
+def _write(tmp_path, text, name="d.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("sep", [",", ";", "\t", "   "], ids=["comma", "semicolon", "tab", "spaces"])
+def test_reader_sniffs_the_separator(sep, tmp_path):
+    """The same table with four separators reads to the same arrays (the values by hand)."""
+    text = sep.join(["t", "theta", "u"]) + "\n" + "".join(sep.join(f"{v:g}" for v in r) + "\n" for r in _ROWS)
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002)
+    np.testing.assert_array_equal(t, [r[0] for r in _ROWS])
+    np.testing.assert_array_equal(d["theta"], [r[1] for r in _ROWS])
+    np.testing.assert_array_equal(d["u"], [r[2] for r in _ROWS])
+    assert notes == []
+
+
+def test_reader_column_map_and_extra_columns(tmp_path):
+    """columns = { t = "time [s]", theta = "angle", u = "V_amp" } reads those; a temperature
+    column is ignored with a note naming it; a decimal comma under `;` is read."""
+    text = "time [s];angle;temperature_C;V_amp\n" + "".join(f"{r[0]:g};{r[1]:g};21,5;{str(r[2]).replace('.', ',')}\n"
+                                                             for r in _ROWS)
+    fmt = DataFormat(columns={"t": "time [s]", "theta": "angle", "u": "V_amp"})
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002, fmt)
+    np.testing.assert_array_equal(d["u"], [r[2] for r in _ROWS])
+    np.testing.assert_array_equal(d["theta"], [r[1] for r in _ROWS])
+    assert len(notes) == 1 and "ignored the column temperature_C" in notes[0], notes
+    # Unit-bracketed names need no map; a wrong unit is refused, naming the one read.
+    t, d, _ = read_data(_write(tmp_path, "t [s],theta [deg],u [V]\n0,0,0\n0.002,1.0,2\n"), "x", 0.002)
+    assert d["theta"][1] == pytest.approx(math.radians(1.0), rel=1e-15)
+    with pytest.raises(ValueError, match=r"u is read in V, not kV"):
+        read_data(_write(tmp_path, "t,u [kV]\n0,0\n0.002,2\n"), "x", 0.002)
+    with pytest.raises(ValueError, match=r"has no column 'V amp'.*did you mean 'V_amp'"):
+        read_data(_write(tmp_path, text), "x", 0.002, DataFormat(columns={"t": "time [s]", "u": "V amp"}))
+
+
+def test_reader_skip_nan_and_clock_offset(tmp_path):
+    """A NaN row is refused (naming skip_nan) or dropped with a note; a logger clock at 12.5 s
+    is refused with a hint at t0 (numbers as %g, never a numpy repr), and t0 = "first" or a
+    number shifts it."""
+    text = "t,theta,u\n0,0,0\n0.001,nan,1\n0.0015,,1\n0.002,0.002,2\n"
+    with pytest.raises(ValueError, match="skip_nan = true"):
+        read_data(_write(tmp_path, text), "x", 0.002)
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002, DataFormat(skip_nan=True))
+    np.testing.assert_array_equal(t, [0.0, 0.002])
+    assert len(notes) == 1 and "skipped 2 rows" in notes[0] and "lines 3, 4" in notes[0], notes
+    clock = "t,theta\n12.5,0\n12.51,0.001\n12.52,0.002\n"
+    with pytest.raises(ValueError) as e:
+        read_data(_write(tmp_path, clock), "x", 0.02)
+    msg = str(e.value)
+    assert 't0 = "first"' in msg and "12.5 s" in msg and "np.float64" not in msg and "float64(" not in msg, msg
+    for t0 in ("first", 12.5):
+        t, d, notes = read_data(_write(tmp_path, clock), "x", 0.02, DataFormat(t0=t0))
+        np.testing.assert_allclose(t, [0.0, 0.01, 0.02], atol=1e-12)
+        assert "t shifted by -12.5 s" in notes[0], notes
+
+
+def test_reader_missing_header(tmp_path):
+    with pytest.raises(ValueError, match="has no header row: its first row .* is numbers"):
+        read_data(_write(tmp_path, "0,0,0\n0.001,0.001,1\n0.002,0.002,2\n"), "x", 0.002)

@@ -134,8 +134,18 @@ def run(args) -> int:
     cal = read_calibration(args.config, n_starts=args.n_starts, profile=args.profile, accept_misfit=args.accept_misfit,
                            mesh_check=args.mesh_check)
     out = out_dir(args, "calibrate")
-    result = run_calibration(cal, log=lambda msg: print(msg, file=sys.stderr))
-    _interrupt.check()
+    hook = sys.unraisablehook
+
+    def quiet(u):  # a Ctrl-C swallowed in XLA's gc callback: recorded by the handler, no traceback
+        if not (isinstance(u.exc_value, KeyboardInterrupt) and _interrupt.requested()):
+            hook(u)
+
+    sys.unraisablehook = quiet
+    try:
+        result = run_calibration(cal, log=lambda msg: print(msg, file=sys.stderr))
+        _interrupt.check()
+    finally:
+        sys.unraisablehook = hook
     misfit = result.misfit
     accept = cal.config.accept_misfit
     paths = write_outputs(result, out, source=args.config, posterior=not misfit or accept)
