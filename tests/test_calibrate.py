@@ -33,7 +33,7 @@ import jaxfin
 from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
 from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
-from jaxfin._calibrate.run import Z_95, _logit, build, covariance, unpack
+from jaxfin._calibrate.run import MESH_SHIFT, Z_95, _logit, build, covariance, refined, unpack
 from jaxfin._calibrate.sobol import sobol
 from jaxfin._cli import main
 from jaxfin._distributions import sample_parameters
@@ -79,7 +79,7 @@ def test_bench_fit_agrees_with_scipy_on_the_reference_model(bench):
         d31, J_f, E_b, rho_b = p4 * scale
         res = []
         for e in cal.experiments:
-            p = ref.params(n_elements=2, d31=d31, J_f=J_f, E_b=E_b, rho_b=rho_b, rho_p=x["rho_p"])
+            p = ref.params(n_elements=cal.base.beam.n_elements, d31=d31, J_f=J_f, E_b=E_b, rho_b=rho_b, rho_p=x["rho_p"])
             m_a0, p_a = ref.aero_default(float(e.scenario.alpha_deg))
             cmd = math.degrees(float(e.scenario.controller.theta_cmd))
             out = ref.closed_loop_modal_numpy(p, m_a0, p_a, {"theta_cmd_deg": cmd}, e.t, rtol=1e-9, atol=1e-12)
@@ -178,10 +178,18 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
     write_outputs(run, out, source=str(BENCH))
     (out / ".jaxfin-job.json").write_text(json.dumps({"command": "calibrate", "config": None}))
     sc, spec = load_sweep_config(out / POSTERIOR_TOML)
-    names = list(spec.names)
-    assert sorted(names) == ["E_b", "J_f", "d31"] and spec.correlated == tuple(names)  # the pair is left out
+    names = [n for n in spec.names if n in ("d31", "J_f", "E_b")]
+    # The density pair (not identifiable) keeps its prior: uniform over the box, drawn independently.
+    assert sorted(spec.names) == sorted(TRUTH) and spec.correlated == tuple(names)
+    for n in ("rho_b", "rho_p"):
+        d = spec.dists[spec.names.index(n)]
+        assert d.kind == "uniform" and (d.loc, d.loc + d.scale) == pytest.approx(
+            (run.parameters[n]["low"], run.parameters[n]["high"]), rel=1e-12), (n, d)
     for n in names:
         assert float(jaxfin._params.get(sc, jaxfin._params.UNCERTAIN[n].path)) == pytest.approx(run.estimate[n], rel=1e-12)
+    # The robustness study's horizon (the paper's), not the bench test's 20 ms, anywhere in the file.
+    assert float(sc.options.T) == float(jaxfin.Scenario.paper().options.T) != float(cal.base.options.T)
+    assert "0.02" not in (out / POSTERIOR_TOML).read_text()
     N = 20000
     s = sample_parameters(spec, jax.random.key(3), jnp.arange(N))
     X = np.stack([np.asarray(s[n]) for n in names], axis=1)
@@ -208,6 +216,26 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
                               jnp.asarray(drawn["index"].to_numpy()))
     for n in names:
         np.testing.assert_allclose(drawn[n].to_numpy(), np.asarray(first[n]), rtol=1e-12)
+
+
+def test_posterior_over_a_study_file(bench, tmp_path):
+    """`[calibrate] study = FILE`: posterior.toml is that scenario (its horizon, its other
+    [uncertain] entries) with the fitted parameters drawn around the estimate."""
+    from jaxfin._calibrate.config import _study
+    cal, run, _, _ = bench
+    (tmp_path / "study.toml").write_text('[simulation]\nT = 6.0\n[command]\ntheta_cmd_deg = 8.0\n'
+                                         '[uncertain]\nmu = { dist = "uniform", low = 0.3, high = 0.7 }\n')
+    cfg = dataclasses.replace(cal.config, study="study.toml")
+    tables, unc = _study(cfg, cal.tables, tmp_path, "test")
+    run2 = dataclasses.replace(run, calibration=dataclasses.replace(cal, config=cfg, study_tables=tables, study_uncertain=unc))
+    out = tmp_path / "out"
+    out.mkdir()
+    write_outputs(run2, out, source="test")
+    sc, spec = load_sweep_config(out / POSTERIOR_TOML)
+    assert float(sc.options.T) == 6.0 and math.degrees(float(sc.controller.theta_cmd)) == pytest.approx(8.0)
+    assert sc.beam.n_elements == jaxfin.Scenario.paper().beam.n_elements  # the study's mesh, not the bench file's
+    assert "mu" in spec.names and spec.dists[spec.names.index("mu")].kind == "uniform"
+    assert float(jaxfin._params.get(sc, jaxfin._params.UNCERTAIN["E_b"].path)) == pytest.approx(run.estimate["E_b"], rel=1e-12)
 
 
 def test_profile_likelihood_of_the_bench_fit(bench):
@@ -391,3 +419,148 @@ def test_reader_skip_nan_and_clock_offset(tmp_path):
 def test_reader_missing_header(tmp_path):
     with pytest.raises(ValueError, match="has no header row: its first row .* is numbers"):
         read_data(_write(tmp_path, "0,0,0\n0.001,0.001,1\n0.002,0.002,2\n"), "x", 0.002)
+
+
+# ---------------------------------------------------------------------------------------
+# Goodness of fit, unit check, mesh check, Ctrl-C.
+
+PAPER_VOLTAGES = ROOT / "examples" / "calibrate_paper_voltages.toml"
+
+
+def test_goodness_of_fit_of_the_bench_fit(bench):
+    """At the given noise, each signal's χ² is Σ((model − data)/σ)² (recomputed here from the
+    fitted trajectories and the data, a Python loop), its p-value scipy's χ² tail at its
+    degrees of freedom (n_s − p·n_s/N, p the identifiable directions); the bench fit passes."""
+    cal, run, _, _ = bench
+    g = run.goodness_of_fit
+    sigma = cal.config.noise
+    p = sum(1 for s in run.singular_values if s >= run.identifiability_threshold)
+    N = run.n_residuals
+    for c in g["channels"]:
+        s = c["name"]
+        chi2 = sum(float(np.sum(((run.trajectories["model"][i][("theta", "theta_dot", "u").index(s)] - e.data[s])
+                                 / sigma[s]) ** 2)) for i, e in enumerate(cal.experiments) if s in e.data)
+        n = sum(len(e.t) for e in cal.experiments if s in e.data)
+        assert c["chi2"] == pytest.approx(chi2, rel=1e-9) and c["n"] == n, c
+        assert c["dof"] == pytest.approx(n - p * n / N, rel=1e-12)
+        assert c["p_value"] == pytest.approx(scipy.stats.chi2.sf(chi2, c["dof"]), rel=1e-9)
+        assert c["quantile"] == pytest.approx(scipy.stats.chi2.ppf(0.999, c["dof"]), rel=1e-9)
+        assert c["passed"] and c["tested"]
+    o = g["overall"]
+    assert o["dof"] == N - p and o["chi2"] == pytest.approx(2 * run.cost["final"], rel=1e-12)
+    assert g["passed"] and not run.misfit
+
+
+def _degrees_config(tmp_path) -> Path:
+    """The bench example with bench_a's θ in degrees under the header `theta`."""
+    (tmp_path / "data").mkdir()
+    a = (ROOT / "examples" / "data" / "bench_a.csv").read_text().splitlines()
+    assert a[0] == "t,theta_deg,u"
+    (tmp_path / "data" / "bench_a.csv").write_text("\n".join(["t,theta,u"] + a[1:]) + "\n")
+    (tmp_path / "data" / "bench_b.csv").write_text((ROOT / "examples" / "data" / "bench_b.csv").read_text())
+    (tmp_path / "cal.toml").write_text(BENCH.read_text())
+    return tmp_path / "cal.toml"
+
+
+def test_misfit_theta_in_degrees_exits_1_without_posterior(tmp_path, capsys):
+    """θ in degrees under `theta` (all below 1, so the reader's check passes): a unit hint
+    before the fit, then the fit fails its test (θ's χ² far above scipy's 99.9 % quantile at
+    its dof): one MISFIT line, exit 1, calibrate.json written, no posterior.toml; parameters
+    on their bounds are reported so, never as not identifiable. --accept-misfit writes it."""
+    cfg = _degrees_config(tmp_path)
+    out = tmp_path / "out"
+    with pytest.warns(jaxfin.JaxfinWarning, match=r"theta in degrees\?"):
+        rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 1, text
+    assert not (out / POSTERIOR_TOML).exists() and (out / "calibrate.json").exists()
+    assert [ln for ln in text.splitlines() if ln.startswith("MISFIT")] and "no posterior.toml written" in text
+    d = json.loads((out / "calibrate.json").read_text())
+    assert d["misfit"] is True
+    th = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "theta")
+    assert th["chi2"] > 100 * scipy.stats.chi2.ppf(0.999, th["dof"]) and not th["passed"], th
+    assert th["rms_sigma"] == pytest.approx(d["residual_rms"]["theta"] / 2e-5, rel=1e-9)
+    assert d["at_bound"] and "not identifiable" not in text.lower(), text
+    for n in d["at_bound"]:
+        assert f"AT ITS BOUND: {n}" in text and n not in {p for c in d["not_identifiable"] for p in c["parameters"]}
+    rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--accept-misfit", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and (out / POSTERIOR_TOML).exists() and "written anyway (--accept-misfit)" in text, text
+
+
+def test_paper_voltages_misfit_is_reported(tmp_path, capsys):
+    """The paper-voltage example: one parameter, two targets missed by ≈ 2.6 std each, χ² ≈ 13
+    on 1 degree of freedom (scipy: p ≈ 3e-4 < 0.001): a misfit, exit 1 without
+    --accept-misfit (its first line has the flag: the example is about this misfit)."""
+    out = tmp_path / "out"
+    rc = main(["calibrate", "--config", str(PAPER_VOLTAGES), "--out", str(out)])
+    text = capsys.readouterr().out
+    d = json.loads((out / "calibrate.json").read_text())
+    t = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "targets")
+    res = [v["final_voltage"]["residual"] for v in d["targets"].values()]
+    assert t["chi2"] == pytest.approx(sum(r * r for r in res), rel=1e-9) and t["dof"] == pytest.approx(1.0)
+    assert t["p_value"] == pytest.approx(scipy.stats.chi2.sf(t["chi2"], 1), rel=1e-9) < 1e-3
+    assert rc == 1 and d["misfit"] and not (out / POSTERIOR_TOML).exists() and "MISFIT" in text, text
+    assert "--accept-misfit" in PAPER_VOLTAGES.read_text().splitlines()[0]
+
+
+def test_ctrl_c_during_compilation_stops_without_writing(tmp_path):
+    """SIGINT to `jaxfin calibrate` while it compiles its LM program (the moment XLA's gc
+    callback swallowed the KeyboardInterrupt, and the run went on to write every file): exit
+    130 at the next safe point, one line saying nothing was written and naming no --resume
+    (calibrate has none), no traceback, no output file. The paper-voltage example: the
+    smallest program."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    env = {**__import__("os").environ, "JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "jaxfin", "calibrate", "--config", str(PAPER_VOLTAGES), "--out",
+                             str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = []
+    for line in proc.stderr:
+        err.append(line)
+        if "compiling the calibration" in line:
+            break
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    stdout, rest = proc.communicate(timeout=600)
+    err = "".join(err) + rest
+    assert proc.returncode == 130, (proc.returncode, err[-3000:])
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("jaxfin calibrate: interrupted: no result was written") and "has no --resume" in last, err
+    assert "--resume where offered" not in err and "Traceback" not in err and "Exception ignored" not in err, err
+    assert not (out / "calibrate.json").exists() and not (out / POSTERIOR_TOML).exists()
+    assert time.monotonic() - t0 < 300
+
+
+def test_mesh_check_warns_when_data_from_5_elements_are_fitted_at_2():
+    """Data made at 5 elements (Kvaerno5 at rtol 1e-10, scripts/make_bench_data.truth_runs, the
+    bench's times, plus the bench's noise), fitted at 2 from the truth: the mesh check (a refit
+    at 3) moves the estimate by more than 1 standard error and warns. Against the known truth:
+    the parameter that moves most moves toward it, and the coarse fit has it outside
+    (or near the edge of) its interval while the residuals pass the χ² test: the
+    interval is wrong, not the fit."""
+    cal = read_calibration(BENCH)
+    cal = refined(cal, 2, [TRUTH[v.name] for v in cal.params])
+    runs = make_bench_data.truth_runs(5)
+    rng = np.random.default_rng(20261224)
+    sig = ("theta", "theta_dot", "u")
+    exps = []
+    for e in cal.experiments:
+        t, tab = runs[e.name]
+        np.testing.assert_allclose(t, e.t, rtol=0, atol=1e-15)
+        exps.append(dataclasses.replace(e, data={s: tab[sig.index(s)] + make_bench_data.NOISE[s] * rng.standard_normal(t.size)
+                                                 for s in e.data}))
+    cal = dataclasses.replace(cal, experiments=tuple(exps), config=dataclasses.replace(cal.config, n_starts=1))
+    with pytest.warns(jaxfin.JaxfinWarning, match=r"mesh check: refitted at n_elements = 3, the estimate moves by"):
+        run = run_calibration(cal)
+    assert run.goodness_of_fit["passed"], run.goodness_of_fit
+    mc = run.mesh_check
+    assert mc["from_n"] == 2 and mc["n_elements"] == 3 and not mc["passed"] and mc["max_shift_se"] > MESH_SHIFT, mc
+    n = max((k for k, v in mc["shift_se"].items() if v is not None), key=lambda k: abs(mc["shift_se"][k]))
+    assert abs(mc["estimate"][n] - TRUTH[n]) < abs(run.estimate[n] - TRUTH[n]), (n, mc, run.estimate)
+    assert abs(run.estimate[n] - TRUTH[n]) / run.std_error[n] > 1.0, (n, run.estimate[n], run.std_error[n])
