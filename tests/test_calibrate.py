@@ -189,7 +189,9 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
         assert float(jaxfin._params.get(sc, jaxfin._params.UNCERTAIN[n].path)) == pytest.approx(run.estimate[n], rel=1e-12)
     # The robustness study's horizon (the paper's), not the bench test's 20 ms, anywhere in the file.
     assert float(sc.options.T) == float(jaxfin.Scenario.paper().options.T) != float(cal.base.options.T)
-    assert "0.02" not in (out / POSTERIOR_TOML).read_text()
+    import tomllib
+    sim = tomllib.loads((out / POSTERIOR_TOML).read_text())["simulation"]
+    assert sim["T"] == float(jaxfin.Scenario.paper().options.T) and float(cal.base.options.T) not in sim.values(), sim
     N = 20000
     s = sample_parameters(spec, jax.random.key(3), jnp.arange(N))
     X = np.stack([np.asarray(s[n]) for n in names], axis=1)

@@ -17,6 +17,7 @@ import numpy as np
 from .. import _interrupt
 from .._io import scenario_from_dict
 from .._online import forward_mode
+from .._params import BY_TOML
 from .._tune.ensemble import stack_scenarios
 from .._validate import JaxfinWarning
 from .config import SIGNAL_UNITS, SIGNALS, Calibration, parse_calibration, read_calibration
@@ -30,6 +31,7 @@ STATIONARY = 0.01  # the largest Gauss–Newton step left along an identifiable 
 COMBINATION_MIN = 0.1  # a parameter takes part in a direction where |v_j| ≥ this (unit vector)
 PROFILE_SE = (1.0, 2.0, 3.0)  # the profile's grid on each side of x̂, in standard errors
 PROFILE_AGREE = 0.2  # the quadratic interval is trusted where each profile end lies within 20 % of it
+MAX_ELEMENTS = int(BY_TOML["beam.n_elements"].high)  # no finer mesh to check against beyond the registry's largest
 MESH_SHIFT = 1.0  # the mesh check warns where a parameter moves by more than this many standard errors
 UNIT_RATIO = 10.0  # a signal whose data RMS is this far (either way) from the model's at the start gets a unit hint
 _COMPILED: set = set()
@@ -410,7 +412,7 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
         fit.r, arrays.w.shape, arrays.tw.size, np.asarray(arrays.tw) > 0, np.asarray(arrays.w) > 0,
         np.asarray(arrays.pw) > 0, SIGNALS, int(np.sum(keep)), estimate_noise)
     mesh = None
-    if cfg.mesh_check and not failed and gof["passed"]:
+    if cfg.mesh_check and not failed and gof["passed"] and int(cal.base.beam.n_elements) < MAX_ELEMENTS:
         log(f"mesh check: refitting from the estimate at n_elements = {int(cal.base.beam.n_elements) + 1} "
             "(another compiled program) …")
         mesh = mesh_check(cal, sigma, fit, std, ok_j, names)

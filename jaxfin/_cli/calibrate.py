@@ -87,7 +87,8 @@ def report(run) -> str:
     with contextlib.redirect_stdout(buf):
         print_table(rows, ["parameter", "estimate", "unit", "std error", "95 % interval"])
     lines.append(buf.getvalue().rstrip())
-    lines.append("singular values of the scaled Jacobian: " + ", ".join(f"{s:.4g}" for s in run.singular_values)
+    lines.append("singular values of the scaled Jacobian: " + (", ".join(f"{s:.4g}" for s in run.singular_values)
+                                                              or "none (every parameter is on a bound)")
                  + f" (threshold {run.identifiability_threshold:g})")
     for c in run.not_identifiable:
         lines.append(f"NOT IDENTIFIABLE: {c['text']}")
