@@ -20,10 +20,17 @@ direction whose singular value is below `identifiability` (default 1: a 100 % ch
 combination moves the cost by less than ½) is reported as not identifiable, by name, and
 the intervals of its parameters are not given.
 
-Modules: `config` (the file), `observe` (`SampleObserver`: the signals at the measurement
-times from the dense output), `problem` (residuals, the compiled LM solve), `sobol`, `run`
-(`run_calibration`, `calibrate`), `result` (`CalibrationRun`), `outputs` (files; imported by
-the CLI only, as it draws).
+**Checks.** Before the fit, the data's magnitude against the model's at the start (a unit
+hint: θ in degrees? u in kV?); after it, a goodness-of-fit test per signal and overall (χ² of
+the weighted residuals against its degrees of freedom at the given noise: `gof`; a misfit
+writes no posterior unless accepted); a parameter on its bound is held out of the analysis
+and reported so; a mesh check (a refit from the estimate at n_elements + 1, the shift in
+standard errors).
+
+Modules: `config` (the file and the data reader), `observe` (`SampleObserver`: the signals
+at the measurement times from the dense output), `problem` (residuals, the compiled LM
+solve), `sobol`, `gof` (the χ² test), `run` (`run_calibration`, `calibrate`), `result`
+(`CalibrationRun`), `outputs` (files; imported by the CLI only, as it draws).
 """
 
 from .config import (
