@@ -1,5 +1,6 @@
-"""The gallery and the README run: every example file's first-line command, every Python
-snippet of the README and every `jaxfin …` command the README quotes.
+"""The gallery and the documentation run: every example file's first-line command, and every
+Python snippet and every `jaxfin …` command that the README or a page of the documentation
+site (docs/*.md) quotes.
 
 Everything runs in-process through `jaxfin._cli.main`. The single-run commands (simulate,
 compare, reproduce) run at their **full length** (the file's T: a gallery example that fails
@@ -36,6 +37,9 @@ from scripts import make_bench_data
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 README = (ROOT / "README.md").read_text()
+# The README and the site's pages: every command and snippet they show runs here.
+DOC_FILES = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
+DOCS = {p.relative_to(ROOT).as_posix(): p.read_text() for p in DOC_FILES}
 # Flags appended to each command (argparse: the last value wins), per subcommand; the
 # single-run commands run as written (full length).
 SHORT = {
@@ -176,7 +180,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
         cert, base = data["certificate"], data["baseline"]
         assert cert["certified"] is True and base["budget"]["baseline"] == base["budget"]["optimizer"]
         if "--config" in argv and Path(argv[argv.index("--config") + 1]).name in CODESIGN_ANSWERS:
-            # The README's claims, from the run: the paper's design is a feasible competitor
+            # The docs' claims, from the run: the paper's design is a feasible competitor
             # (under the tight run too), the co-design beats it, the random search does not.
             assert cert["initial"]["feasible"] and data["constraints_initial"]["field"]["satisfied"]
             assert cert["beats_initial"] and data["objective"]["final_val"] < data["objective"]["initial_val"]
@@ -187,7 +191,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
         assert r.kind == "calibrate" and list(df["param"]) == list(data["estimate"]) and data["converged"]
         assert (out / "posterior.toml").exists() and (out / "calibrate.png").exists()
         name = Path(argv[argv.index("--config") + 1]).name
-        if name in CALIBRATE_ANSWERS:  # the README's claims, from the run
+        if name in CALIBRATE_ANSWERS:  # the docs' claims, from the run
             CALIBRATE_ANSWERS[name](data)
     elif command in ("sensitivity", "worst-case"):
         name = "sensitivity.json" if command == "sensitivity" else "worst_case.json"
@@ -204,7 +208,7 @@ def check_load_round_trip(out: Path, argv: list[str]):
 
 
 def _bench_answer(d):
-    """README "Calibration": the generating parameters (scripts/make_bench_data.py) lie inside
+    """docs/calibrate.md, "The bench example": the generating parameters (scripts/make_bench_data.py) lie inside
     the 95 % intervals; the two densities are the one non-identifiable combination."""
     truth = {k.split(".")[-1]: v for k, v in make_bench_data.TRUTH.items()}
     for k in ("d31", "J_f", "E_b"):
@@ -215,7 +219,7 @@ def _bench_answer(d):
 
 
 def _paper_voltage_answer(d):
-    """README "Calibration": d31 about 39 % below the paper's 1.8e-10 m/V matches the two
+    """docs/calibrate.md, "What would reproduce the paper's voltages?": d31 about 39 % below the paper's 1.8e-10 m/V matches the two
     voltages' mean, but not their asymmetry: both model voltages sit about 2.5 std from their
     targets, less than 20 V apart (the paper's differ by 250 V)."""
     m = {e: v["final_voltage"]["model"] for e, v in d["targets"].items()}
@@ -226,7 +230,7 @@ def _paper_voltage_answer(d):
 
 CALIBRATE_ANSWERS = {"calibrate_bench.toml": _bench_answer, "calibrate_paper_voltages.toml": _paper_voltage_answer}
 ENSEMBLE_COMMANDS = ("sweep", "tune", "sensitivity", "worst-case", "codesign")
-# The README's co-design answer ("Co-design: the best fin at 1 and 2 kV/mm").
+# The co-design answer of docs/codesign-study.md ("The best fin at 1 and 2 kV/mm").
 CODESIGN_ANSWERS = ("codesign_1kv.toml", "codesign_2kv.toml")
 
 
@@ -250,8 +254,9 @@ def test_example_runs(path, tmp_path, capsys):
 
 
 def test_gallery_table_lists_every_example():
+    gallery = DOCS["docs/gallery.md"]
     for p in EXAMPLES:
-        assert f"examples/{p.name}" in README, f"README gallery does not list {p.name}"
+        assert f"`examples/{p.name}` |" in gallery, f"docs/gallery.md does not list {p.name}"
 
 
 # ---------------------------------------------------------------------------------------
@@ -259,10 +264,12 @@ def test_gallery_table_lists_every_example():
 
 
 def python_snippets() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    """The Python blocks of the README and the docs, each once (the tour is on two pages)."""
+    found = [s for text in DOCS.values() for s in re.findall(r"```python\n(.*?)```", text, flags=re.S)]
+    return list(dict.fromkeys(found))
 
 
-# Short forms of the README's Python snippets: (what the README says, what the test runs).
+# Short forms of the Python snippets of the README and the docs: (what the README says, what the test runs).
 README_SHORT = [
     # the short form of the sweep example (test_example_runs): the same compiled batch
     ("n_samples=1000, seed=0", "n_samples=2, seed=0, batch_size=2, n_traj=5"),
@@ -276,13 +283,14 @@ README_SHORT = [
 SNIPPETS = python_snippets()
 # The snippets that run ensembles (sweep; sensitivity and worst case) share the gallery's
 # compiled ensemble programs; the others share the single-run ones.
-SNIPPET_GROUPS = ["ensemble" if ("jaxfin.sweep(" in s or "jaxfin.sensitivity(" in s) else "single" for s in SNIPPETS]
+SNIPPET_GROUPS = ["ensemble" if any(f"jaxfin.{f}(" in s for f in ("sweep", "sensitivity", "worst_case")) else "single"
+                  for s in SNIPPETS]
 
 
 def test_readme_short_forms_still_match():
     assert len(SNIPPETS) >= 2
     for old, new in README_SHORT:
-        assert any(old in s for s in SNIPPETS), f"README no longer contains {old!r}: update README_SHORT"
+        assert any(old in s for s in SNIPPETS), f"no README or docs snippet contains {old!r} any more: update README_SHORT"
 
 
 @pytest.mark.parametrize(
@@ -296,15 +304,16 @@ def test_readme_python_snippet_runs(i, capsys):
     s = SNIPPETS[i]
     for old, new in README_SHORT:
         s = s.replace(old, new)
-    exec(compile(s, "README.md", "exec"), {"__name__": "readme_snippet"})  # a fresh namespace
+    where = next(name for name, text in DOCS.items() if SNIPPETS[i] in text)
+    exec(compile(s, where, "exec"), {"__name__": "readme_snippet"})  # a fresh namespace
 
 
 def readme_commands() -> list[str]:
-    """Every `jaxfin …` command of the README: the lines of its shell blocks, and the inline
-    code spans that carry a flag; synopses with placeholders ([…], DIR, FILE, COMMAND) are
-    left out."""
+    """Every `jaxfin …` command of the README and the docs: the lines of their shell blocks,
+    and the inline code spans that carry a flag; synopses with placeholders ([…], DIR, FILE,
+    COMMAND) are left out."""
     cmds, fence = [], None
-    for line in README.splitlines():
+    for line in "\n".join(DOCS.values()).splitlines():
         if line.startswith("```"):
             fence = line[3:].strip() if fence is None else None
             continue
@@ -316,9 +325,13 @@ def readme_commands() -> list[str]:
             for part in line.split("#")[0].split("&&"):
                 if part.strip().startswith("jaxfin "):
                     cmds.append(part.strip())
-    cmds += [c for c in re.findall(r"`(jaxfin [^`]*)`", README) if "--" in c]
-    placeholder = re.compile(r"\[|…|\bDIR\b|FILE|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
-    return sorted({c for c in cmds if not placeholder.search(c)})
+    cmds += [c for text in DOCS.values() for c in re.findall(r"`(jaxfin [^`]*)`", text) if "--" in c]
+    placeholder = re.compile(r"\[|…|\bDIR\b|FILE|\bF\b|COMMAND|\bS\.toml|SWEEP\.toml|TUNE\.toml|\bN\b|\bK\b")
+    return sorted({c for c in cmds if not placeholder.search(c) and c not in FLAG_NAMES})
+
+
+# Inline spans that name a flag in prose rather than quote a command (its runs are examples).
+FLAG_NAMES = {"jaxfin codesign --pareto"}  # docs/codesign.md; examples/codesign_pareto.toml runs it
 
 
 def without_out(argv: list[str]) -> tuple[str, ...]:

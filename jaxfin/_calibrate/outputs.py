@@ -11,11 +11,11 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .._codesign.problem import apply_design
+from .._study.param_box import apply_values
 from .._io import atomic_write_bytes, scenario_from_dict, scenario_to_toml, write_run_files
 from .._plot.calibrate import plot_calibration
 from .._version import __version__
-from .problem import Spec
+from .problem import CalibrationSpec
 from .result import CalibrationRun
 
 CALIBRATE_JSON = "calibrate.json"
@@ -38,9 +38,9 @@ def posterior_scenario(run: CalibrationRun):
     params = [v for v in cal.params if v.name in pinned]
     if not params:
         return base
-    spec = Spec(paths=tuple(v.path for v in params), scales=tuple(v.scale for v in params), metrics=(),
+    spec = CalibrationSpec(paths=tuple(v.path for v in params), scales=tuple(v.scale for v in params), metrics=(),
                 has_data=False, has_targets=False, final_only=False, rtol=1.0, atol=1.0, max_steps=1)
-    return apply_design(base, jnp.asarray([run.estimate[v.name] for v in params]), spec)
+    return apply_values(base, jnp.asarray([run.estimate[v.name] for v in params]), spec)
 
 
 def _prior_entry(run: CalibrationRun, name: str) -> tuple[dict, str]:

@@ -8,7 +8,7 @@ import io
 import sys
 
 from ._common import add_out, out_dir, print_table
-from .sweep import _int_at_least
+from ._types import int_at_least
 
 
 def add_parser(sub):
@@ -23,7 +23,7 @@ def add_parser(sub):
         "bounded coordinates, with forward-mode Jacobians through the closed loop (the model read from the dense "
         "output at the measurement times); n_starts starts (the initial values, then Sobol points of the box), the "
         "best kept; [calibrate] noise = { theta = ..., u = ... } (a std per signal) or \"estimate\". Reports the "
-        "Gauss-Newton covariance, standard errors, 95 %% intervals, correlations, the singular values of the "
+        "Gauss-Newton covariance, standard errors, 95 % intervals, correlations, the singular values of the "
         "scaled Jacobian and the parameter combinations that the data cannot identify (their intervals are not "
         "given); a goodness-of-fit test per signal and overall (chi^2 against its degrees of freedom at the given "
         "noise); a mesh check (a refit at n_elements + 1, the shift in standard errors). Writes calibrate.json, "
@@ -33,7 +33,7 @@ def add_parser(sub):
         "did not converge or a solve failed. docs/calibration.md.",
     )
     p.add_argument("--config", required=True, metavar="CAL.toml", help="calibration file (TOML): scenario tables + [calibrate]")
-    p.add_argument("--n-starts", type=_int_at_least(1), default=None, metavar="N", help="starts (overrides calibrate.n_starts)")
+    p.add_argument("--n-starts", type=int_at_least(1), default=None, metavar="N", help="starts (overrides calibrate.n_starts)")
     p.add_argument("--profile", action="store_true", default=None,
                    help="also the profile likelihood of each identifiable parameter (refits with it held at ±1, 2, 3 "
                    "standard errors): says whether its quadratic 95 %% interval is trustworthy (calibrate.profile)")
