@@ -471,10 +471,13 @@ def test_misfit_theta_in_degrees_exits_1_without_posterior(tmp_path, capsys):
     on their bounds are reported so, never as not identifiable. --accept-misfit writes it."""
     cfg = _degrees_config(tmp_path)
     out = tmp_path / "out"
-    with pytest.warns(jaxfin.JaxfinWarning, match=r"theta in degrees\?"):
-        rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--out", str(out)])
-    text = capsys.readouterr().out
+    rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--out", str(out)])
+    cap = capsys.readouterr()
+    text = cap.out
     assert rc == 1, text
+    # The unit hint, before the fit (the CLI prints warnings as one line on stderr).
+    hint = [ln for ln in cap.err.splitlines() if "unit check: theta:" in ln]
+    assert hint and "theta in degrees?" in hint[0], cap.err
     assert not (out / POSTERIOR_TOML).exists() and (out / "calibrate.json").exists()
     assert [ln for ln in text.splitlines() if ln.startswith("MISFIT")] and "no posterior.toml written" in text
     d = json.loads((out / "calibrate.json").read_text())
@@ -501,7 +504,7 @@ def test_paper_voltages_misfit_is_reported(tmp_path, capsys):
     t = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "targets")
     res = [v["final_voltage"]["residual"] for v in d["targets"].values()]
     assert t["chi2"] == pytest.approx(sum(r * r for r in res), rel=1e-9) and t["dof"] == pytest.approx(1.0)
-    assert t["p_value"] == pytest.approx(scipy.stats.chi2.sf(t["chi2"], 1), rel=1e-9) < 1e-3
+    assert t["p_value"] == pytest.approx(scipy.stats.chi2.sf(t["chi2"], 1), rel=1e-9) and t["p_value"] < 1e-3
     assert rc == 1 and d["misfit"] and not (out / POSTERIOR_TOML).exists() and "MISFIT" in text, text
     assert "--accept-misfit" in PAPER_VOLTAGES.read_text().splitlines()[0]
 
