@@ -493,6 +493,28 @@ def test_misfit_theta_in_degrees_exits_1_without_posterior(tmp_path, capsys):
     assert rc == 0 and (out / POSTERIOR_TOML).exists() and "written anyway (--accept-misfit)" in text, text
 
 
+def test_u_in_kilovolts_gets_a_hint_and_a_misfit_not_a_crash(tmp_path, capsys):
+    """u in kV under `u` (the bench data divided by 1000): the unit hint names kV before the
+    fit, and the fit ends in a reported misfit (exit 1, no posterior), not in an SVD failure
+    of a saturated bound (the Jacobian of a parameter on its bound is held out)."""
+    (tmp_path / "data").mkdir()
+    for name in ("bench_a.csv", "bench_b.csv"):
+        lines = (ROOT / "examples" / "data" / name).read_text().splitlines()
+        j = lines[0].split(",").index("u")
+        rows = [lines[0]] + [",".join(f"{float(c) / 1000:.10g}" if k == j else c for k, c in enumerate(ln.split(",")))
+                             for ln in lines[1:]]
+        (tmp_path / "data" / name).write_text("\n".join(rows) + "\n")
+    (tmp_path / "cal.toml").write_text(BENCH.read_text())
+    out = tmp_path / "out"
+    rc = main(["calibrate", "--config", str(tmp_path / "cal.toml"), "--n-starts", "1", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 1 and "u in kV?" in cap.err and "MISFIT" in cap.out and "SVD" not in cap.err, (cap.out, cap.err)
+    assert not (out / POSTERIOR_TOML).exists()
+    d = json.loads((out / "calibrate.json").read_text())
+    u = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "u")
+    assert u["chi2"] > scipy.stats.chi2.ppf(0.999, u["dof"]) and not u["passed"], u
+
+
 def test_paper_voltages_misfit_is_reported(tmp_path, capsys):
     """The paper-voltage example: one parameter, two targets missed by ≈ 2.6 std each, χ² ≈ 13
     on 1 degree of freedom (scipy: p ≈ 3e-4 < 0.001): a misfit, exit 1 without
