@@ -238,7 +238,7 @@ def read_data(path: Path, where: str, T: float, fmt: DataFormat | None = None) -
     notes = []
     if "t" not in index:
         raise ValueError(f"{where}: data file {str(path)!r} has no time column (t [s]; its columns: {', '.join(header)}): "
-                         f"name it t or map it, e.g. columns = {{ t = "{header[0]}" }}")
+                         f"name it t or map it, e.g. columns = {{ t = \"{header[0]}\" }}")
     signals = [c for c in ("theta", "theta_deg", "theta_dot", "u") if c in index]
     if not signals:
         raise ValueError(f"{where}: data file {str(path)!r} has no measured column (its columns: {', '.join(header)}): give "
