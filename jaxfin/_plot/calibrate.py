@@ -14,6 +14,7 @@ from .._io import write_figure
 from .style import STYLE
 
 _SCALE = {"theta": (180.0 / math.pi, "θ [deg]"), "theta_dot": (180.0 / math.pi, "θ̇ [deg/s]"), "u": (1.0, "u [V]")}
+_UNIT = {"theta": "deg", "theta_dot": "deg/s", "u": "V"}  # the units the panels draw in
 _CHI2_95_2D = 5.991464547107979  # the 95 % quantile of χ² with 2 degrees of freedom
 
 
@@ -61,7 +62,7 @@ def calibration_figure(run) -> Figure:
             top.set(xlabel="t [ms]", ylabel=label, title=f"measured vs fitted: {s}")
             mid.axhline(0.0, color="0.5", lw=0.8)
             mid.set(xlabel="t [ms]", ylabel=f"residual {label}", title=f"residual model − data (RMS "
-                    f"{run.residual_rms.get(s, float('nan')) * f:.3g})")
+                    f"{run.residual_rms.get(s, float('nan')) * f:.3g} {_UNIT[s]})")
             top.legend(fontsize="x-small")
         if has_t:
             ax = axes[0, len(signals)] if signals else axes[0, 0]
@@ -77,7 +78,7 @@ def calibration_figure(run) -> Figure:
             ax.errorbar(x, vals, yerr=stds, fmt="o", capsize=4, label="target ± std")
             ax.plot(x, models, "x", ms=9, mew=2, label="model at the estimate")
             ax.set_xticks(x, labels, fontsize="x-small")
-            ax.set(title="targets")
+            ax.set(title="targets", ylabel="metric value [its unit]")
             ax.legend(fontsize="x-small")
         row = nrow - 1
         cov = np.asarray(run.covariance)
@@ -100,7 +101,13 @@ def calibration_figure(run) -> Figure:
         elif not signals and not has_t:
             axes[0, 0].set_visible(True)
             axes[0, 0].text(0.5, 0.5, "no identifiable pair", ha="center", va="center")
+        notes = []
+        if getattr(run, "misfit", False):
+            notes.append("MISFIT: the model does not fit the data at the given noise (no posterior)")
         if run.not_identifiable:
-            fig.suptitle("not identifiable: " + "; ".join(", ".join(c["parameters"]) for c in run.not_identifiable),
-                         fontsize="small")
+            notes.append("not identifiable: " + "; ".join(", ".join(c["parameters"]) for c in run.not_identifiable))
+        if run.at_bound:
+            notes.append("at its bound: " + ", ".join(run.at_bound))
+        if notes:
+            fig.suptitle(" | ".join(notes), fontsize="small")
     return fig
