@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .._io import write_figure
+from .._metrics import METRIC_UNITS
 from .style import STYLE
 
 _SCALE = {"theta": (180.0 / math.pi, "θ [deg]"), "theta_dot": (180.0 / math.pi, "θ̇ [deg/s]"), "u": (1.0, "u [V]")}
@@ -78,7 +79,8 @@ def calibration_figure(run) -> Figure:
             ax.errorbar(x, vals, yerr=stds, fmt="o", capsize=4, label="target ± std")
             ax.plot(x, models, "x", ms=9, mew=2, label="model at the estimate")
             ax.set_xticks(x, labels, fontsize="x-small")
-            ax.set(title="targets", ylabel="metric value [its unit]")
+            kinds = sorted({m for per in run.targets.values() for m in per})
+            ax.set(title="targets", ylabel=" / ".join(f"{m} [{METRIC_UNITS.get(m, '-')}]" for m in kinds))
             ax.legend(fontsize="x-small")
         row = nrow - 1
         cov = np.asarray(run.covariance)
@@ -103,7 +105,7 @@ def calibration_figure(run) -> Figure:
             axes[0, 0].text(0.5, 0.5, "no identifiable pair", ha="center", va="center")
         notes = []
         if getattr(run, "misfit", False):
-            notes.append("MISFIT: the model does not fit the data at the given noise (no posterior)")
+            notes.append("MISFIT: the model does not fit the data at the given noise")
         if run.not_identifiable:
             notes.append("not identifiable: " + "; ".join(", ".join(c["parameters"]) for c in run.not_identifiable))
         if run.at_bound:
