@@ -33,7 +33,7 @@ import jaxfin
 from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
 from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
-from jaxfin._calibrate.run import Z_95, _logit, build, covariance, unpack
+from jaxfin._calibrate.run import MESH_SHIFT, Z_95, _logit, build, covariance, refined, unpack
 from jaxfin._calibrate.quasi_random import sobol_sequence
 from jaxfin._cli import main
 from jaxfin._distributions import sample_parameters
@@ -79,7 +79,7 @@ def test_bench_fit_agrees_with_scipy_on_the_reference_model(bench):
         d31, J_f, E_b, rho_b = p4 * scale
         res = []
         for e in cal.experiments:
-            p = ref.params(n_elements=2, d31=d31, J_f=J_f, E_b=E_b, rho_b=rho_b, rho_p=x["rho_p"])
+            p = ref.params(n_elements=cal.base.beam.n_elements, d31=d31, J_f=J_f, E_b=E_b, rho_b=rho_b, rho_p=x["rho_p"])
             m_a0, p_a = ref.aero_default(float(e.scenario.alpha_deg))
             cmd = math.degrees(float(e.scenario.controller.theta_cmd))
             out = ref.closed_loop_modal_numpy(p, m_a0, p_a, {"theta_cmd_deg": cmd}, e.t, rtol=1e-9, atol=1e-12)
@@ -178,10 +178,20 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
     write_outputs(run, out, source=str(BENCH))
     (out / ".jaxfin-job.json").write_text(json.dumps({"command": "calibrate", "config": None}))
     sc, spec = load_sweep_config(out / POSTERIOR_TOML)
-    names = list(spec.names)
-    assert sorted(names) == ["E_b", "J_f", "d31"] and spec.correlated == tuple(names)  # the pair is left out
+    names = [n for n in spec.names if n in ("d31", "J_f", "E_b")]
+    # The density pair (not identifiable) keeps its prior: uniform over the box, drawn independently.
+    assert sorted(spec.names) == sorted(TRUTH) and spec.correlated == tuple(names)
+    for n in ("rho_b", "rho_p"):
+        d = spec.dists[spec.names.index(n)]
+        assert d.kind == "uniform" and (d.loc, d.loc + d.scale) == pytest.approx(
+            (run.parameters[n]["low"], run.parameters[n]["high"]), rel=1e-12), (n, d)
     for n in names:
         assert float(jaxfin._params.get(sc, jaxfin._params.UNCERTAIN[n].path)) == pytest.approx(run.estimate[n], rel=1e-12)
+    # The robustness study's horizon (the paper's), not the bench test's 20 ms, anywhere in the file.
+    assert float(sc.options.T) == float(jaxfin.Scenario.paper().options.T) != float(cal.base.options.T)
+    import tomllib
+    sim = tomllib.loads((out / POSTERIOR_TOML).read_text())["simulation"]
+    assert sim["T"] == float(jaxfin.Scenario.paper().options.T) and float(cal.base.options.T) not in sim.values(), sim
     N = 20000
     s = sample_parameters(spec, jax.random.key(3), jnp.arange(N))
     X = np.stack([np.asarray(s[n]) for n in names], axis=1)
@@ -208,6 +218,26 @@ def test_posterior_feeds_the_sweep(bench, tmp_path):
                               jnp.asarray(drawn["index"].to_numpy()))
     for n in names:
         np.testing.assert_allclose(drawn[n].to_numpy(), np.asarray(first[n]), rtol=1e-12)
+
+
+def test_posterior_over_a_study_file(bench, tmp_path):
+    """`[calibrate] study = FILE`: posterior.toml is that scenario (its horizon, its other
+    [uncertain] entries) with the fitted parameters drawn around the estimate."""
+    from jaxfin._calibrate.config import _study
+    cal, run, _, _ = bench
+    (tmp_path / "study.toml").write_text('[simulation]\nT = 6.0\n[command]\ntheta_cmd_deg = 8.0\n'
+                                         '[uncertain]\nmu = { dist = "uniform", low = 0.3, high = 0.7 }\n')
+    cfg = dataclasses.replace(cal.config, study="study.toml")
+    tables, unc = _study(cfg, cal.tables, tmp_path, "test")
+    run2 = dataclasses.replace(run, calibration=dataclasses.replace(cal, config=cfg, study_tables=tables, study_uncertain=unc))
+    out = tmp_path / "out"
+    out.mkdir()
+    write_outputs(run2, out, source="test")
+    sc, spec = load_sweep_config(out / POSTERIOR_TOML)
+    assert float(sc.options.T) == 6.0 and math.degrees(float(sc.controller.theta_cmd)) == pytest.approx(8.0)
+    assert sc.beam.n_elements == jaxfin.Scenario.paper().beam.n_elements  # the study's mesh, not the bench file's
+    assert "mu" in spec.names and spec.dists[spec.names.index("mu")].kind == "uniform"
+    assert float(jaxfin._params.get(sc, jaxfin._params.UNCERTAIN["E_b"].path)) == pytest.approx(run.estimate["E_b"], rel=1e-12)
 
 
 def test_profile_likelihood_of_the_bench_fit(bench):
@@ -269,7 +299,7 @@ BAD = {
     "NaN": (None, "t,theta,u\n0,0,0\n0.001,nan,0\n0.002,0,0\n", "", "not finite"),
     "degrees under theta": (None, "t,theta,u\n0,0,0\n0.001,5.0,0\n0.002,10.0,0\n", "", "name it theta_deg"),
     "shorter than the horizon": (None, "t,theta,u\n0,0,0\n0.001,0,0\n", "", "before the horizon"),
-    "no t column": (None, "time,theta\n0,0\n0.002,0\n", "", "unknown column 'time'"),
+    "no t column": (None, "clock,theta\n0,0\n0.002,0\n", "", "has no time column"),
     "no signal column": (None, "t\n0\n0.002\n", "", "no measured column"),
     "not a number": (None, "t,theta,u\n0,0,0\n0.001,x,0\n0.002,0,0\n", "", "is not a number"),
     "missing file": (None, None, "", "does not exist"),
@@ -280,6 +310,12 @@ BAD = {
     "m_a0 across angles": ("m_a0 = { low = -0.01, high = 0.01 }", _OK_CSV,
                            'alpha_deg = 5.0\n[[calibrate.experiment]]\ndata = "d.csv"\nalpha_deg = -5.0', "cannot hold"),
     "a shared key overridden": (None, _OK_CSV, "n_elements = 3", "cannot differ between experiments"),
+    "no header row": (None, "0,0,0\n0.001,0.001,1\n0.002,0.002,2\n", "", "has no header row"),
+    "t0 neither first nor a number": (None, _OK_CSV, 't0 = "last"', 'must be "first"'),
+    "a column map to a missing column": (None, _OK_CSV, 'columns = { u = "V_amp" }', "has no column 'V_amp'"),
+    "a column map of an unknown column": (None, _OK_CSV, 'columns = { volts = "u" }', "unknown column 'volts'"),
+    "logger clock": (None, "t,theta\n12.5,0\n12.502,0.001\n", "", 't0 = "first"'),
+    "study file missing": (None, _OK_CSV, "", "calibrate.study"),
 }
 
 
@@ -287,13 +323,17 @@ BAD = {
 def test_bad_input_exits_2_with_one_line(case, tmp_path, capsys):
     params, csv, extra, phrase = BAD[case]
     params = params or "d31 = { low = 1e-10, high = 3e-10 }"
-    (tmp_path / "c.toml").write_text(_SCEN + _CAL.format(params=params, extra=extra))
+    cal = _CAL.format(params=params, extra=extra)
+    if case == "study file missing":
+        cal = cal.replace("[calibrate]\n", '[calibrate]\nstudy = "nowhere.toml"\n')
+    (tmp_path / "c.toml").write_text(_SCEN + cal)
     if csv is not None:
         (tmp_path / "d.csv").write_text(csv)
     rc = main(["calibrate", "--config", str(tmp_path / "c.toml"), "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert rc == 2, err
     assert len(err.strip().splitlines()) == 1 and phrase in err, err
+    assert "np.float64" not in err and "float64(" not in err, err  # numbers as %g, never a numpy repr
 
 
 def test_correlation_table_is_validated_and_refused_by_independent_studies():
@@ -311,3 +351,242 @@ def test_correlation_table_is_validated_and_refused_by_independent_studies():
         jaxfin.sensitivity(sc, uncertain=spec)
     with pytest.raises(ValueError, match="assumes independent inputs"):
         jaxfin.worst_case(sc, uncertain=spec)
+
+
+# ---------------------------------------------------------------------------------------
+# The bench-data reader: column maps, extra columns, NaN rows, clock offsets, separators.
+
+from jaxfin._calibrate.config import DataFormat, read_data  # noqa: E402
+
+_ROWS = [(0.0, 0.0, 0.0), (0.001, 0.0015, 1.25), (0.002, 0.0025, 2.5)]
+
+
+def _write(tmp_path, text, name="d.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("sep", [",", ";", "\t", "   "], ids=["comma", "semicolon", "tab", "spaces"])
+def test_reader_sniffs_the_separator(sep, tmp_path):
+    """The same table with four separators reads to the same arrays (the values by hand)."""
+    text = sep.join(["t", "theta", "u"]) + "\n" + "".join(sep.join(f"{v:g}" for v in r) + "\n" for r in _ROWS)
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002)
+    np.testing.assert_array_equal(t, [r[0] for r in _ROWS])
+    np.testing.assert_array_equal(d["theta"], [r[1] for r in _ROWS])
+    np.testing.assert_array_equal(d["u"], [r[2] for r in _ROWS])
+    assert notes == []
+
+
+def test_reader_column_map_and_extra_columns(tmp_path):
+    """columns = { t = "time [s]", theta = "angle", u = "V_amp" } reads those; a temperature
+    column is ignored with a note naming it; a decimal comma under `;` is read."""
+    text = "time [s];angle;temperature_C;V_amp\n" + "".join(f"{r[0]:g};{r[1]:g};21,5;{str(r[2]).replace('.', ',')}\n"
+                                                             for r in _ROWS)
+    fmt = DataFormat(columns={"t": "time [s]", "theta": "angle", "u": "V_amp"})
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002, fmt)
+    np.testing.assert_array_equal(d["u"], [r[2] for r in _ROWS])
+    np.testing.assert_array_equal(d["theta"], [r[1] for r in _ROWS])
+    assert len(notes) == 1 and "ignored the column temperature_C" in notes[0], notes
+    # Unit-bracketed names need no map; a wrong unit is refused, naming the one read.
+    t, d, _ = read_data(_write(tmp_path, "t [s],theta [deg],u [V]\n0,0,0\n0.002,1.0,2\n"), "x", 0.002)
+    assert d["theta"][1] == pytest.approx(math.radians(1.0), rel=1e-15)
+    with pytest.raises(ValueError, match=r"u is read in V, not kV"):
+        read_data(_write(tmp_path, "t,u [kV]\n0,0\n0.002,2\n"), "x", 0.002)
+    with pytest.raises(ValueError, match=r"has no column 'V amp'.*did you mean 'V_amp'"):
+        read_data(_write(tmp_path, text), "x", 0.002, DataFormat(columns={"t": "time [s]", "u": "V amp"}))
+
+
+def test_reader_skip_nan_and_clock_offset(tmp_path):
+    """A NaN row is refused (naming skip_nan) or dropped with a note; a logger clock at 12.5 s
+    is refused with a hint at t0 (numbers as %g, never a numpy repr), and t0 = "first" or a
+    number shifts it."""
+    text = "t,theta,u\n0,0,0\n0.001,nan,1\n0.0015,,1\n0.002,0.002,2\n"
+    with pytest.raises(ValueError, match="skip_nan = true"):
+        read_data(_write(tmp_path, text), "x", 0.002)
+    t, d, notes = read_data(_write(tmp_path, text), "x", 0.002, DataFormat(skip_nan=True))
+    np.testing.assert_array_equal(t, [0.0, 0.002])
+    assert len(notes) == 1 and "skipped 2 rows" in notes[0] and "lines 3, 4" in notes[0], notes
+    clock = "t,theta\n12.5,0\n12.51,0.001\n12.52,0.002\n"
+    with pytest.raises(ValueError) as e:
+        read_data(_write(tmp_path, clock), "x", 0.02)
+    msg = str(e.value)
+    assert 't0 = "first"' in msg and "12.5 s" in msg and "np.float64" not in msg and "float64(" not in msg, msg
+    for t0 in ("first", 12.5):
+        t, d, notes = read_data(_write(tmp_path, clock), "x", 0.02, DataFormat(t0=t0))
+        np.testing.assert_allclose(t, [0.0, 0.01, 0.02], atol=1e-12)
+        assert "t shifted by -12.5 s" in notes[0], notes
+
+
+def test_reader_missing_header(tmp_path):
+    with pytest.raises(ValueError, match="has no header row: its first row .* is numbers"):
+        read_data(_write(tmp_path, "0,0,0\n0.001,0.001,1\n0.002,0.002,2\n"), "x", 0.002)
+
+
+# ---------------------------------------------------------------------------------------
+# Goodness of fit, unit check, mesh check, Ctrl-C.
+
+PAPER_VOLTAGES = ROOT / "examples" / "calibrate_paper_voltages.toml"
+
+
+def test_goodness_of_fit_of_the_bench_fit(bench):
+    """At the given noise, each signal's χ² is Σ((model − data)/σ)² (recomputed here from the
+    fitted trajectories and the data, a Python loop), its p-value scipy's χ² tail at its
+    degrees of freedom (n_s − p·n_s/N, p the identifiable directions); the bench fit passes."""
+    cal, run, _, _ = bench
+    g = run.goodness_of_fit
+    sigma = cal.config.noise
+    p = sum(1 for s in run.singular_values if s >= run.identifiability_threshold)
+    N = run.n_residuals
+    for c in g["channels"]:
+        s = c["name"]
+        chi2 = sum(float(np.sum(((run.trajectories["model"][i][("theta", "theta_dot", "u").index(s)] - e.data[s])
+                                 / sigma[s]) ** 2)) for i, e in enumerate(cal.experiments) if s in e.data)
+        n = sum(len(e.t) for e in cal.experiments if s in e.data)
+        assert c["chi2"] == pytest.approx(chi2, rel=1e-9) and c["n"] == n, c
+        assert c["dof"] == pytest.approx(n - p * n / N, rel=1e-12)
+        assert c["p_value"] == pytest.approx(scipy.stats.chi2.sf(chi2, c["dof"]), rel=1e-9)
+        assert c["quantile"] == pytest.approx(scipy.stats.chi2.ppf(0.999, c["dof"]), rel=1e-9)
+        assert c["passed"] and c["tested"]
+    o = g["overall"]
+    assert o["dof"] == N - p and o["chi2"] == pytest.approx(2 * run.cost["final"], rel=1e-12)
+    assert g["passed"] and not run.misfit
+
+
+def _degrees_config(tmp_path) -> Path:
+    """The bench example with bench_a's θ in degrees under the header `theta`."""
+    (tmp_path / "data").mkdir()
+    a = (ROOT / "examples" / "data" / "bench_a.csv").read_text().splitlines()
+    assert a[0] == "t,theta_deg,u"
+    (tmp_path / "data" / "bench_a.csv").write_text("\n".join(["t,theta,u"] + a[1:]) + "\n")
+    (tmp_path / "data" / "bench_b.csv").write_text((ROOT / "examples" / "data" / "bench_b.csv").read_text())
+    (tmp_path / "cal.toml").write_text(BENCH.read_text())
+    return tmp_path / "cal.toml"
+
+
+def test_misfit_theta_in_degrees_exits_1_without_posterior(tmp_path, capsys):
+    """θ in degrees under `theta` (all below 1, so the reader's check passes): a unit hint
+    before the fit, then the fit fails its test (θ's χ² far above scipy's 99.9 % quantile at
+    its dof): one MISFIT line, exit 1, calibrate.json written, no posterior.toml; parameters
+    on their bounds are reported so, never as not identifiable. --accept-misfit writes it."""
+    cfg = _degrees_config(tmp_path)
+    out = tmp_path / "out"
+    rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--out", str(out)])
+    cap = capsys.readouterr()
+    text = cap.out
+    assert rc == 1, text
+    # The unit hint, before the fit (the CLI prints warnings as one line on stderr).
+    hint = [ln for ln in cap.err.splitlines() if "unit check: theta:" in ln]
+    assert hint and "theta in degrees?" in hint[0], cap.err
+    assert not (out / POSTERIOR_TOML).exists() and (out / "calibrate.json").exists()
+    assert [ln for ln in text.splitlines() if ln.startswith("MISFIT")] and "no posterior.toml written" in text
+    d = json.loads((out / "calibrate.json").read_text())
+    assert d["misfit"] is True
+    th = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "theta")
+    assert th["chi2"] > 100 * scipy.stats.chi2.ppf(0.999, th["dof"]) and not th["passed"], th
+    assert th["rms_sigma"] == pytest.approx(d["residual_rms"]["theta"] / 2e-5, rel=1e-9)
+    assert d["at_bound"] and "not identifiable" not in text.lower(), text
+    for n in d["at_bound"]:
+        assert f"AT ITS BOUND: {n}" in text and n not in {p for c in d["not_identifiable"] for p in c["parameters"]}
+    rc = main(["calibrate", "--config", str(cfg), "--n-starts", "1", "--accept-misfit", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and (out / POSTERIOR_TOML).exists() and "written anyway (--accept-misfit)" in text, text
+
+
+def test_u_in_kilovolts_gets_a_hint_and_a_misfit_not_a_crash(tmp_path, capsys):
+    """u in kV under `u` (the bench data divided by 1000): the unit hint names kV before the
+    fit, and the fit ends in a reported misfit (exit 1, no posterior), not in an SVD failure
+    of a saturated bound (the Jacobian of a parameter on its bound is held out)."""
+    (tmp_path / "data").mkdir()
+    for name in ("bench_a.csv", "bench_b.csv"):
+        lines = (ROOT / "examples" / "data" / name).read_text().splitlines()
+        j = lines[0].split(",").index("u")
+        rows = [lines[0]] + [",".join(f"{float(c) / 1000:.10g}" if k == j else c for k, c in enumerate(ln.split(",")))
+                             for ln in lines[1:]]
+        (tmp_path / "data" / name).write_text("\n".join(rows) + "\n")
+    (tmp_path / "cal.toml").write_text(BENCH.read_text())
+    out = tmp_path / "out"
+    rc = main(["calibrate", "--config", str(tmp_path / "cal.toml"), "--n-starts", "1", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 1 and "u in kV?" in cap.err and "MISFIT" in cap.out and "SVD" not in cap.err, (cap.out, cap.err)
+    assert not (out / POSTERIOR_TOML).exists()
+    d = json.loads((out / "calibrate.json").read_text())
+    u = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "u")
+    assert u["chi2"] > scipy.stats.chi2.ppf(0.999, u["dof"]) and not u["passed"], u
+
+
+def test_paper_voltages_misfit_is_reported(tmp_path, capsys):
+    """The paper-voltage example: one parameter, two targets missed by ≈ 2.6 std each, χ² ≈ 13
+    on 1 degree of freedom (scipy: p ≈ 3e-4 < 0.001): a misfit, exit 1 without
+    --accept-misfit (its first line has the flag: the example is about this misfit)."""
+    out = tmp_path / "out"
+    rc = main(["calibrate", "--config", str(PAPER_VOLTAGES), "--out", str(out)])
+    text = capsys.readouterr().out
+    d = json.loads((out / "calibrate.json").read_text())
+    t = next(c for c in d["goodness_of_fit"]["channels"] if c["name"] == "targets")
+    res = [v["final_voltage"]["residual"] for v in d["targets"].values()]
+    assert t["chi2"] == pytest.approx(sum(r * r for r in res), rel=1e-9) and t["dof"] == pytest.approx(1.0)
+    assert t["p_value"] == pytest.approx(scipy.stats.chi2.sf(t["chi2"], 1), rel=1e-9) and t["p_value"] < 1e-3
+    assert rc == 1 and d["misfit"] and not (out / POSTERIOR_TOML).exists() and "MISFIT" in text, text
+    assert "--accept-misfit" in PAPER_VOLTAGES.read_text().splitlines()[0]
+
+
+def test_ctrl_c_during_compilation_stops_without_writing(tmp_path):
+    """SIGINT to `jaxfin calibrate` while it compiles its LM program (the moment XLA's gc
+    callback swallowed the KeyboardInterrupt, and the run went on to write every file): exit
+    130 at the next safe point, one line saying nothing was written and naming no --resume
+    (calibrate has none), no traceback, no output file. The paper-voltage example: the
+    smallest program."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    env = {**__import__("os").environ, "JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "jaxfin", "calibrate", "--config", str(PAPER_VOLTAGES), "--out",
+                             str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = []
+    for line in proc.stderr:
+        err.append(line)
+        if "compiling the calibration" in line:
+            break
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    stdout, rest = proc.communicate(timeout=600)
+    err = "".join(err) + rest
+    assert proc.returncode == 130, (proc.returncode, err[-3000:])
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("jaxfin calibrate: interrupted: no result was written") and "has no --resume" in last, err
+    assert "--resume where offered" not in err and "Traceback" not in err and "Exception ignored" not in err, err
+    assert not (out / "calibrate.json").exists() and not (out / POSTERIOR_TOML).exists()
+    assert time.monotonic() - t0 < 300
+
+
+def test_mesh_check_warns_when_data_from_5_elements_are_fitted_at_2():
+    """Data made at 5 elements (Kvaerno5 at rtol 1e-10, scripts/make_bench_data.truth_runs, the
+    bench's times, plus the bench's noise), fitted at 2 from the truth: the mesh check (a refit
+    at 3) moves the estimate by more than 1 standard error (d31 −1.05, E_b +1.11 along their
+    −0.99 correlation) and warns, while the residuals pass the χ² test."""
+    cal = read_calibration(BENCH)
+    cal = refined(cal, 2, [TRUTH[v.name] for v in cal.params])
+    runs = make_bench_data.truth_runs(5)
+    rng = np.random.default_rng(20261224)
+    sig = ("theta", "theta_dot", "u")
+    exps = []
+    for e in cal.experiments:
+        t, tab = runs[e.name]
+        np.testing.assert_allclose(t, e.t, rtol=0, atol=1e-15)
+        exps.append(dataclasses.replace(e, data={s: tab[sig.index(s)] + make_bench_data.NOISE[s] * rng.standard_normal(t.size)
+                                                 for s in e.data}))
+    cal = dataclasses.replace(cal, experiments=tuple(exps), config=dataclasses.replace(cal.config, n_starts=1))
+    with pytest.warns(jaxfin.JaxfinWarning, match=r"mesh check: refitted at n_elements = 3, the estimate moves by"):
+        run = run_calibration(cal)
+    assert run.goodness_of_fit["passed"], run.goodness_of_fit
+    mc = run.mesh_check
+    assert mc["from_n"] == 2 and mc["n_elements"] == 3 and not mc["passed"] and mc["max_shift_se"] > MESH_SHIFT, mc
+    # The data were made at 5 elements: the 3-element model explains them significantly better
+    # than the 2-element one (the χ² drop beyond scipy's 99 % quantile for the 3 fitted
+    # directions), though the 2-element fit passes its χ² test: only the mesh check sees it.
+    assert 2 * (run.cost["final"] - mc["cost"]) > scipy.stats.chi2.ppf(0.99, 3), (run.cost, mc["cost"])
