@@ -139,6 +139,7 @@ def linearize(cl, p: Plant, t, y) -> Linearization:
     )
 
 
+@jax.custom_jvp
 def _small_inverse(M: list[list[Array]]) -> list[list[Array]]:
     """Gauss–Jordan inverse of a tiny matrix held as a list of (L,) entries (elementwise over
     the lanes). No pivoting: the matrix is I − γh·(controller block) bordered by one row and
@@ -154,6 +155,17 @@ def _small_inverse(M: list[list[Array]]) -> list[list[Array]]:
                 f = A[i][p]
                 A[i] = [a - f * b for a, b in zip(A[i], A[p])]
     return [row[m:] for row in A]
+
+
+@_small_inverse.defjvp
+def _small_inverse_jvp(primals, tangents):
+    # d(M⁻¹) = −M⁻¹ dM M⁻¹ (two tiny products per direction) instead of the tangent of every
+    # elimination, which made the differentiated step ~3× dearer (benchmarks/README.md).
+    (M,), (dM,) = primals, tangents
+    Minv = _small_inverse(M)
+    r = range(len(M))
+    dM_Minv = [[sum(dM[k][l] * Minv[l][j] for l in r) for j in r] for k in r]
+    return Minv, [[-sum(Minv[i][k] * dM_Minv[k][j] for k in r) for j in r] for i in r]
 
 
 class Factor(eqx.Module):
