@@ -15,6 +15,7 @@ from ._measurement import Measurement as Measurement
 from ._schedule import piecewise_linear as piecewise_linear
 from ._metrics import Metrics as Metrics, compute_metrics as compute_metrics
 from ._online import OnlineResult as OnlineResult, forward_mode as forward_mode, simulate_metrics as simulate_metrics
+from ._ensemble_metrics import simulate_metrics_batch as simulate_metrics_batch
 from ._modal import (
     ModalModel as ModalModel,
     SPRCertificate as SPRCertificate,

@@ -82,3 +82,13 @@ def test_small_inverse_tangent_equals_that_of_a_dense_inverse():
 def test_batch_without_a_sample_axis_is_refused():
     with pytest.raises(ValueError, match="stacked Scenario"):
         simulate_metrics_batch(jaxfin.Scenario.paper(-10.0, T=0.1), 2)
+
+
+def test_docs_gradients_snippet_runs():
+    """The first code block of docs/gradients.md (the batch route) runs as shown."""
+    import pathlib
+    import re
+
+    text = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "gradients.md").read_text()
+    code = re.findall(r"```python\n(.*?)```", text, flags=re.S)[0]
+    exec(compile(code, "docs/gradients.md", "exec"), {"__name__": "docs_snippet"})
