@@ -12,12 +12,12 @@ import equinox as eqx
 from .._scenario import Scenario, SimulationOptions
 from .._solver import DiffraxSolver
 from .._solver.rosenbrock import RosenbrockSolver
+from .._study.optim import OPTIMIZERS
 from .._validate import check_table
 
-OBJECTIVES = ("command", "reference")
+TRACKING_OBJECTIVES = ("command", "reference")
 VOLTAGE_TERMS = ("ise_u", "peak")
 GAMMA_MODES = ("diagonal", "scalar", "fixed")
-OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief", "lion", "nadam")
 
 # --------------------------------------------------------------------------- configuration
 
@@ -78,7 +78,7 @@ class TuneConfig(eqx.Module):
     solver: str = eqx.field(default="scenario", static=True)
 
     def __check_init__(self):
-        _choice("tune.objective", self.objective, OBJECTIVES + (None,))
+        _choice("tune.objective", self.objective, TRACKING_OBJECTIVES + (None,))
         _choice("tune.voltage", self.voltage, VOLTAGE_TERMS)
         _choice("tune.gamma", self.gamma, GAMMA_MODES)
         _choice("tune.optimizer", self.optimizer, OPTIMIZERS)
@@ -140,18 +140,6 @@ def with_tuning_options(sc: Scenario, cfg: TuneConfig) -> Scenario:
     opts = SimulationOptions(T=T, n_save=n_save, rtol=o.rtol, atol=o.atol, max_steps=o.max_steps, solver=solver)
     return eqx.tree_at(lambda s: s.options, sc, opts)
 
-
-# Used when the config has no [uncertain] table (same syntax as the sweep's).
-DEFAULT_UNCERTAIN = {
-    "zeta": {"dist": "uniform", "rel_low": -0.2, "rel_high": 0.2},
-    "alpha_deg": {"dist": "uniform", "low": -10.0, "high": 10.0},
-    "J_f": {"dist": "uniform", "rel_low": -0.1, "rel_high": 0.1},
-}
-# Disjoint index ranges of the sweep's sample stream (jax.random.key(seed), sample i):
-# training starts at 0 (the sweep's own first samples), validation and the μ_max
-# calibration draw far away, so the held-out set never overlaps a training set.
-VAL_OFFSET = 1 << 30
-CALIB_OFFSET = 1 << 29
 
 def _objective(cfg: TuneConfig, sc: Scenario) -> str:
     if cfg.objective is not None:

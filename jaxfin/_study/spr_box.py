@@ -1,13 +1,15 @@
-"""The SPR bound over the whole uncertainty box, not only over drawn samples (issue 28 item 1).
+"""The SPR bound over the whole uncertainty box, not only over drawn samples: a drawn ensemble
+can miss the box's worst corner, and the tuner's μ cap and the co-design's SPR constraint must
+hold there too.
 
-μ* = min_i 2ζ_iω_i (eq 28) over the box of the `[uncertain]` table (`_worst_case.uncertainty_box`:
+μ* = min_i 2ζ_iω_i (eq 28) over the box of the `[uncertain]` table (`box.uncertainty_box`:
 a uniform's bounds, a truncnormal's truncation, ±3σ for unbounded distributions):
 
 - **ζ, a monotone parameter, at its worst corner.** ω_i does not depend on ζ (the modal
   damping 2ζ_iω_i of eq 19 is added after the eigensolution), so μ* is proportional to a
   sampled ζ and smallest at the box's lowest ζ, exactly. The search below pins ζ there.
 - **The other parameters** (α through p_a, J_f, E_b, ...), whose effect on ω_1 need not be
-  monotone, by the worst-case search of `jaxfin worst-case` (`_worst_case.projected_ascent`:
+  monotone, by the worst-case search of `jaxfin worst-case` (`box.projected_ascent`:
   multi-start projected Adam descent in the box coordinates, every start and step evaluated
   with its exact gradient through the FE assembly and the eigensolution; no time integration).
   A search is not a proof: the result says `exact` only when every other dimension of the box is
@@ -29,14 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._distributions import UncertainSpec, apply_parameters
-from ._worst_case import projected_ascent, uncertainty_box
+from .._distributions import UncertainSpec, apply_parameters
+from .box import projected_ascent, uncertainty_box
 
 # Parameters that μ* is monotone increasing in, set at their box's low end (module doc).
 MONOTONE_LOW = ("zeta",)
 STARTS, STEPS, LEARNING_RATE = 8, 30, 0.1  # the search's defaults (box coordinates)
 METHOD = ("zeta at the box's lowest value (mu* is proportional to zeta), the other uncertain parameters by "
-          "multi-start projected gradient descent of mu* over their box (jaxfin._spr_box)")
+          "multi-start projected gradient descent of mu* over their box (jaxfin._study.spr_box)")
 
 
 class BoxMuStar(NamedTuple):
@@ -60,7 +62,7 @@ def spr_box(spec: UncertainSpec) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def mu_star_of(scenario, names: tuple[str, ...], x):
+def mu_star_at(scenario, names: tuple[str, ...], x):
     """μ* = min_i 2ζ_iω_i (eq 28) [1/s] of `scenario` with the parameters `names` at x (d,)."""
     return jnp.min(apply_parameters(scenario, {n: x[i] for i, n in enumerate(names)}).modal().damping)
 
@@ -68,7 +70,7 @@ def mu_star_of(scenario, names: tuple[str, ...], x):
 @eqx.filter_jit
 def _mu_star_value_and_grad(z, scenario, names: tuple[str, ...], lo, hi):
     """μ* and ∂μ*/∂z at K box points z (K, d), x = lo + z·(hi − lo)."""
-    return jax.vmap(jax.value_and_grad(lambda zz: mu_star_of(scenario, names, lo + zz * (hi - lo))))(z)
+    return jax.vmap(jax.value_and_grad(lambda zz: mu_star_at(scenario, names, lo + zz * (hi - lo))))(z)
 
 
 def search_mu_star(scenario, spec: UncertainSpec, *, starts: int = STARTS, steps: int = STEPS, seed: int = 0,
@@ -79,7 +81,7 @@ def search_mu_star(scenario, spec: UncertainSpec, *, starts: int = STARTS, steps
     lo, hi = spr_box(spec)
     free = hi > lo
     if not free.any():  # only monotone parameters: the corner is exact, no search
-        v = float(mu_star_of(scenario, names, jnp.asarray(lo)))
+        v = float(mu_star_at(scenario, names, jnp.asarray(lo)))
         return BoxMuStar(v, {n: float(lo[i]) for i, n in enumerate(names)}, True, 1)
     z0 = np.asarray(jax.random.uniform(jax.random.key(seed), (starts, len(names)), dtype=jnp.float64))
     if extra_points is not None and len(extra_points):
