@@ -229,4 +229,4 @@ def _damping(scenario, params):
 
 @eqx.filter_jit
 def _tight_eval(scenario, params):
-    return jax.vmap(lambda p: evaluate_params(scenario, p, 201))(params)
+    return jax.vmap(lambda p: evaluate_params(scenario, p, 201, derivatives=False))(params)

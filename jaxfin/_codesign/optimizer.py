@@ -94,7 +94,7 @@ def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limit
 @eqx.filter_jit
 def _forward(z, batch, spr: Scenario, box: Box, spec: DesignSpec) -> Evaluation:
     TRACES["forward"] += 1
-    Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
+    Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box, derivatives=False))(batch)
     Q = with_box_points(Q, box_points_mu_star(z, spr, spec, box))
     return Evaluation(Q=Q, ok=ok, certifiable=cert, theta=theta, u=u)
 
@@ -117,7 +117,7 @@ def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: De
     zeros = jnp.zeros(len(spec.constraints))
 
     def one(z):
-        Q, (ok, _, _, _) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
+        Q, (ok, _, _, _) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box, derivatives=False))(batch)
         Q = jnp.where(ok[:, None], with_box_points(Q, box_points_mu_star(z, spr, spec, box)), 0.0)
         t = augmented_lagrangian(Q, ok, zeros, 1.0, 1.0, spec, lim)  # only its objective, values and g
         return CandidateTerms(objective=t.objective, values=t.values, g=t.g, n_failed=jnp.sum(~ok))

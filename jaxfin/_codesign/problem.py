@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._online import forward_mode, simulate_metrics
+from .._online import forward_mode, no_derivatives, simulate_metrics
 from .._params import get
 from .._scenario import Scenario
 from .._study.param_box import Box, BoxedParameter, apply_values, from_unit_box
@@ -134,14 +134,15 @@ def static_voltage(sc: Scenario):
     return (sc.controller.final_command * fe.L - x[fe.tip, 1] * sc.aero.m_a0 / fe.L) / x[fe.tip, 0]
 
 
-def sample_quantities(z, sc: Scenario, spec: DesignSpec, box: Box):
+def sample_quantities(z, sc: Scenario, spec: DesignSpec, box: Box, *, derivatives: bool = True):
     """One sample at the design z: the quantities Q (`Q_NAMES`), whether its solve
     succeeded with finite values, whether it is SPR-certifiable at all (stable, every
     c_{0i}b_{1i} > 0), and the coarse θ(t), u(t). One eigensolve and one online solve
-    (`simulate_metrics`: peak |u| over the dense output, never a save grid)."""
+    (`simulate_metrics`: peak |u| over the dense output, never a save grid). `derivatives`
+    False: values only (a `vmap` of it runs the batch on the lane loop, `no_derivatives`)."""
     s = apply_values(sc, from_unit_box(z, spec, box), spec)
     plant = s.modal()
-    run = simulate_metrics(forward_mode(s), spec.n_traj, plant=plant)
+    run = simulate_metrics((forward_mode if derivatives else no_derivatives)(s), spec.n_traj, plant=plant)
     m = run.metrics
     # μ* = min_i 2ζ_iω_i (eq 28): the min's derivative is the exact subgradient (the
     # arg-min mode's; the mean of tied modes' at a tie). ω_i = sqrt(ω_i²) from `eigh`.

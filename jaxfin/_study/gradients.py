@@ -26,7 +26,7 @@ class FinValues(eqx.Module):
     metrics: tuple[str, ...] = eqx.field(static=True)
 
     def __call__(self, scenario, params):
-        r = evaluate_params(scenario, params, 2)
+        r = evaluate_params(scenario, params, 2, derivatives=False)  # values only: the lane loop
         return {"values": jnp.stack([metric_value(r, m) for m in self.metrics]), "status": r["status"]}
 
 

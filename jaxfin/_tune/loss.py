@@ -14,7 +14,7 @@ from jax.sharding import PartitionSpec as P
 
 from .._metrics import Metrics
 from .._modal import spr_certificate
-from .._online import forward_mode, simulate_metrics
+from .._online import forward_mode, no_derivatives, simulate_metrics
 from .._scenario import Scenario
 from .config import _objective
 from .._study.optim import value_and_jacfwd
@@ -28,16 +28,18 @@ class SampleTerms(NamedTuple):
     ok: jax.Array  # solve succeeded and terms finite
 
 
-def sample_terms(params, consts, cfg, sc: Scenario, plant=None, n_traj: int = 2) -> tuple[SampleTerms, Metrics, Any]:
+def sample_terms(params, consts, cfg, sc: Scenario, plant=None, n_traj: int = 2, *,
+                 derivatives: bool = True) -> tuple[SampleTerms, Metrics, Any]:
     """Simulate one (unbatched) sample at the given raw parameters, metrics online
     (`simulate_metrics`; `plant` = `sc.modal()` when the caller has it: the gains do not
     change the plant). Every term comes from the continuous solution: E and ∫u² by the
     observer's quadrature, the peak |u| (`voltage = "peak"`) as the observer's maximum over
     every step's nodes (exact up to the dense output; its derivative is that of |u| at the
     maximizing instant). `n_traj` (static): points of the coarse θ, u grid returned in the
-    `OnlineResult` (the loss never uses it; the figure's nominal runs ask for `n_save`)."""
+    `OnlineResult` (the loss never uses it; the figure's nominal runs ask for `n_save`).
+    `derivatives` False: values only (a `vmap` of it runs the batch on the lane loop)."""
     gains = params_to_gains(params, consts, cfg, sc.controller.mu)
-    run = simulate_metrics(forward_mode(apply_gains(sc, gains)), n_traj, plant=plant)
+    run = simulate_metrics((forward_mode if derivatives else no_derivatives)(apply_gains(sc, gains)), n_traj, plant=plant)
     m = run.metrics
     E = m.ise_theta if _objective(cfg, sc) == "command" else m.ise_ref
     U = m.ise_u if cfg.voltage == "ise_u" else m.peak_voltage

@@ -16,7 +16,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .. import _distributed as _dist
 from .._distributions import parse_uncertain
 from .._metrics import Metrics
-from .._online import OnlineResult, forward_mode, simulate_metrics
+from .._online import OnlineResult, no_derivatives, simulate_metrics
 from .._scenario import Scenario
 from .._study.spr_box import search_mu_star
 from .config import TuneConfig, with_tuning_options
@@ -98,7 +98,8 @@ class Tuner:
 
             def one(sc):
                 plant = sc.modal()  # one eigensolve per sample
-                terms, m, run = sample_terms(params, consts, cfg, sc, plant)  # one solve per sample
+                # values only: a vmap of `no_derivatives` solves runs the batch on the lane loop
+                terms, m, run = sample_terms(params, consts, cfg, sc, plant, derivatives=False)
                 J = _weighted(terms, consts, cfg)
                 ms, cert = mu_star_and_certifiable(sc, plant)
                 return J, terms, m, ms, cert, run.t, run.theta, run.u
@@ -249,7 +250,7 @@ class Tuner:
         trajectories. One compilation serves every call (the gains are array leaves)."""
         local = lambda t: jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), t)  # off the mesh: this process
         sc = apply_gains(self.base, self.gains(local(params), local(consts)))
-        return simulate_metrics(forward_mode(sc), self.base.options.n_save)
+        return simulate_metrics(no_derivatives(sc), self.base.options.n_save)
 
     def gains(self, params, consts) -> dict:
         return params_to_gains(params, consts, self.cfg, self.base.controller.mu)
