@@ -45,7 +45,7 @@ def _batch_size(scenarios: Scenario) -> int:
 @eqx.filter_jit
 def simulate_metrics_batch(scenarios: Scenario, n_traj: int = 101, *, plants=None) -> OnlineResult:
     """`simulate_metrics` of Q scenarios at once, on the batch-first lane loop, forward-mode
-    differentiable: the route for ensemble derivatives (`docs/gradients.md`).
+    differentiable: one of the routes for ensemble derivatives (`docs/gradients.md`).
 
     **Arguments:**
     - `scenarios`: a stacked `Scenario` — every array leaf with a leading sample axis Q, the
