@@ -11,6 +11,7 @@ Files out go through `jaxfin._io.files`; the scenario's TOML form is written her
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -62,7 +63,9 @@ def solver_name(solver) -> str:
     return type(solver).__name__
 
 
-def _check_keys(where: str, given: dict, allowed) -> None:
+def check_keys(where: str, given: dict, allowed) -> None:
+    """Refuse a key of the table `given` that is not in `allowed` (`ValueError` naming the key,
+    `where` it is, a close match and the valid keys)."""
     for key in given:
         if key not in allowed:
             raise ValueError(
@@ -70,7 +73,10 @@ def _check_keys(where: str, given: dict, allowed) -> None:
             )
 
 
-def _check_type(name: str, value: Any, types) -> None:
+def check_type(name: str, value: Any, types) -> None:
+    """Refuse a `value` of the key `name` that is not one of `types` (a bool is never a number;
+    `TypeError` naming the key, the value and its type); a list must hold finite numbers,
+    except a registry entry of kind `pairs` (checked by `_schedule`)."""
     types = types if isinstance(types, tuple) else (types,)
     if isinstance(value, bool) or not isinstance(value, types):
         if types == (int,):
@@ -147,10 +153,10 @@ def scenario_from_dict(data: dict, *, extra_tables: tuple[str, ...] = (), source
             raise TypeError(f"[{table}] in {source} must be a table, got {content!r}")
     sec = {t: dict(data.get(t, {})) for t in SCHEMA}
     for table, keys in SCHEMA.items():
-        _check_keys(f"[{table}] of {source}", sec[table], keys)
+        check_keys(f"[{table}] of {source}", sec[table], keys)
         for key, value in sec[table].items():
             try:
-                _check_type(f"{table}.{key}", value, keys[key])
+                check_type(f"{table}.{key}", value, keys[key])
             except TypeError as e:  # name the file, as every other message of this reader does
                 raise TypeError(f"{e} (in {source})") from None
     try:
@@ -199,13 +205,24 @@ def _build(sec: dict[str, dict]) -> Scenario:
     if "solver" in opts:
         opts["solver"] = solver_from_name(opts["solver"])
     options = SimulationOptions(**opts)
-    if kw["controller.measurement"]:
-        ctrl["measurement"] = Measurement(**kw["controller.measurement"], horizon=float(options.T))
+    meas = kw["controller.measurement"]
+    if meas:
+        ctrl["measurement"] = Measurement(**meas, horizon=float(options.T))
     controller = CGTController(**ctrl, ref=ReferenceModel(**kw["controller.ref"]))
-    return Scenario(
+    sc = Scenario(
         beam=Beam(**kw["beam"]), alpha_deg=alpha, aero_poly=poly, aero=point, controller=controller, options=options,
         maneuver=maneuver,
     )
+    m = controller.measurement
+    if m is not None and m.delay_states and "pade_order" not in meas:
+        # No [measurement] pade_order: the order that keeps the delay's phase error ≤ 1° up to
+        # this plant's highest mode (`pade_order_for`), so the simulated loop's delay is
+        # accurate wherever the loop has gain.
+        omega = np.asarray(sc.modal().omega)
+        omega = omega[np.isfinite(omega) & (omega > 0)]  # (an unstable plant is reported elsewhere)
+        m = Measurement(**meas, horizon=float(options.T), omega_max=float(omega.max()) if omega.size else None)
+        sc = dataclasses.replace(sc, controller=dataclasses.replace(controller, measurement=m))
+    return sc
 
 
 # Aerodynamic data: the two CFD points of the default polynomial (docs/model.md §3).
@@ -324,8 +341,8 @@ def scenario_to_dict(sc: Scenario) -> dict:
         if p.kind == "pairs":
             continue  # below
         v = get(sc, p.path)
-        if p.path in ("options.rtol", "options.atol") and v is None:
-            continue
+        if p.path in ("options.rtol", "options.atol", "controller.measurement.pade_order") and v is None:
+            continue  # (a measurement without delay states has no Padé order)
         if p.path == "beam.field_max" and math.isinf(v):
             continue  # no design limit: left out, so the forms (and sweep hashes) of older scenarios stay as they were
         if p.path == "options.solver":
