@@ -19,9 +19,10 @@ not count, and the estimated time for the rest (the sweep replaces this line by 
 estimate, which also gives the disk use). Work found already done (finished chunks on
 `--resume`) is given as `initial` and never counts toward the rate.
 
-`compile_notice` is the other half: a block that compiles (the first run of a program)
-says so once on stderr, `jaxfin: compiling the closed loop (first run) …`, when it is still
-running after a few seconds, so that a long silent wait is explained.
+`compile_notice` is the other half: a block that compiles says so once on stderr,
+`jaxfin: compiling the closed loop …`, when it is still running after a few seconds, so that
+a long silent wait is explained, and at its end how long compiling took and whether JAX's
+persistent compilation cache served it (jax.monitoring's compile and cache events).
 
 tqdm (a runtime dependency) draws the bar: it handles terminal widths, notebooks and
 redraw throttling, which a hand-written bar did not.
@@ -30,6 +31,7 @@ redraw throttling, which a hand-written bar did not.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import threading
 import time
@@ -184,14 +186,103 @@ class Progress:
 _ANNOUNCED: set[str] = set()
 COMPILE_NOTICE_AFTER_S = 3.0
 
+# jax.monitoring events (jax/_src/dispatch.py, compiler.py): the durations of tracing, lowering
+# and the backend's compilation (a persistent-cache hit is timed as a backend compilation too:
+# it replaces one), and the persistent cache's hits and writes.
+_DURATIONS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+              "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+              "/jax/core/compile/backend_compile_duration": "backend_s",
+              "/jax/compilation_cache/cache_retrieval_time_sec": "retrieval_s",
+              "/jax/compilation_cache/compile_time_saved_sec": "saved_s"}
+_COUNTS = {"/jax/compilation_cache/cache_hits": "hits", "/jax/compilation_cache/cache_misses": "writes"}
+
+
+@dataclasses.dataclass
+class CompileStats:
+    """What compiling cost: seconds of tracing, lowering and backend compilation (cache
+    loads included), the persistent cache's hits, the seconds its loads took and saved, and
+    the programs it stored (`writes`). Differences of two snapshots give a block's share."""
+
+    trace_s: float = 0.0
+    lower_s: float = 0.0
+    backend_s: float = 0.0
+    retrieval_s: float = 0.0
+    saved_s: float = 0.0
+    hits: int = 0
+    writes: int = 0
+
+    def __sub__(self, other: "CompileStats") -> "CompileStats":
+        return CompileStats(**{f.name: getattr(self, f.name) - getattr(other, f.name) for f in dataclasses.fields(self)})
+
+    @property
+    def seconds(self) -> float:
+        """The compilation's wall time: tracing, lowering, and compiling or loading from the cache."""
+        return self.trace_s + self.lower_s + self.backend_s
+
+
+_TOTALS: CompileStats | None = None
+
+
+def compile_stats() -> CompileStats:
+    """The process's compilation totals so far (counted from the first call on: the first
+    call starts listening to jax.monitoring)."""
+    global _TOTALS
+    if _TOTALS is None:
+        import jax
+
+        _TOTALS = CompileStats()
+
+        def duration(event, secs, **_):
+            if event in _DURATIONS:
+                setattr(_TOTALS, _DURATIONS[event], getattr(_TOTALS, _DURATIONS[event]) + float(secs))
+
+        def count(event, **_):
+            if event in _COUNTS:
+                setattr(_TOTALS, _COUNTS[event], getattr(_TOTALS, _COUNTS[event]) + 1)
+
+        jax.monitoring.register_event_duration_secs_listener(duration)
+        jax.monitoring.register_event_listener(count)
+    return dataclasses.replace(_TOTALS)
+
+
+def persistent_cache_dir() -> str | None:
+    """The persistent compilation cache's directory, None when it is off."""
+    import jax
+
+    if not jax.config.jax_enable_compilation_cache:
+        return None
+    return jax.config.jax_compilation_cache_dir or None
+
+
+def compile_summary(what: str, st: CompileStats, cache: str | None) -> str:
+    """One line: how long compiling `what` took and whether the persistent cache served it.
+
+    - all from the cache: `jaxfin: the closed loop: loaded from the compilation cache in 1.9 s
+      (3 programs, 14 s of compilation saved; tracing included)`;
+    - compiled: `jaxfin: compiled the closed loop in 15.2 s (stored in the compilation cache
+      DIR for the next run)`; with the cache off, `(the compilation cache is off)`."""
+    if st.hits and not st.writes:
+        return (f"jaxfin: {what}: loaded from the compilation cache in {st.seconds:.1f} s ({st.hits} program"
+                f"{'s' * (st.hits != 1)}, {max(st.saved_s, 0.0):.0f} s of compilation saved; tracing included)")
+    if cache is None:
+        where = "the compilation cache is off"
+    elif st.writes:
+        where = (f"{st.hits} program{'s' * (st.hits != 1)} from the compilation cache, " if st.hits else "") + \
+            f"stored in the compilation cache {cache} for the next run"
+    else:
+        where = "nothing long enough to store in the compilation cache"
+    return f"jaxfin: compiled {what} in {st.seconds:.1f} s ({where})"
+
 
 @contextlib.contextmanager
 def compile_notice(what: str = "the closed loop", *, after_s: float = COMPILE_NOTICE_AFTER_S, stream=None,
                    enabled: bool = True):
     """Around a block whose first run compiles: when it is still running after `after_s`
-    seconds, one line on `stream` (stderr), `jaxfin: compiling WHAT (first run) …`, once per
-    `what` in a process (a cached program returns sooner and says nothing). A timer thread
-    writes the line, so the block itself is not touched.
+    seconds, one line on `stream` (stderr), `jaxfin: compiling WHAT …`; at its end, when it
+    compiled for `after_s` or more or loaded programs from the persistent cache, how long that
+    took and whether the cache served it (`compile_summary`). Once per `what` in a process (a
+    program compiled in this process returns at once and says nothing). A timer thread writes
+    the first line, so the block itself is not touched.
 
     ```python
     with compile_notice("the closed loop"):
@@ -202,12 +293,16 @@ def compile_notice(what: str = "the closed loop", *, after_s: float = COMPILE_NO
         yield
         return
     out = sys.stderr if stream is None else stream
+    cache = persistent_cache_dir()
+    said = []
 
     def say():
+        said.append(True)
         _ANNOUNCED.add(what)
-        out.write(f"jaxfin: compiling {what} (first run) …\n")
+        out.write(f"jaxfin: compiling {what}{' (or loading it from the compilation cache)' if cache else ''} …\n")
         out.flush()
 
+    before = compile_stats()
     timer = threading.Timer(after_s, say)
     timer.daemon = True
     timer.start()
@@ -215,3 +310,8 @@ def compile_notice(what: str = "the closed loop", *, after_s: float = COMPILE_NO
         yield
     finally:
         timer.cancel()
+    st = compile_stats() - before
+    if said or st.hits or st.seconds >= after_s:
+        _ANNOUNCED.add(what)
+        out.write(compile_summary(what, st, cache) + "\n")
+        out.flush()

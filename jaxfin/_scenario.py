@@ -6,6 +6,8 @@ parameters → beam (`Beam.assemble`) → modal model (`modal_model`) → closed
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import math
 
 import equinox as eqx
@@ -105,6 +107,43 @@ class Scenario(eqx.Module):
         alpha = default("alpha_deg") if alpha_deg is None else alpha_deg
         ctrl = CGTController() if theta_cmd_deg is None else CGTController(theta_cmd=math.radians(theta_cmd_deg))
         return cls(alpha_deg=alpha, aero_poly=poly, aero=poly(alpha), controller=ctrl, options=SimulationOptions(**options))
+
+    def replace(self, **options) -> "Scenario":
+        """This scenario with some of its static simulation options changed, validated like
+        the file's [simulation] table: `T` [s], `n_save`, `rtol`, `atol`, `max_steps`,
+        `solver`. (`eqx.tree_at` cannot change them: a static field is not a leaf.) A
+        measurement model's noise is redrawn for a new horizon `T` (the same seed: the same
+        noise up to the shorter of the two horizons).
+
+        ```python
+        short = Scenario.paper().replace(T=2.0, n_save=401)
+        ```
+        """
+        names = [f.name for f in dataclasses.fields(SimulationOptions)]
+        for k, v in options.items():
+            if k not in names:
+                raise TypeError(f"Scenario.replace({k}=...) is invalid: the static options are {', '.join(names)} "
+                                "(change array parameters with eqx.tree_at)")
+            if k == "solver":
+                if not isinstance(v, AbstractSolver):
+                    raise TypeError(f"options.solver = {v!r} is invalid: must be a jaxfin solver (an AbstractSolver, "
+                                    "e.g. RosenbrockSolver() or DiffraxSolver())")
+            elif not (v is None and k in ("rtol", "atol")) and (isinstance(v, bool) or not isinstance(v, (int, float, np.number))):
+                raise TypeError(f"options.{k} = {v!r} is invalid: must be a number"
+                                + (" or None (the solver's default)" if k in ("rtol", "atol") else ""))
+            if k in ("n_save", "max_steps") and float(v).is_integer():
+                options[k] = int(v)  # a fraction stays as given: the range check names it
+            elif k not in ("solver", "n_save", "max_steps") and v is not None:
+                options[k] = float(v)
+        sc = dataclasses.replace(self, options=dataclasses.replace(self.options, **options))  # checked (__check_init__)
+        m = sc.controller.measurement
+        if m is not None and m.horizon != sc.options.T:
+            # The noise sequence is drawn for the horizon (`Measurement`): rebuild it from its own
+            # settings (the constructor's arguments, read back from the module).
+            kw = {n: getattr(m, n) for n in inspect.signature(type(m).__init__).parameters if n not in ("self", "horizon")}
+            m = type(m)(**kw, horizon=sc.options.T)
+            sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
+        return sc
 
     def modal(self) -> ModalModel:
         """beam → FE → modal model (eqs 12-19)."""

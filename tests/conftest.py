@@ -6,7 +6,10 @@ xdist worker.
   xdist worker with a segmentation fault in two full runs of this suite (the CI run of
   2026-12-22 and one on 2026-12-23), both times while serialising a large executable; the
   workers compile what they need. `JAXFIN_TEST_XLA_CACHE_ON=1` turns it on again (for a
-  local experiment).
+  local experiment). The command line's own cache (on by default, `jaxfin._cli._common.
+  setup_compilation_cache`) is off too, in this process and in the `jaxfin` subprocesses the
+  tests start (`JAXFIN_NO_CACHE=1` in the environment; a test that checks the cache removes it
+  from its subprocess's environment and gives it a temporary `JAXFIN_CACHE_DIR`).
 - **Compile accounting** (`JAXFIN_TEST_COMPILE_LOG=FILE`): each test's XLA compile seconds
   and count are appended to FILE (one JSON line per test), to find what the suite's time
   goes to (it is compile-bound).
@@ -29,6 +32,7 @@ import tempfile
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ["JAXFIN_NO_CACHE"] = "1"
 if os.environ.get("JAXFIN_TEST_XLA_CACHE_ON") and "PYTEST_XDIST_WORKER" not in os.environ:
     os.environ["JAXFIN_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="jaxfin-test-xla-cache-")
     atexit.register(shutil.rmtree, os.environ["JAXFIN_TEST_XLA_CACHE"], ignore_errors=True)

@@ -231,8 +231,8 @@ def test_modal_refuses_a_horizon_it_would_not_use(capsys):
 
 
 def test_compile_notice_says_once_when_a_block_is_slow():
-    """Issue 28 item 10: a block still running after `after_s` (a first run that compiles)
-    says so once on the stream; a quick block (a cached program) and a repeat say nothing."""
+    """A block still running after `after_s` (a run that compiles) says so once on the
+    stream; a quick block (a cached program) and a repeat say nothing."""
     import io
     import time
 
@@ -241,7 +241,7 @@ def test_compile_notice_says_once_when_a_block_is_slow():
     buf = io.StringIO()
     with compile_notice("a test program", after_s=0.05, stream=buf):
         time.sleep(0.3)
-    assert buf.getvalue() == "jaxfin: compiling a test program (first run) …\n"
+    assert buf.getvalue().startswith("jaxfin: compiling a test program ")  # then how long it took
     with compile_notice("a test program", after_s=0.05, stream=buf):
         time.sleep(0.3)
     assert buf.getvalue().count("compiling") == 1
@@ -250,3 +250,38 @@ def test_compile_notice_says_once_when_a_block_is_slow():
         pass
     time.sleep(0.6)
     assert quick.getvalue() == ""
+
+
+def test_scenario_replace_changes_static_options_with_validation():
+    """`Scenario.replace` changes the static options (`eqx.tree_at` cannot: they are not
+    leaves) and gives what building the scenario with them gives; a bad value is refused
+    naming the option, an unknown name lists the valid ones."""
+    import dataclasses
+
+    import equinox as eqx
+
+    from jaxfin._measurement import Measurement
+    from jaxfin._scenario import Scenario, SimulationOptions
+    from jaxfin._solver import DiffraxSolver
+
+    sc = Scenario.paper()
+    with pytest.raises(TypeError, match="not a leaf"):  # the reason for the method
+        eqx.tree_at(lambda s: s.options.T, sc, 2.0)
+    short = sc.replace(T=2, n_save=401, rtol=1e-7)
+    assert short.options == SimulationOptions(T=2.0, n_save=401, rtol=1e-7)
+    assert isinstance(short.options.T, float) and isinstance(short.options.n_save, int)
+    assert sc.options.T == 10.0  # the original is unchanged
+    assert isinstance(sc.replace(solver=DiffraxSolver()).options.solver, DiffraxSolver)
+    for kw, msg in [({"T": -1.0}, "options.T = -1 is invalid"), ({"n_save": 1}, "options.n_save = 1 is invalid"),
+                    ({"n_save": 2.5}, "options.n_save = 2.5 is invalid"), ({"T": "2"}, "options.T = '2' is invalid"),
+                    ({"solver": "kvaerno5"}, "options.solver = 'kvaerno5' is invalid"),
+                    ({"horizon": 2.0}, "the static options are T, n_save, rtol, atol, max_steps, solver")]:
+        with pytest.raises((ValueError, TypeError), match=re.escape(msg)):
+            sc.replace(**kw)
+    # A measurement's noise is drawn for the horizon: replace(T=) gives the model built at that horizon.
+    m = Measurement(noise_theta=1e-4, noise_theta_dot=2e-3, delay=2e-5, seed=7, horizon=10.0)
+    noisy = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
+    got = noisy.replace(T=1.5).controller.measurement
+    want = Measurement(noise_theta=1e-4, noise_theta_dot=2e-3, delay=2e-5, seed=7, horizon=1.5)
+    assert got.horizon == 1.5 and got.delay_states == want.delay_states
+    np.testing.assert_array_equal(np.asarray(got.unit_noise), np.asarray(want.unit_noise))

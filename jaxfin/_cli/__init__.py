@@ -38,6 +38,10 @@ class _OneLineParser(argparse.ArgumentParser):
         return args
 
 
+_NO_CACHE_HELP = ("do not use the persistent compilation cache ($JAXFIN_CACHE_DIR, else $XDG_CACHE_HOME/jaxfin or "
+                  "~/.cache/jaxfin; JAXFIN_NO_CACHE=1 does the same)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineParser(
         prog="jaxfin",
@@ -45,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     parser.add_argument("--version", action="version", version=f"jaxfin {__version__}")
+    parser.add_argument("--no-cache", action="store_true", help=_NO_CACHE_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     parser._subcommands = {}
     for name in COMMANDS:
@@ -53,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         parser._subcommands[p.prog.split()[-1]] = p
         p.set_defaults(_run=module.run)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks on errors")
+        p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS, help=_NO_CACHE_HELP)
     return parser
 
 
@@ -97,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     ctx = _one_line_warnings(args.command)
+    from ._common import setup_compilation_cache
+
+    setup_compilation_cache(args.no_cache)  # before anything compiles
     try:
         # A command-line process (argv None) ignores Ctrl-C once its command is done.
         with _interrupt.catching(restore=argv is not None):

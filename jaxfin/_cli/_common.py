@@ -3,10 +3,64 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 # Every command writes to its own directory by default, jaxfin-out/COMMAND.
 OUT_ROOT = "jaxfin-out"
+
+
+# JAX's persistent compilation cache, on by default for the command line: a second run of the
+# same structure loads its compiled programs instead of compiling them again (seconds instead
+# of tens of seconds). The API never turns it on (a library must not write to the user's disk
+# unasked); the tests keep it off (tests/conftest.py sets JAXFIN_NO_CACHE).
+CACHE_DIR_ENV, NO_CACHE_ENV = "JAXFIN_CACHE_DIR", "JAXFIN_NO_CACHE"
+# Every program is stored, not only those above JAX's default 1 s: besides the closed loop, a
+# `simulate` compiles ~100 small programs (eager array operations, 0.01-0.1 s each, 5-10 s in
+# all), and loading one from disk is faster than compiling it (the whole cache is ~1 MB).
+CACHE_MIN_COMPILE_S = 0.0
+
+
+def cache_dir() -> Path:
+    """Where the command line keeps compiled programs: `$JAXFIN_CACHE_DIR`, else
+    `$XDG_CACHE_HOME/jaxfin`, else `~/.cache/jaxfin`."""
+    if os.environ.get(CACHE_DIR_ENV):
+        return Path(os.environ[CACHE_DIR_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "jaxfin"
+
+
+def cache_disabled(no_cache: bool = False) -> bool:
+    """`--no-cache`, or `JAXFIN_NO_CACHE` set to anything but "", "0", "false", "no"."""
+    return bool(no_cache) or os.environ.get(NO_CACHE_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def setup_compilation_cache(no_cache: bool = False) -> str | None:
+    """Turn on JAX's persistent compilation cache in `cache_dir()` before anything compiles.
+    **Returns** the directory in use, or None when the cache is off. Off: `--no-cache` /
+    `JAXFIN_NO_CACHE=1` (jax's configuration is then left as it is). A cache directory already
+    set in JAX (`JAX_COMPILATION_CACHE_DIR`) is kept. A directory that cannot be made is a
+    warning, not an error: the run goes on without the cache."""
+    if cache_disabled(no_cache):
+        return None
+    import warnings
+
+    import jax
+
+    from .._validate import JaxfinWarning
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    d = cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        warnings.warn(f"the compilation cache {str(d)!r} cannot be made ({e.strerror or e}); running without it "
+                      f"(set {CACHE_DIR_ENV} to move it, {NO_CACHE_ENV}=1 or --no-cache to silence this)", JaxfinWarning)
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return str(d)
 
 
 def add_out(p: argparse.ArgumentParser, command: str | None = None, *, default: str | None = None) -> None:
@@ -40,24 +94,14 @@ def add_horizon(p: argparse.ArgumentParser) -> None:
 
 
 def with_horizon(sc, T: float | None):
-    """The scenario with its horizon replaced (`--T`), validated like [simulation] T. A
-    measurement model's noise sequence is redrawn for the new horizon (the same seed: the
-    same noise up to the shorter of the two horizons), as the file reader draws it for T."""
+    """The scenario with its horizon replaced (`--T`), validated like [simulation] T
+    (`Scenario.replace`: a measurement model's noise is redrawn for the new horizon)."""
     if T is None:
         return sc
-    import dataclasses
-
-    from .._measurement import Measurement
     from .._validate import check_range
 
     check_range("--T", T, low=0.0)
-    sc = dataclasses.replace(sc, options=dataclasses.replace(sc.options, T=float(T)))
-    m = sc.controller.measurement
-    if m is not None and m.horizon != float(T):
-        m = Measurement(noise_theta=m.noise_theta, noise_theta_dot=m.noise_theta_dot, delay=m.delay, seed=m.seed,
-                        dt=m.dt, horizon=float(T), delay_states=m.delay_states)
-        sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
-    return sc
+    return sc.replace(T=float(T))
 
 
 def print_table(rows: list[list[str]], header: list[str]) -> None:
