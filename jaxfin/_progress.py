@@ -13,11 +13,15 @@ with Progress(total=10_000, label="sweep", unit="samples") as bar:
   `sweep: 5000/100000 samples (5 %), 480 samples/s, ETA 0:03:18, elapsed 0:00:10`.
 - `mode="off"`: nothing.
 
-After the second counted update the run announces what it will cost (`announce`): the rate
-measured from the first update on, so the first unit, which pays for the compilation, does
-not count, and the estimated time for the rest (the sweep replaces this line by its own
-estimate, which also gives the disk use). Work found already done (finished chunks on
-`--resume`) is given as `initial` and never counts toward the rate.
+One rate, everywhere (the bar, the log lines, the announcement, a sweep's final line): the
+units done since the end of the first counted update, over the wall time since then, so it
+holds everything a unit costs after compilation — the solves and the host work between
+updates (a sweep's chunk writing) — but not the first update, which pays for the
+compilation. Before a second update there is no rate (NaN, the ETA unknown). The ETA is the
+units left over that rate. After the second counted update the run announces what it will
+cost (`announce`; the sweep announces it itself after its first chunk is written, with the
+disk use). Work found already done (finished chunks on `--resume`) is given as `initial`
+and never counts toward the rate. `clock` (default `time.perf_counter`) is the time source.
 
 `compile_notice` is the other half: a block that compiles says so once on stderr,
 `jaxfin: compiling the closed loop …`, when it is still running after a few seconds, so that
@@ -48,6 +52,11 @@ def fmt_time(s: float) -> str:
     h, rem = divmod(int(round(s)), 3600)
     m, sec = divmod(rem, 60)
     return f"{h:d}:{m:02d}:{sec:02d}"
+
+
+def fmt_rate(r: float) -> str:
+    """A rate to 3 significant digits (`—` when unknown)."""
+    return f"{r:.3g}" if r == r and r not in (float("inf"), float("-inf")) else "—"
 
 
 def fmt_bytes(n: float) -> str:
@@ -82,45 +91,61 @@ class Progress:
     `stream` (default `sys.stderr`); `enabled`: True (bar), False (off), None (bar on a
     terminal, log lines otherwise) or a mode of `MODES`; `initial` units already done (not
     counted in the rate); `log_interval_s`, `log_fraction`: the log lines' cadence;
-    `announce`: print the rate and the estimated total after the first counted update."""
+    `announce`: print the rate and the estimated total after the second counted update;
+    `clock`: a function giving seconds (a fake one in tests)."""
 
     def __init__(self, total: int, *, label: str = "", unit: str = "it", stream=None, enabled: bool | str | None = None,
-                 initial: int = 0, log_interval_s: float = 30.0, log_fraction: float = 0.05, announce: bool = True):
+                 initial: int = 0, log_interval_s: float = 30.0, log_fraction: float = 0.05, announce: bool = True,
+                 clock=time.perf_counter):
         self.total = max(int(total), 0)
         self.label, self.unit = label, unit
         self.stream = sys.stderr if stream is None else stream
         self.mode = resolve_mode(enabled, self.stream)
         self.log_interval_s, self.log_fraction, self.announce = log_interval_s, log_fraction, announce
         self.initial = self.done = int(initial)
-        self._t0 = time.perf_counter()
+        self.clock = clock
+        self._t0 = clock()
         self._last_log_t, self._last_log_done = self._t0, self.done
         self._first = None  # (time, done) at the first counted update
         self._bar = None
         if self.mode == "bar":
+            # tqdm's own rate (smoothed, compilation included) is left out: the postfix shows this
+            # object's rate and ETA, the same numbers as the log lines and the final report.
             self._bar = tqdm(total=self.total, initial=self.initial, desc=label or None, unit=f" {unit}",
-                             file=self.stream, dynamic_ncols=True, leave=True, smoothing=0.1)
+                             file=self.stream, dynamic_ncols=True, leave=True,
+                             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+            self._bar.set_postfix_str(self._rate_eta(), refresh=False)
 
     @property
     def elapsed(self) -> float:
-        return time.perf_counter() - self._t0
+        return self.clock() - self._t0
+
+    @property
+    def measured(self) -> bool:
+        """Whether there is a rate: a counted update after the first."""
+        return self._first is not None and self.done > self._first[1]
 
     @property
     def rate(self) -> float:
-        """Units per second done in this session (the `initial` units excluded), measured
-        from the first update on once there are two (so a first unit that paid for the
-        compilation does not drag the estimate for the rest of the run)."""
-        now = time.perf_counter()
-        if self._first is not None and self.done > self._first[1] and now > self._first[0]:
-            return (self.done - self._first[1]) / (now - self._first[0])
-        dt = now - self._t0
-        return (self.done - self.initial) / dt if dt > 0 else 0.0
+        """Units per second after the first counted update: the units done since it over
+        the wall time since it (the solves and the host work between updates; not the first
+        update's compilation, not the `initial` units). NaN before a second update."""
+        if not self.measured:
+            return float("nan")
+        dt = self.clock() - self._first[0]
+        return (self.done - self._first[1]) / dt if dt > 0 else float("inf")
 
     @property
     def eta(self) -> float:
-        """Seconds left at the session's rate (inf before any counted unit)."""
-        r = self.rate
+        """Seconds left at `rate` (0 when done, inf while there is no rate)."""
         left = self.total - self.done
-        return 0.0 if left <= 0 else (left / r if r > 0 else float("inf"))
+        if left <= 0:
+            return 0.0
+        r = self.rate
+        return left / r if r == r and r > 0 else float("inf")
+
+    def _rate_eta(self) -> str:
+        return f"{fmt_rate(self.rate)} {self.unit}/s, ETA {fmt_time(self.eta)}"
 
     def write(self, text: str) -> None:
         """A message line that does not break the bar (nothing in mode "off")."""
@@ -136,6 +161,8 @@ class Progress:
         """Advance without counting toward the rate (work found already done)."""
         self.done += n
         self.initial += n
+        if self._first is not None:
+            self._first = (self._first[0], self._first[1] + n)
         if self._bar is not None:
             self._bar.update(n)
 
@@ -144,24 +171,29 @@ class Progress:
         second = self._first is not None and self._first[1] == self.done  # the first update after the first
         self.done += n
         if first:
-            self._first = (time.perf_counter(), self.done)
+            self._first = (self.clock(), self.done)
         if self._bar is not None:
+            self._bar.set_postfix_str(self._rate_eta(), refresh=False)
             self._bar.update(n)
         if second and self.announce and self.done < self.total:
-            # The rate from the first update on: the first unit (compilation) is left out.
-            self.write(f"{self.label}: {self.rate:.3g} {self.unit}/s after the first {self._first[1] - self.initial} "
-                       f"{self.unit} (compilation left out); estimated {fmt_time(self.eta)} for the remaining "
-                       f"{self.total - self.done}")
+            self.write(self.estimate_line())
         if self.mode == "log" and not first:  # one update gives no rate yet (it may hold a compilation)
-            now = time.perf_counter()
+            now = self.clock()
             step = max(1, int(self.total * self.log_fraction))
             if now - self._last_log_t >= self.log_interval_s or self.done - self._last_log_done >= step:
                 self._log_line(now)
 
+    def estimate_line(self, extra: str = "") -> str:
+        """`sweep: 480 samples/s after the first 256 samples (compilation left out); estimated
+        0:03:18 for the remaining 95000 samples`, then `extra`."""
+        return (f"{self.label}: {fmt_rate(self.rate)} {self.unit}/s after the first {self._first[1] - self.initial} "
+                f"{self.unit} (compilation left out); estimated {fmt_time(self.eta)} for the remaining "
+                f"{self.total - self.done} {self.unit}{extra}")
+
     def line(self) -> str:
         pct = 100.0 * self.done / self.total if self.total else 100.0
-        return (f"{self.label + ': ' if self.label else ''}{self.done}/{self.total} {self.unit} ({pct:.0f} %), {self.rate:.3g} {self.unit}/s, "
-                f"ETA {fmt_time(self.eta)}, elapsed {fmt_time(self.elapsed)}")
+        return (f"{self.label + ': ' if self.label else ''}{self.done}/{self.total} {self.unit} ({pct:.0f} %), "
+                f"{self._rate_eta()}, elapsed {fmt_time(self.elapsed)}")
 
     def _log_line(self, now: float) -> None:
         self._last_log_t, self._last_log_done = now, self.done
@@ -172,7 +204,7 @@ class Progress:
             self._bar.close()
             self._bar = None
         elif self.mode == "log" and self.done != self._last_log_done:
-            self._log_line(time.perf_counter())
+            self._log_line(self.clock())
         self.mode = "off"
 
     def __enter__(self) -> "Progress":

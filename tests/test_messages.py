@@ -285,3 +285,92 @@ def test_scenario_replace_changes_static_options_with_validation():
     want = Measurement(noise_theta=1e-4, noise_theta_dot=2e-3, delay=2e-5, seed=7, horizon=1.5)
     assert got.horizon == 1.5 and got.delay_states == want.delay_states
     np.testing.assert_array_equal(np.asarray(got.unit_noise), np.asarray(want.unit_noise))
+
+
+class _FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_progress_rate_and_eta_with_a_fake_clock():
+    """One rate: the units after the first update (which holds the compilation) over the wall
+    time since it, the time between updates (host work) included; the ETA is what is left
+    over that rate. Hand arithmetic on a fake clock."""
+    import io
+
+    from jaxfin._progress import Progress
+
+    clock, log = _FakeClock(), io.StringIO()
+    bar = Progress(100, label="sweep", unit="samples", stream=log, enabled="log", clock=clock, log_fraction=1.0)
+    clock.t = 10.0
+    bar.update(10)  # compilation and the first 10
+    assert math.isnan(bar.rate) and bar.eta == math.inf and not bar.measured
+    clock.t = 12.0
+    bar.update(10)
+    assert bar.rate == pytest.approx(10 / 2) and bar.eta == pytest.approx(80 / 5)
+    assert log.getvalue() == ("sweep: 5 samples/s after the first 10 samples (compilation left out); estimated 0:00:16 "
+                              "for the remaining 80 samples\n")
+    clock.t = 14.0  # host work, no update: it costs rate
+    assert bar.rate == pytest.approx(10 / 4) and bar.eta == pytest.approx(80 / 2.5)
+    clock.t = 16.0
+    bar.update(20)
+    assert bar.rate == pytest.approx(30 / 6) and bar.eta == pytest.approx(60 / 5)
+    bar.skip(10)  # found done (a resumed chunk): not in the rate, not in what is left
+    assert bar.rate == pytest.approx(30 / 6) and bar.eta == pytest.approx(50 / 5)
+    assert bar.line() == "sweep: 50/100 samples (50 %), 5 samples/s, ETA 0:00:10, elapsed 0:00:16"
+    clock.t = 26.0
+    bar.update(50)
+    assert bar.eta == 0.0 and bar.rate == pytest.approx(80 / 16)
+    bar.close()
+    assert log.getvalue().splitlines()[-1] == "sweep: 100/100 samples (100 %), 5 samples/s, ETA 0:00:00, elapsed 0:00:26"
+    # The bar shows the same rate (tqdm's own, compilation included, is not shown).
+    clock, buf = _FakeClock(), io.StringIO()
+    with Progress(10, unit="samples", stream=buf, enabled=True, clock=clock) as bar:
+        clock.t = 5.0
+        bar.update(2)
+        clock.t = 6.0
+        bar.update(4)
+    assert "4 samples/s, ETA 0:00:01" in buf.getvalue()
+
+
+def test_sweep_estimate_counts_the_chunk_writing():
+    """The sweep's announced rate is the bar's: it starts after the first chunk (the
+    compilation and the nominal's extra, padded microbatch) and holds a chunk's microbatch
+    and its writing: 4 samples in 1 s of solving + 1 s of writing = 2 samples/s; 4 left = 2 s."""
+    import io
+
+    import numpy as np
+
+    from jaxfin._progress import Progress
+    from jaxfin._sweep.api import _Estimate
+
+    clock, out = _FakeClock(), io.StringIO()
+
+    class Engine:
+        calls = 0
+
+        def run(self, piece):
+            clock.t += (10.0 if self.calls == 0 else 0.0) + -(-piece.size // 4)  # compile, then 1 s per microbatch of 4
+            self.calls += 1
+            return {"x": piece.astype(float)}
+
+    bar = Progress(12, label="sweep", unit="samples", stream=out, enabled="log", announce=False, clock=clock,
+                   log_fraction=1.0)
+    est, engine = _Estimate(bar, 12, 0, 4, 1, None), Engine()
+    chunk = np.arange(-1, 4)  # the nominal (−1) and samples 0..3: two microbatches
+    np.testing.assert_array_equal(est.run(engine, chunk)["x"], chunk)
+    assert est.t_compile == 11.0 and clock.t == 12.0
+    clock.t += 2.0  # writing the first chunk
+    bar.update(4)
+    est.chunk_done(None, 5)
+    assert out.getvalue() == ""  # no rate yet: the first chunk held the compilation
+    chunk = np.arange(4, 8)
+    np.testing.assert_array_equal(est.run(engine, chunk)["x"], chunk)
+    clock.t += 1.0  # writing
+    bar.update(4)
+    est.chunk_done(None, 4)
+    assert out.getvalue() == ("sweep: 2 samples/s after the first 4 samples (compilation left out); estimated 0:00:02 "
+                              "for the remaining 4 samples (1 device)\n")

@@ -244,7 +244,7 @@ def test_progress_bar_and_log_lines():
     with Progress(10, label="sweep", unit="samples", stream=buf, enabled=True, initial=2) as bar:
         bar.update(3)
     text = buf.getvalue()
-    assert "5/10" in text and "samples/s" in text and "<" in text and text.endswith("\n")
+    assert "5/10" in text and "samples/s" in text and "ETA" in text and text.endswith("\n")
     # Not a terminal (a batch job's log): one line per 5 % of the total (interval not reached
     # here), the last one at the end; after the first update, the rate and the estimate.
     log = io.StringIO()

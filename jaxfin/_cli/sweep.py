@@ -109,7 +109,6 @@ def run(args) -> int:
     counts = ", ".join(f"{k} {v}" for k, v in s["status_counts"].items() if v)
     st = r.run_stats
     computed, el = st.samples_computed, st.elapsed_s
-    rate = computed / el if el > 0 else float("nan")
     mu = float(scenario.controller.mu)
     print(f"{r.n_samples} samples: {counts}")
     n_invalid = s["status_counts"]["invalid_sample"]
@@ -120,11 +119,12 @@ def run(args) -> int:
         print(f"{unsettled} finished sample(s) never settle within T (settling_time NaN; statistics over the others)")
     reused = st.chunks_reused
     print(
-        f"computed {computed} samples in {el:.1f} s ({rate:.3g} samples/s, {st.n_devices} device(s), "
-        f"compilation included"
-        + (f"; {st.samples_per_s:.3g} samples/s after the first microbatch's {st.first_microbatch_s:.1f} s"
-           if st.samples_per_s == st.samples_per_s else "")
-        + ")" + (f"; {reused} finished chunk(s) reused" if reused else "")
+        # One rate, the progress bar's: after the first chunk (compilation), writing included.
+        f"computed {computed} samples in {el:.1f} s on {st.n_devices} device(s)"
+        + (f" (the first microbatch {st.first_microbatch_s:.1f} s with compilation" if st.first_microbatch_s == st.first_microbatch_s else "")
+        + (f"; {st.samples_per_s:.3g} samples/s after the first chunk, writing included" if st.samples_per_s == st.samples_per_s else "")
+        + (")" if st.first_microbatch_s == st.first_microbatch_s else "")
+        + (f"; {reused} finished chunk(s) reused" if reused else "")
         + (f"; {st.chunks_recomputed} corrupt/partial chunk(s) recomputed" if st.chunks_recomputed else "")
     )
     if s["status_counts"]["diverged"]:

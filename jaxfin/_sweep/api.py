@@ -251,12 +251,13 @@ def sweep(
                     except _dist.ProcessLostError as e:
                         kept = f"the finished chunks are kept in {str(out_path)!r}: " if out_path is not None else ""
                         raise _dist.ProcessLostError(f"{e}; {kept}rerun every process with --resume") from None
+                    path = None
                     if out_path is not None and writer:
                         # Through the module, so that a test can wrap `store._write_chunk`.
                         path = _chunk_path(out_path, k)
                         store._write_chunk(path, arrays, config_hash)
-                        estimate.chunk_written(path, expected.size)
-                    bar.update(idx.size)
+                    bar.update(idx.size)  # after the writing: the rate holds it
+                    estimate.chunk_done(path, expected.size)
                     n_done += idx.size
                     if keep:
                         chunks.append(arrays)
@@ -266,10 +267,9 @@ def sweep(
                     on_chunk(k, int(idx[-1]) + 1)
             elapsed = time.perf_counter() - t_start
             first = estimate.t_compile if estimate.t_compile is not None else float("nan")
-            after = n_samples - n_skipped - min(engine.batches.width, n_samples - n_skipped)
             stats = RunStats(elapsed_s=elapsed, samples_computed=n_samples - n_skipped, chunks_reused=n_reused,
                              chunks_recomputed=n_recomputed, n_devices=len(devices), first_microbatch_s=first,
-                             samples_per_s=after / (elapsed - first) if after > 0 and elapsed > first else float("nan"))
+                             samples_per_s=bar.rate)
             if keep:
                 t = np.linspace(0.0, float(scenario.options.T), n_traj)
                 return _from_chunks(chunks, names=spec.names, t=t, config_hash=config_hash, seed=seed, run_stats=stats)
@@ -304,45 +304,39 @@ def _kept_message(out: Path) -> str:
 
 
 class _Estimate:
-    """Runs the first computed chunk microbatch by microbatch so as to time one microbatch
-    after compilation, then prints the measured rate, the estimated total time and the disk
-    use (from the first chunk file's size) once, on the progress stream."""
+    """Times the first microbatch (the compilation and one run: the first computed chunk is
+    run in two pieces, the microbatches unchanged) and, once the progress bar has a rate,
+    prints it, the estimated time for the rest and the disk use (from the first chunk file's
+    size) once, on the progress stream. The rate is the bar's (`Progress.rate`): it counts
+    from the end of the first chunk, which holds the compilation and the nominal's extra,
+    mostly padded microbatch, so it is the steady cost of a chunk — its microbatches and its
+    writing."""
 
     def __init__(self, bar: Progress, n_samples, n_skipped, width, n_devices, out):
-        self.bar, self.n_left, self.width, self.n_devices, self.out = bar, n_samples - n_skipped, width, n_devices, out
+        self.bar, self.width, self.n_devices, self.out = bar, width, n_devices, out
         self.n_samples = n_samples
-        self.rate = None  # samples/s after compilation
-        self.t_compile = None
+        self.t_compile = None  # wall time of the first microbatch [s] (compilation and one run)
         self.done = False
 
     def run(self, engine: _Engine, expected: np.ndarray) -> dict:
-        if self.rate is not None:
+        if self.t_compile is not None:
             return engine.run(expected)
-        # Until timed: microbatch by microbatch (the same microbatches, so the same values);
-        # the first compiles, the next one gives the rate.
-        w = self.width
-        outs = []
-        for piece in (expected[:w], expected[w : 2 * w], expected[2 * w :]):
-            if piece.size == 0:
-                continue
-            t0 = time.perf_counter()
-            outs.append(engine.run(piece))
-            dt = time.perf_counter() - t0
-            _interrupt.check()
-            if self.t_compile is None:
-                self.t_compile = dt
-            elif self.rate is None:
-                self.rate = w / max(dt, 1e-9)  # a full microbatch's cost (short ones are padded)
-        return outs[0] if len(outs) == 1 else {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+        t0 = self.bar.clock()
+        first = engine.run(expected[: self.width])
+        self.t_compile = self.bar.clock() - t0
+        if expected.size <= self.width:
+            return first
+        _interrupt.check()
+        rest = engine.run(expected[self.width :])
+        return {k: np.concatenate([first[k], rest[k]]) for k in first}
 
-    def chunk_written(self, path: Path, rows: int) -> None:
-        if self.done or self.rate is None:
+    def chunk_done(self, path: Path | None, rows: int) -> None:
+        """After a chunk is written and counted on the bar: the estimate, once there is a rate."""
+        if self.done or not self.bar.measured or self.bar.done >= self.bar.total:
             return
         self.done = True
-        size = path.stat().st_size / max(rows, 1) * self.n_samples
-        left = self.n_left / self.rate
-        disk = f", about {fmt_bytes(size * 1.3)} on disk (chunks and final files)" if self.out is not None else ""
-        self.bar.write(
-            f"sweep: {self.rate:.3g} samples/s on {self.n_devices} device(s) after compilation ({self.t_compile:.1f} s); "
-            f"estimated {fmt_time(left)} for the {self.n_left} samples to go{disk}"
-        )
+        disk = ""
+        if path is not None:
+            size = path.stat().st_size / max(rows, 1) * self.n_samples
+            disk = f", about {fmt_bytes(size * 1.3)} on disk (chunks and final files)"
+        self.bar.write(self.bar.estimate_line(f" ({self.n_devices} device{'s' * (self.n_devices != 1)}){disk}"))

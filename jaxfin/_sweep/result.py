@@ -30,7 +30,9 @@ class RunStats(NamedTuple):
     - `chunks_recomputed`: corrupt or partial chunk files found on resume (recomputed).
     - `n_devices`: devices the samples were spread over.
     - `first_microbatch_s`: wall time of the first microbatch [s] (compilation and one run).
-    - `samples_per_s`: the rate after it (all devices; NaN with a single microbatch).
+    - `samples_per_s`: the progress bar's rate (`jaxfin._progress.Progress.rate`): the samples
+      after the first computed chunk (compilation, the nominal's extra microbatch) over the
+      wall time since it, the chunks' writing included; all devices; NaN with a single chunk.
     """
 
     elapsed_s: float
