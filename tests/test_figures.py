@@ -286,7 +286,7 @@ def test_envelope_draws_the_deviation_from_the_nominal():
     r = sweep_result(64)
     fig = envelope_figure(r)
     ax = fig.axes[2]
-    assert "θ_nominal [deg]" in ax.get_ylabel()
+    assert "θ$_\\mathrm{nominal}$ [deg]" in ax.get_ylabel()
     (median,) = [x for x in ax.lines if x.get_label() == "median"]
     want = np.rad2deg(np.median(r.theta[r.finished], axis=0) - r.nominal["theta"])
     np.testing.assert_allclose(median.get_ydata(), want, rtol=0, atol=1e-12)
@@ -347,3 +347,126 @@ def test_sensitivity_warns_when_an_interval_is_wider_than_the_range():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warn_wide_intervals({"peak_voltage": {"zeta": e(0.1, 0.9), "E_b": e(None, None)}}, 32)
+
+
+def test_histograms_put_a_tick_offset_into_the_label_and_scale_units():
+    """An ISE that varies in its 5th digit (1.547e−4 ± 1e−9): matplotlib's offset text
+    ("1e−9+1.547e−4") would sit on the axis label; it is hidden, and the label's second line
+    says how a tick reads — tick × 10^k + offset gives the tick's position. The scatter
+    against E_b is drawn in GPa, with the unit in its label."""
+    import re
+
+    from matplotlib.ticker import ScalarFormatter
+
+    r = sweep_result(256)
+    rng = np.random.default_rng(1)
+    r.metrics["ise_theta"] = 1.547e-4 + 1e-9 * rng.standard_normal(256)
+    r.nominal["metrics"]["ise_theta"] = 1.547e-4
+    e_b = 7e10 * (1 + 0.05 * rng.standard_normal(256))
+    r.params = {"E_b": e_b}
+    fig = histograms_figure(r)
+    FigureCanvasAgg(fig).draw()
+    ax = fig.axes[2]
+    assert not ax.xaxis.offsetText.get_visible()
+    label = ax.get_xlabel()
+    m = re.search(r"value = tick \$\\times 10\^\{(-?\d+)\}\$ ([+−]) ([0-9.e+-]+)$", label)
+    assert m, label
+    k, sign, off = int(m[1]), m[2], float(m[3])
+    off = off if sign == "+" else -off
+    fmt = ax.xaxis.get_major_formatter()
+    assert isinstance(fmt, ScalarFormatter)
+    locs = [x for x in ax.get_xticks() if ax.get_xlim()[0] <= x <= ax.get_xlim()[1]]
+    assert len(locs) >= 3
+    for x in locs:
+        text = re.sub(r"[^0-9.−-]", "", fmt(x)).replace("−", "-")
+        assert float(text) * 10.0**k + off == pytest.approx(x, rel=1e-9, abs=1e-15), (text, x)
+    # No offset where none is needed: the other panels keep a one-line label.
+    assert "\n" not in fig.axes[1].get_xlabel()
+    ax_s = fig.axes[4]
+    assert ax_s.get_xlabel() == "E_b [GPa]"
+    pts = np.concatenate([c.get_offsets() for c in ax_s.collections])
+    np.testing.assert_allclose(np.sort(pts[:, 0]), np.sort(e_b / 1e9), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- frequency
+
+
+def _plant(seed=0, zeta1=0.00501):
+    """A duck-typed `PlantResponse`: three modes, θ/u = Σ bᵢ/(ωᵢ² − ω² + 2jζᵢωᵢω)."""
+    w = np.logspace(0, 4, 600)
+    omega = np.array([50.0, 450.0, 1400.0]) * (1 + 0.02 * seed)
+    zeta = np.array([zeta1, 0.005, 0.005])
+    b = np.array([1.0, -0.3, 0.1])
+    s = 1j * w[:, None]
+    th = np.sum(b / (omega**2 + s**2 + 2 * zeta * omega * s), axis=1)
+    mu = 0.5
+    y = (1j * w + mu) * th
+    return types.SimpleNamespace(w=w, theta_u=th, y_u=y, omega=omega, zeta=zeta, mu=mu, mu_star=float(np.min(2 * zeta * omega)),
+                                 spr_ok=bool(np.min(2 * zeta * omega) > mu))
+
+
+def _texts(fig):
+    out = [fig._suptitle.get_text()] if fig._suptitle else []
+    for ax in fig.axes:
+        out += [ax.get_title(), ax.get_xlabel(), ax.get_ylabel()]
+        out += [t.get_text() for t in ax.texts]
+    for leg in fig.legends:
+        out += [t.get_text() for t in leg.get_texts()]
+    return out
+
+
+def assert_subscripts_are_mathtext(fig):
+    """No plain-text subscript ("2ζ_iω_i", "φ_{n+1}"): every "_" sits inside $…$."""
+    import re
+
+    for text in _texts(fig):
+        outside = re.sub(r"\$[^$]*\$", "", text)
+        assert "_" not in outside, text
+
+
+def test_ensemble_bode_shows_the_band_relative_to_the_nominal():
+    """With an ensemble, a third row holds |G| of the samples relative to the nominal [dB]:
+    its band is numpy's 5–95 % of 20 log10(|G_k|/|G_nom|) and fills the panel (on the |G|
+    axes it is hidden under the nominal line away from the resonances)."""
+    from jaxfin._plot.frequency import bode_figure
+
+    nom = _plant()
+    samples = [_plant(seed) for seed in np.linspace(-1, 1, 16)]
+    resp = types.SimpleNamespace(theta_u=np.stack([p.theta_u for p in samples]), y_u=np.stack([p.y_u for p in samples]))
+    fig = bode_figure(nom, types.SimpleNamespace(response=resp, index=np.arange(16)))
+    assert len(fig.axes) >= 6
+    for col, key in enumerate(("theta_u", "y_u")):
+        ax = [a for a in fig.axes if "nominal" in a.get_ylabel() and a.get_ylabel().startswith(("|θ/u|", "|y/u|"))][col]
+        (band,) = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        ys = band.get_paths()[0].vertices[:, 1]
+        rel = 20 * np.log10(np.abs(getattr(resp, key)) / np.abs(getattr(nom, key))[None])
+        assert ys.max() == pytest.approx(np.percentile(rel, 95, axis=0).max(), rel=1e-9)
+        assert ys.min() == pytest.approx(np.percentile(rel, 5, axis=0).min(), rel=1e-9)
+        assert np.ptp(ys) > 0.5 * np.ptp(ax.get_ylim())
+    assert_subscripts_are_mathtext(fig)
+    assert_legends_cover_no_data(fig)
+
+
+def test_spr_certificate_bars_are_not_hidden_by_the_mu_line():
+    """Mode 1's 2ζ₁ω₁ = 0.501 against μ = 0.5: the μ line is drawn behind the bars, every
+    bar carries its value, and the axis starts well below both."""
+    from matplotlib.patches import Rectangle as R
+
+    from jaxfin._plot.frequency import mode_shapes_figure, spr_figure
+
+    nom = _plant()
+    fig = spr_figure(nom)
+    ax2 = fig.axes[-1] if fig.axes[-1].get_ylabel().startswith("$2") else [a for a in fig.axes if a.get_ylabel().startswith("$2")][0]
+    bars = [p for p in ax2.patches if isinstance(p, R)]
+    dmp = 2 * nom.zeta * nom.omega
+    np.testing.assert_allclose(sorted(b.get_height() for b in bars), np.sort(dmp), rtol=1e-12)
+    (mu_line,) = [line for line in ax2.lines if np.allclose(line.get_ydata(), nom.mu)]
+    assert mu_line.get_zorder() < min(b.get_zorder() for b in bars)
+    labels = [t.get_text() for t in ax2.texts]
+    assert labels == [f"{d:.4g}" for d in dmp] and labels[0] == "0.501"
+    assert ax2.get_ylim()[0] <= min(dmp.min(), nom.mu) / 2
+    assert_subscripts_are_mathtext(fig)
+    shapes = types.SimpleNamespace(x=np.linspace(0, 0.14, 11), w=np.sin(np.outer([1, 2], np.linspace(0, 3, 11))),
+                                   tip_rotation=np.array([1.0, 2.0]), frequency_hz=np.array([8.0, 70.0]),
+                                   fin_angle=np.array([0.5, 0.1]))
+    assert_subscripts_are_mathtext(mode_shapes_figure(shapes, n_modes=2))

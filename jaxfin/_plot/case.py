@@ -75,11 +75,11 @@ def _angle_panel(ax, sol, reference, mu) -> None:
     t = np.asarray(sol.t)
     draw_angle(ax, sol)
     if reference == "paper" and mu is not None:
-        ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.0, ls="--", label="reference output y_m/μ")
+        ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.0, ls="--", label=r"reference output $y_m$/μ")
         target = paper_reading_target(t, np.asarray(sol.y_m), float(mu), float(np.asarray(sol.theta)[0]))
-        ax.plot(t, np.rad2deg(target), color="C2", lw=1.2, ls="-.", label=f"θ target: θ̇ + μθ = y_m\n(1/μ = {1 / mu:.3g} s)")
+        ax.plot(t, np.rad2deg(target), color="C2", lw=1.2, ls="-.", label=f"θ target: θ̇ + μθ = $y_m$\n(1/μ = {1 / mu:.3g} s)")
     else:
-        ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.2, ls="--", label="reference θ_m")
+        ax.plot(t, np.rad2deg(np.asarray(sol.theta_ref)), color="C1", lw=1.2, ls="--", label=r"reference $\theta_m$")
     draw_command(ax, sol)
     ax.set_ylabel("fin angle θ [deg]")
     ax.set_title("(a) fin angle")
@@ -123,7 +123,7 @@ def _gains_panel(ax, sol, reference) -> None:
     """ν̂ with their units: u [V] = ν̂ᵀΦ, Φ = (ỹ [rad/s], x_m, u_m), with x_m, u_m in rad/s
     in the "paper" reading (u_m = μθ_cmd) and in rad in the "angle" reading (u_m = θ_cmd)."""
     ff = "V/rad" if reference == "angle" else "V·s/rad"
-    labels = ("ν̂₁ (output feedback) [V·s/rad]", f"ν̂₂ (x_m gain) [{ff}]", f"ν̂₃ (u_m gain) [{ff}]")
+    labels = ("ν̂₁ (output feedback) [V·s/rad]", f"ν̂₂ ($x_m$ gain) [{ff}]", f"ν̂₃ ($u_m$ gain) [{ff}]")
     nu = np.asarray(sol.nu)
     for i in range(3):
         ax.plot(np.asarray(sol.t), nu[:, i], lw=1.3, label=labels[i])

@@ -41,29 +41,40 @@ def bode_figure(nominal: PlantResponse, ensemble: EnsembleResponse | None = None
     """|G(jω)| and ∠G(jω) of θ/u [rad/V] and y/u = (s + μ)θ/u [rad/(s·V)]; dotted lines at the
     nominal ω_i; with `ensemble`, the 5–95 % band and the median of its samples."""
     w = np.asarray(nominal.w)
-    fig = Figure(figsize=(10.0, 6.6), layout="constrained")
-    axes = fig.subplots(2, 2, sharex=True)
+    ens = ensemble is not None
+    # With an ensemble, a third row: the samples' |G| relative to the nominal's [dB]. On the
+    # |G| axes (ten decades) the band is a few % wide, hidden under the nominal's line except
+    # at the resonances; relative to the nominal it fills its own axes.
+    fig = Figure(figsize=(10.0, 8.6 if ens else 6.6), layout="constrained")
+    axes = fig.subplots(3 if ens else 2, 2, sharex=True, height_ratios=(1.2, 1.0, 0.9) if ens else None)
     panels = (("theta_u", "θ/u", "θ/u", "rad/V"), ("y_u", "y/u", "y/u = (s + μ)·θ/u", "rad/(s·V)"))
     for col, (key, name, long_name, unit) in enumerate(panels):
         mag, ph = magnitude_phase(getattr(nominal, key))
         ax_m, ax_p = axes[0, col], axes[1, col]
-        if ensemble is not None:
+        if ens:
             emag, eph = magnitude_phase(getattr(ensemble.response, key))
-            for ax, data in ((ax_m, emag), (ax_p, eph)):
+            ax_r = axes[2, col]
+            rel = 20.0 * np.log10(emag / mag[None, :])
+            for ax, data in ((ax_m, emag), (ax_p, eph), (ax_r, rel)):
                 lo, med, hi = np.percentile(data, [_BAND[0], 50, _BAND[1]], axis=0)
-                ax.fill_between(w, lo, hi, color="C0", alpha=0.25, lw=0)
-                ax.plot(w, med, color="C0", lw=1.0)
-        ax_m.loglog(w, mag, color="k" if ensemble is not None else "C0", lw=1.2, ls="--" if ensemble is not None else "-")
-        ax_p.semilogx(w, ph, color="k" if ensemble is not None else "C0", lw=1.2, ls="--" if ensemble is not None else "-")
-        for ax in (ax_m, ax_p):
+                ax.fill_between(w, lo, hi, color="C0", alpha=0.3, lw=0.6, edgecolor="C0", zorder=2)
+                ax.plot(w, med, color="C0", lw=1.0, zorder=3)
+            ax_r.set_xscale("log")
+            ax_r.axhline(0.0, color="k", lw=0.9, ls="--", zorder=4)
+            ax_r.set_ylabel(f"|{name}| / |{name}|$_\\mathrm{{nominal}}$ [dB]")
+        # The nominal on top, thin (with an ensemble: the band shows at its sides).
+        style = dict(color="k", lw=0.9, ls="--", zorder=4) if ens else dict(color="C0", lw=1.2)
+        ax_m.loglog(w, mag, **style)
+        ax_p.semilogx(w, ph, **style)
+        for ax in axes[:, col]:
             _mode_lines(ax, nominal.omega)
         ax_m.set_ylabel(f"|{name}| [{unit}]")
         ax_p.set_ylabel(f"∠ {name} [deg]")
-        ax_p.set_xlabel("ω [rad/s]")
+        axes[-1, col].set_xlabel("ω [rad/s]")
         ax_p.yaxis.set_major_locator(mpl.ticker.MultipleLocator(90))
         ax_m.set_title(f"({'ab'[col]}) {long_name}")
         _hz_axis(ax_m)
-    handles = [Line2D([], [], color="0.6", lw=0.6, ls=":", label="natural frequencies ω_i (nominal)")]
+    handles = [Line2D([], [], color="0.6", lw=0.6, ls=":", label=r"natural frequencies $\omega_i$ (nominal)")]
     if ensemble is not None:
         n = int(np.asarray(ensemble.index).size)
         handles = [Line2D([], [], color="k", lw=1.2, ls="--", label="nominal"),
@@ -102,11 +113,11 @@ def spr_figure(nominal: PlantResponse, ensemble: EnsembleResponse | None = None,
         ax.loglog(w, np.where(re > 0, re, np.nan), color="C0", lw=1.3)
         ax.loglog(w, np.where(re <= 0, -re, np.nan), color="C3", lw=1.3, ls="--")
         bad = re <= 0
-        handles += [Line2D([], [], color="C0", lw=1.3, label="Re{G_y} > 0"),
-                    Line2D([], [], color="C3", lw=1.3, ls="--", label="−Re{G_y} where Re{G_y} ≤ 0")]
+        handles += [Line2D([], [], color="C0", lw=1.3, label=r"Re{$G_y$} > 0"),
+                    Line2D([], [], color="C3", lw=1.3, ls="--", label=r"−Re{$G_y$} where Re{$G_y$} ≤ 0")]
         verdict = "<" if bool(nominal.spr_ok) else "≥"
         n_bad = int(bad.sum())
-        ax.set_title(f"(a) SPR on the jω axis: Re{{G_y}} ≤ 0 at {n_bad} of {w.size} frequencies; certificate: "
+        ax.set_title(rf"(a) SPR on the jω axis: Re{{$G_y$}} ≤ 0 at {n_bad} of {w.size} frequencies; certificate: "
                      f"μ = {float(nominal.mu):.4g} {verdict} μ* = {float(nominal.mu_star):.4g} "
                      f"({'holds' if bool(nominal.spr_ok) else 'FAILS'})")
     else:
@@ -119,29 +130,34 @@ def spr_figure(nominal: PlantResponse, ensemble: EnsembleResponse | None = None,
             ax.loglog(w, np.where(re[i] <= 0, -re[i], np.nan), color="C3", lw=0.6, alpha=0.6, ls="--")
         bad = (re <= 0).any(axis=0)
         n_fd = int((re <= 0).any(axis=1).sum())
-        handles += [Line2D([], [], color="C0", lw=0.8, label=f"Re{{G_y}} > 0, certificate holds ({int(ok.sum())})"),
-                    Line2D([], [], color="C1", lw=0.8, label=f"Re{{G_y}} > 0, certificate fails ({int((~ok).sum())})"),
-                    Line2D([], [], color="C3", lw=0.8, ls="--", label="−Re{G_y} where Re{G_y} ≤ 0")]
-        ax.set_title(f"(a) SPR on the jω axis over {re.shape[0]} samples: {n_fd} have Re{{G_y}} ≤ 0 somewhere, "
+        handles += [Line2D([], [], color="C0", lw=0.8, label=rf"Re{{$G_y$}} > 0, certificate holds ({int(ok.sum())})"),
+                    Line2D([], [], color="C1", lw=0.8, label=rf"Re{{$G_y$}} > 0, certificate fails ({int((~ok).sum())})"),
+                    Line2D([], [], color="C3", lw=0.8, ls="--", label=r"−Re{$G_y$} where Re{$G_y$} ≤ 0")]
+        ax.set_title(rf"(a) SPR on the jω axis over {re.shape[0]} samples: {n_fd} have Re{{$G_y$}} ≤ 0 somewhere, "
                      f"{int((~ok).sum())} fail the mode-wise certificate")
     _violated_spans(ax, w, bad)
-    handles.append(Patch(color="C3", alpha=0.18, label="shaded: Re{G_y(jω)} ≤ 0 (SPR violated)"))
+    handles.append(Patch(color="C3", alpha=0.18, label=r"shaded: Re{$G_y$(jω)} ≤ 0 (SPR violated)"))
     _mode_lines(ax, nominal.omega)
     ax.set_xlabel("ω [rad/s]")
-    ax.set_ylabel("|Re{G_y(jω)}| [rad/(s·V)]")
+    ax.set_ylabel(r"|Re{$G_y$(jω)}| [rad/(s·V)]")
     _hz_axis(ax)
     if ensemble is None:
         dmp = 2 * np.asarray(nominal.zeta) * np.asarray(nominal.omega)
         k = np.arange(1, dmp.size + 1)
         colors = ["C0" if d > float(nominal.mu) else "C3" for d in dmp]
-        ax2.bar(k, dmp, color=colors, width=0.6)
+        # μ behind the bars and each bar's value above it: mode 1's 2ζ₁ω₁ is often within a
+        # fraction of a percent of μ (μ* = 0.5018 against μ = 0.5 in the paper's case), which a
+        # line drawn over the bar would hide.
+        bars = ax2.bar(k, dmp, color=colors, width=0.6, zorder=2)
+        ax2.bar_label(bars, labels=[f"{d:.4g}" for d in dmp], padding=2, fontsize=7)
         ax2.set_yscale("log")
-        ax2.axhline(float(nominal.mu), color="k", lw=1.0, ls="--")
+        ax2.set_ylim(min(dmp.min(), float(nominal.mu)) / 4.0, dmp.max() * 6.0)
+        ax2.axhline(float(nominal.mu), color="k", lw=1.0, ls="--", zorder=1)
         ax2.set_xticks(k)
         ax2.set_xlabel("mode i")
-        ax2.set_ylabel("2ζ_iω_i [1/s]")
-        ax2.set_title("(b) the certificate: every mode's 2ζ_iω_i must exceed μ (μ* = the smallest)")
-        handles += [Patch(color="C0", label="2ζ_iω_i > μ"), Patch(color="C3", label="2ζ_iω_i ≤ μ"),
+        ax2.set_ylabel(r"$2\zeta_i\omega_i$ [1/s]")
+        ax2.set_title(r"(b) the certificate: every mode's $2\zeta_i\omega_i$ must exceed μ (μ* = the smallest)")
+        handles += [Patch(color="C0", label=r"$2\zeta_i\omega_i$ > μ"), Patch(color="C3", label=r"$2\zeta_i\omega_i$ ≤ μ"),
                     Line2D([], [], color="k", lw=1.0, ls="--", label=f"μ = {float(nominal.mu):.4g} 1/s")]
     else:
         r = ensemble.response
@@ -153,7 +169,7 @@ def spr_figure(nominal: PlantResponse, ensemble: EnsembleResponse | None = None,
         ax2.set_xlabel("μ/μ* of each sample")
         ax2.set_ylabel("samples")
         ax2.set_title("(b) the certificate fails right of μ/μ* = 1; the jω-axis test (red) only further right")
-        handles += [Patch(color="C0", label="Re{G_y} > 0 on the grid"), Patch(color="C3", label="Re{G_y} ≤ 0 somewhere"),
+        handles += [Patch(color="C0", label=r"Re{$G_y$} > 0 on the grid"), Patch(color="C3", label=r"Re{$G_y$} ≤ 0 somewhere"),
                     Line2D([], [], color="k", lw=1.0, ls="--", label="μ = μ* (certificate boundary)")]
     _outside_legend(fig, handles, ncol=4)
     if title:
@@ -192,7 +208,7 @@ def mode_shapes_figure(shapes: ModeShapes, *, n_modes: int = 4, title: str = "")
     ax.set_ylabel("transverse displacement w(x) / max|w| [-]")
     ax.set_title("Mode shapes from the FE eigenvectors (Hermite cubics); thick segments: the slope at the tip")
     handles.append(Line2D([], [], color="0.3", lw=3.0, alpha=0.6,
-                          label="tangent at the tip: the beam's rotation φ_{n+1} (θ = w_{n+1}/L: the fin angle, eq 13)"))
+                          label=r"tangent at the tip: the beam's rotation $\varphi_{n+1}$ (θ = $w_{n+1}/L$: the fin angle, eq 13)"))
     _outside_legend(fig, handles, ncol=2)
     if title:
         fig.suptitle(title)
@@ -212,7 +228,7 @@ def loop_figure(w, L, margins: Margins, *, title: str = "", delay: bool = False,
     ax_m.axhline(1.0, color="k", lw=0.8, ls="--")
     ax_p.semilogx(w, ph, color="C0", lw=1.3)
     ax_p.axhline(-180.0, color="C3", lw=0.8, ls="--")
-    terms = "k·G_y(jω)" + ("·A(jω)" if lag else "") + ("·e^(−jωτ)" if delay else "")
+    terms = r"k·$G_y$(jω)" + ("·A(jω)" if lag else "") + (r"·$e^{-j\omega\tau}$" if delay else "")
     handles = [Line2D([], [], color="C0", lw=1.3, label=f"L(jω) = {terms}" + ("" if lag else ", no amplifier lag")
                       + ("" if delay else ", no measurement delay")),
                Line2D([], [], color="k", lw=0.8, ls="--", label="|L| = 1"),

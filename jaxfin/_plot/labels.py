@@ -37,11 +37,22 @@ def quantity(value: float, unit: str, digits: int = 3) -> str:
     if unit == "%":
         return f"{_num(v, digits)} %"
     if unit in _PREFIXABLE and v != 0.0:
-        k = max(min(math.floor(math.log10(abs(v)) / 3), 4), -4)
-        if unit == "m" and k > 0:  # km is not a fin length
-            k = 0
-        return f"{_num(v / 1000.0**k, digits)} {_PREFIXES[k]}{unit}"
+        scale, prefixed = si_unit(v, unit)
+        return f"{_num(v / scale, digits)} {prefixed}"
     return f"{_num(v, digits)} {unit}"
+
+
+def si_unit(value: float, unit: str) -> tuple[float, str]:
+    """(scale, prefixed unit) for showing numbers of the size of `value` in `unit`:
+    `si_unit(7e10, "Pa") == (1e9, "GPa")`; (1, unit) for a unit without prefixes, for 0 or
+    a non-finite value."""
+    v = float(value)
+    if unit not in _PREFIXABLE or v == 0.0 or not math.isfinite(v):
+        return 1.0, unit
+    k = max(min(math.floor(math.log10(abs(v)) / 3), 4), -4)
+    if unit == "m" and k > 0:  # km is not a fin length
+        k = 0
+    return 1000.0**k, f"{_PREFIXES[k]}{unit}"
 
 
 def param_unit(name: str) -> str:

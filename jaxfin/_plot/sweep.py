@@ -14,18 +14,37 @@ import math
 import matplotlib as mpl
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import MaxNLocator, ScalarFormatter
 
 from .._io import figure_bytes
 from .._metrics import NOT_REACHED_NAN
+from .labels import param_unit, si_unit
 from .style import STYLE
 
 HIST_METRICS = ("settling_time", "peak_voltage", "ise_theta")
 _HIST_LABELS = {"settling_time": "settling time [s]", "peak_voltage": "peak |u| [V]",
-                "ise_theta": "ISE ∫(θ−θ_cmd)² dt [rad²·s]"}
+                "ise_theta": r"ISE ∫(θ − $\theta_\mathrm{cmd}$)² dt [rad²·s]"}
 
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
+
+
+def set_xlabel_with_offset(ax, label: str) -> None:
+    """`ax.set_xlabel(label)`, with the tick labels' common factor and offset (matplotlib's
+    offset text, e.g. "1e−9+1.547e−4" for values that differ in the 9th digit) moved into the
+    label's second line instead of being drawn over it at the axis' end. Call after the data
+    (the ticks follow the view limits)."""
+    fmt = ScalarFormatter(useMathText=True)
+    ax.xaxis.set_major_formatter(fmt)
+    fmt.set_locs(ax.xaxis.get_majorticklocs())
+    if not fmt.get_offset():
+        ax.set_xlabel(label)
+        return
+    ax.xaxis.offsetText.set_visible(False)
+    parts = [rf"$\times 10^{{{fmt.orderOfMagnitude}}}$"] if fmt.orderOfMagnitude else []
+    if fmt.offset:
+        parts.append(f"{'+' if fmt.offset > 0 else '−'} {abs(fmt.offset):.10g}")
+    ax.set_xlabel(f"{label}\nvalue = tick {' '.join(parts)}")
 
 
 def _bands(ax, t, q) -> None:
@@ -65,7 +84,7 @@ def envelope_figure(r, title: str = "") -> Figure:
         _bands(ax, t, None if q is None else q - nom)
         ax.axhline(0.0, color="k", lw=1.4, ls="--")
         sym = what.split()[-1]
-        ax.set_ylabel(f"{sym} − {sym}_nominal [{unit}]")
+        ax.set_ylabel(rf"{sym} − {sym}$_\mathrm{{nominal}}$ [{unit}]")
         ax.set_xlabel("time [s]")
     axes[0, 0].set_title(f"fin angle: {int(sel.sum())} of {r.n_samples} samples finished")
     axes[0, 1].set_title("control input")
@@ -119,10 +138,10 @@ def histograms_figure(r, title: str = "") -> Figure:
         nom = float(r.nominal["metrics"][k])
         if math.isfinite(nom):
             ax.axvline(nom, color="k", ls="--", lw=1.2, label="nominal")
-        ax.set_xlabel(_HIST_LABELS.get(k, k))
         ax.set_ylabel("samples")
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
+        set_xlabel_with_offset(ax, _HIST_LABELS.get(k, k))
         n_nr = int(np.sum(sel & np.isnan(x))) if k in NOT_REACHED_NAN else 0
         if not both.size:  # nothing to draw: say why, in the empty panel
             ax.set_ylim(0.0, 1.0)
@@ -169,13 +188,19 @@ def _spr_panels(r, ax_h, ax_s) -> None:
         ax_s.set_axis_off()
         return
     x = np.asarray(params[name], dtype=float)[keep]
+    try:
+        unit = param_unit(name)
+    except KeyError:  # not a declared parameter (a duck-typed result)
+        unit = "-"
+    scale, unit = si_unit(float(np.max(np.abs(x))) if x.size else 0.0, unit)
+    x = x / scale  # E_b in GPa, not 7e10 Pa under an offset
     stride = max(1, math.ceil(m.size / SCATTER_MAX_POINTS))  # a fixed subsample of a large sweep
     xs, ms, bs = x[::stride], m[::stride], bad[::stride]
     ax_s.scatter(xs[~bs], ms[~bs], s=6, color="C0", alpha=0.6, lw=0, label="SPR ok")
     ax_s.scatter(xs[bs], ms[bs], s=6, color="C3", alpha=0.6, lw=0, label="SPR violated")
     ax_s.axhline(0.0, color="C3", lw=1.0, label="μ* = μ")
     shown = f" (every {stride}th of {m.size} samples)" if stride > 1 else ""
-    ax_s.set_xlabel(("modal damping ratio ζ [-]" if name == "zeta" else name) + shown)
+    set_xlabel_with_offset(ax_s, ("modal damping ratio ζ [-]" if name == "zeta" else f"{name} [{unit}]") + shown)
     ax_s.set_ylabel("SPR margin μ* − μ [1/s]")
     ax_s.legend(loc="lower left", bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0, ncol=3, fontsize=7.5)
 
