@@ -538,3 +538,40 @@ def test_stationarity_measures_of_the_stopping_rule():
     assert moved == pytest.approx(0.05) and improved == pytest.approx((2.0 - 1.5) / 1.5)
     moved, improved = stationarity(zs, bests, 3)
     assert moved == pytest.approx(0.11) and improved == math.inf
+
+
+def test_selection_returns_the_best_iterate_feasible_on_validation():
+    """The returned design (`selection.select`): ranked on the training set (feasible with the
+    back-off by objective, then by violation), the first that holds on the validation set
+    among the first N_CHECKED and the initial design; the initial design when every better
+    one fails validation, so a feasible start never ends infeasible. Replayed by hand."""
+    from jaxfin._codesign.selection import N_CHECKED, ranked, select
+
+    # (violation, signed objective, step, z): step 0 is the initial design.
+    initial = (0.01, 5.0, 0, "z0")  # violates the training back-off, holds on validation
+    cands = [initial, (0.0, 3.0, 1, "z1"), (-0.1, 2.0, 2, "z2"), (0.02, 1.0, 3, "z3"), (0.005, 4.0, 4, "z4")]
+    assert [c[2] for c in ranked(cands)] == [2, 1, 4, 0, 3]
+    holds = {"z0"}
+    seen = []
+
+    def on_validation(c):
+        seen.append(c[2])
+        return c[3] in holds
+
+    chosen, why = select(cands, initial, on_validation, n_steps=4)
+    assert chosen is initial and seen == [2, 1, 4, 0] and N_CHECKED == 3
+    assert why.startswith("the initial design, feasible on the validation set: the iterates ranked above it")
+    assert "step 2's design, step 1's design, the last update's design" in why
+    holds = {"z1", "z0"}
+    seen.clear()
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 1 and seen == [2, 1] and "step 2's design) violates the validation set" in why
+    holds = {"z2"}
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 2 and why == ("step 2's design: the best training-feasible (with the back-off) iterate, "
+                                      "feasible on the validation set")
+    holds = set()  # nothing holds: the best-ranked, said so
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 2 and "none of the designs checked" in why and "the initial design" in why
+    with pytest.raises(ValueError, match="no design to report"):
+        select([], None, on_validation, n_steps=1)
