@@ -575,3 +575,26 @@ def test_selection_returns_the_best_iterate_feasible_on_validation():
     assert chosen[2] == 2 and "none of the designs checked" in why and "the initial design" in why
     with pytest.raises(ValueError, match="no design to report"):
         select([], None, on_validation, n_steps=1)
+
+
+def test_baseline_verdict_names_whose_design_each_number_is():
+    """The issue's contradiction — "validation 0.0029337 (feasible); baseline better (baseline
+    +15.8 % vs the optimizer)" — read as: the baseline's design wins on feasibility although
+    its objective is worse; each case of `compare` in words."""
+    from jaxfin._cli.codesign import baseline_verdict
+
+    cmp = lambda result, rel, fo, fb: {"result": result, "relative_difference": rel, "feasible_optimizer": fo,
+                                       "feasible_baseline": fb}
+    assert baseline_verdict(cmp(*compare(1.0, 2.5e-3, False, 2.9e-3, True), False, True)) == (
+        "the baseline's design is better: it is feasible on the validation set, the returned design is not (the "
+        "baseline's validation objective is 16.0 % worse than the returned design's)")
+    assert baseline_verdict(cmp("optimizer better", 0.2, True, True)) == (
+        "the returned design is better: both are feasible on the validation set, and the baseline's validation "
+        "objective is 20.0 % worse than the returned design's")
+    assert baseline_verdict(cmp("baseline better", -0.05, True, True)).startswith(
+        "the baseline's design is better: both are feasible") and "5.0 % better than the returned" in \
+        baseline_verdict(cmp("baseline better", -0.05, True, True))
+    assert baseline_verdict(cmp("optimizer better", -0.3, True, False)).startswith(
+        "the returned design is better: it is feasible on the validation set, the baseline's is not")
+    assert baseline_verdict(cmp("neither feasible", 0.1, False, False)).startswith("neither the returned design")
+    assert baseline_verdict(cmp("equal", 1e-4, True, True)).startswith("the returned design and the baseline's are equal")

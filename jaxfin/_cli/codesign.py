@@ -89,6 +89,26 @@ def _q(v, unit: str, digits: int = 5) -> str:
     return f"{v:.{digits}g} {unit}".rstrip()
 
 
+def baseline_verdict(cmp: dict) -> str:
+    """The baseline comparison (`jaxfin._codesign.baseline.compare`, the `comparison` entry)
+    in words, naming whose design each number is; `relative_difference` > 0: the baseline's
+    objective is worse."""
+    import math
+
+    rel, result = cmp["relative_difference"], cmp["result"]
+    gap = (f"the baseline's validation objective is {100 * abs(rel):.1f} % {'worse' if rel > 0 else 'better'} than the returned "
+           "design's" if math.isfinite(rel) else "the objectives cannot be compared")
+    if result == "neither feasible":
+        return f"neither the returned design nor the baseline's is feasible on the validation set ({gap})"
+    if result == "equal":
+        return f"the returned design and the baseline's are equal ({gap})"
+    winner, loser = (("the returned design", "the baseline's") if result == "optimizer better" else
+                     ("the baseline's design", "the returned design"))
+    if bool(cmp["feasible_optimizer"]) != bool(cmp["feasible_baseline"]):  # feasibility decided it
+        return f"{winner} is better: it is feasible on the validation set, {loser} is not ({gap})"
+    return f"{winner} is better: both are feasible on the validation set, and {gap}"
+
+
 def report(run) -> str:
     """The summary `jaxfin codesign` prints, from a `jaxfin._codesign.CodesignRun`. Units: SI
     throughout (m, V, V/m, 1/s, the objective's own), next to every number."""
@@ -96,7 +116,10 @@ def report(run) -> str:
 
     o = run.objective
     u = OBJECTIVE_UNITS.get(o["name"], "")
-    lines = [f"objective {o['statistic']} {o['name']} ({o['direction']}): training {_q(o['initial'], u)} -> {_q(o['final'], u)}; "
+    sel = run.selection
+    lines = [f"returned design: {sel['why']}" if sel else "returned design: the optimizer's",
+             "each 'A -> B' below: A the initial design, B the returned design",
+             f"objective {o['statistic']} {o['name']} ({o['direction']}): training {_q(o['initial'], u)} -> {_q(o['final'], u)}; "
              f"validation {_q(o['initial_val'], u)} -> {_q(o['final_val'], u)}"]
     lines += [f"  {k}: {_q(run.initial[k], run.design_vars[k]['unit'])} -> {_q(run.design[k], run.design_vars[k]['unit'])}"
               for k in run.design]
@@ -109,7 +132,8 @@ def report(run) -> str:
     lines.append(f"  SPR over the [uncertain] box: smallest mu* {_q(b['mu_star'], '1/s')} at {at} "
                  f"({'exact' if b['exact'] else 'by a search'}); margin mu* - mu = {_q(b['margin'], '1/s', 4)}")
     f = run.failures["val"]
-    verdict = "feasible on every validation sample" if run.feasible else "NOT feasible on the validation set"
+    verdict = ("the returned design is feasible on every validation sample" if run.feasible else
+               "the returned design is NOT feasible on the validation set")
     limiting = "; ".join(f"{n} ({run.limiting_reasons.get(n, 'active')})" for n in run.limiting) or "none"
     lines.append(f"{verdict}; limiting: {limiting}; failed samples {f['n_failed']}/{f['n']}, uncertifiable {f['n_uncertifiable']}")
     lines.append(f"stopped: {run.stop_reason}")
@@ -132,9 +156,9 @@ def report(run) -> str:
         cmp = b["comparison"]
         design = ", ".join(f"{k.split('.')[-1]} {_q(v, run.design_vars[k]['unit'], 4)}" for k, v in b["design"].items())
         lines.append(f"baseline (random search, {b['budget']['baseline']} solves = the optimizer's budget, "
-                     f"{b['budget']['designs']} designs): {design}; validation {_q(b['objective_val'], u)} "
-                     f"({'feasible' if b['feasible'] else 'NOT feasible'}); {cmp['result']} "
-                     f"(baseline {cmp['relative_difference']:+.1%} vs the optimizer)")
+                     f"{b['budget']['designs']} designs): {design}; the baseline's design on the validation set: "
+                     f"objective {_q(b['objective_val'], u)}, {'feasible' if b['feasible'] else 'NOT feasible'}")
+        lines.append("  " + baseline_verdict(cmp))
     return "\n".join(lines)
 
 

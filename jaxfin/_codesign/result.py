@@ -40,8 +40,9 @@ class CodesignRun:
     **Fields:**
     - `config` (every `CodesignConfig` field), `design_vars` ({key: {low, high, scale, unit}}),
       `ensemble` (where `[uncertain]` came from), `uncertain` (its description).
-    - `initial`, `design`: {key: value} at the start and the returned design (the best
-      training-feasible iterate, else the least violating one).
+    - `initial`, `design`: {key: value} at the start and the returned design: the best
+      iterate on the training set that holds on the validation set, the initial design
+      included (`selection.select`); `selection` {step, what, why}: which one and why.
     - `objective`: {name, statistic, direction, initial, final} on the training set, with
       `initial_val`, `final_val` on the validation set.
     - `constraints`: {name: {value, limit, unit, sense, satisfied}} of the returned design on
@@ -105,6 +106,7 @@ class CodesignRun:
     scenario: Any = None
     certificate: dict | None = None
     baseline: dict | None = None
+    selection: dict | None = None
 
     def to_dict(self) -> dict:
         """The contents of `codesign.json` (no trajectories)."""
@@ -133,4 +135,5 @@ class CodesignRun:
             "timing": self.timing,
             "certificate": self.certificate,
             "baseline": self.baseline,
+            "selection": self.selection,
         }
