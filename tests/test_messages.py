@@ -13,12 +13,12 @@ import pytest
 
 import jaxfin
 from jaxfin._cli import build_parser, main
-from jaxfin._cli._common import load_study, with_solver
+from jaxfin._cli._common import load_cli_study, with_solver
 from jaxfin._cli.tune import timing_line
 from jaxfin._cli.worst_case import search_report
 from jaxfin._params import BY_TOML, UNCERTAIN
 from jaxfin._metrics import METRIC_UNITS
-from jaxfin._sensitivity import METRIC_NAMES
+from jaxfin._study.inputs import METRIC_NAMES
 from jaxfin._sweep import DEFAULT_UNCERTAIN
 from jaxfin._tune.result import TuneTiming
 from jaxfin._worst_case import WorstCaseResult
@@ -99,7 +99,7 @@ def test_every_command_runs_without_config(command):
 
 
 def test_the_default_study_is_the_sweeps_default_ensemble():
-    sc, spec = load_study(None)
+    sc, spec = load_cli_study(None)
     assert set(spec.names) == set(DEFAULT_UNCERTAIN)
     assert float(sc.controller.mu) == 0.5 and float(sc.options.T) == 10.0
 

@@ -1,7 +1,7 @@
 """`Codesigner`: the compiled step (forward-mode derivatives of every sample, the augmented
 Lagrangian, a projected optax update) and the forward ensemble evaluation (package doc).
 
-The two programs are module-level `eqx.filter_jit` functions of a static `Spec` and array
+The two programs are module-level `eqx.filter_jit` functions of a static `DesignSpec` and array
 arguments (design, bounds, limits, multipliers, ensemble), so every `Codesigner` with the
 same structure (design keys and scales, objective, constraint names, optimizer, ensemble
 size, mesh, horizon) shares one compilation of each: a new box, new limits, a new start or
@@ -9,7 +9,6 @@ a new ensemble never recompile."""
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -18,28 +17,25 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import _spr_box
+from .._study import spr_box as _spr_box
 from .._distributions import apply_parameters, parse_uncertain
-from .._spr_box import BoxMuStar, search_mu_star
+from .._study.spr_box import BoxMuStar, search_mu_star
 from .._scenario import Scenario, SimulationOptions
-from .._tune.config import DEFAULT_UNCERTAIN, VAL_OFFSET
-from .._tune.ensemble import stack_scenarios, valid_samples
-from .config import CodesignConfig, DesignVar
+from .._study.scenarios import DEFAULT_TUNING_UNCERTAIN, VAL_OFFSET, stack_scenarios, valid_samples
+from .._study.optim import make_optimizer, value_and_jacfwd
+from .._study.param_box import Box, BoxedParameter, apply_values, box_of, from_unit_box
+from .config import CodesignConfig
 from .problem import (
-    Box,
     Constraint,
     Limits,
-    Spec,
+    DesignSpec,
     Terms,
-    apply_design,
     augmented_lagrangian,
-    box_of,
     box_points_mu_star,
     constraints_of,
     limits_of,
     sample_quantities,
     spec_of,
-    to_design,
     with_box_points,
 )
 
@@ -48,16 +44,6 @@ N_BOX_POINTS = 2  # box points of the SPR constraint in the step (the last two s
 # Traces of the step and of the forward evaluation (a Python side effect runs only while
 # tracing): a test asserts that nothing recompiles between steps or between runs.
 TRACES = {"step": 0, "forward": 0, "candidates": 0}
-
-
-def value_and_jacfwd(f, z):
-    """(f(z), ∂f/∂z as (d, n_q), aux) for a vector f with aux, in forward mode: one `jax.jvp`
-    per design variable, batched with `vmap` (the primal is shared), as the tuner does."""
-
-    def jvp(v):
-        return jax.jvp(f, (z,), (v,), has_aux=True)
-
-    return jax.vmap(jvp, out_axes=(None, 0, None))(jnp.eye(z.shape[0], dtype=z.dtype))
 
 
 class Evaluation(NamedTuple):
@@ -70,7 +56,7 @@ class Evaluation(NamedTuple):
     u: jax.Array  # (n, n_traj) [V]
 
 
-class StepInfo(NamedTuple):
+class DesignStepInfo(NamedTuple):
     terms: Terms  # at the design before the update
     grad: jax.Array  # (d,) ∂L/∂z
     Q: jax.Array  # (n, n_q) per-sample quantities (failed samples: 0)
@@ -81,7 +67,7 @@ class StepInfo(NamedTuple):
 
 
 @eqx.filter_jit
-def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec, optimizer):
+def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limits, spec: DesignSpec, optimizer):
     TRACES["step"] += 1
 
     def one(sc):
@@ -101,12 +87,12 @@ def _step(z, opt_state, lam, rho, f0, batch, spr: Scenario, box: Box, lim: Limit
     grad = jnp.einsum("nq,nqd->d", dL_dQ, dQ)  # chain rule through the ensemble statistics
     updates, opt_state = optimizer.update(grad, opt_state, z)
     z_new = jnp.clip(optax.apply_updates(z, updates), 0.0, 1.0)  # projection onto the box
-    info = StepInfo(terms=terms, grad=grad, Q=Q, dQ=dQ, ok=ok, n_failed=jnp.sum(~ok), n_uncertifiable=jnp.sum(~cert))
+    info = DesignStepInfo(terms=terms, grad=grad, Q=Q, dQ=dQ, ok=ok, n_failed=jnp.sum(~ok), n_uncertifiable=jnp.sum(~cert))
     return z_new, opt_state, info
 
 
 @eqx.filter_jit
-def _forward(z, batch, spr: Scenario, box: Box, spec: Spec) -> Evaluation:
+def _forward(z, batch, spr: Scenario, box: Box, spec: DesignSpec) -> Evaluation:
     TRACES["forward"] += 1
     Q, (ok, cert, theta, u) = eqx.filter_vmap(lambda sc: sample_quantities(z, sc, spec, box))(batch)
     Q = with_box_points(Q, box_points_mu_star(z, spr, spec, box))
@@ -123,7 +109,7 @@ class CandidateTerms(NamedTuple):
 
 
 @eqx.filter_jit
-def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: Spec) -> CandidateTerms:
+def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: DesignSpec) -> CandidateTerms:
     """The objective and constraints of m designs Z (m, d) over one ensemble: one forward solve
     per (design, sample), every pair in one batched program (vmap over designs of vmap over
     samples)."""
@@ -137,13 +123,6 @@ def _forward_candidates(Z, batch, spr: Scenario, box: Box, lim: Limits, spec: Sp
         return CandidateTerms(objective=t.objective, values=t.values, g=t.g, n_failed=jnp.sum(~ok))
 
     return jax.vmap(one)(Z)
-
-
-@functools.lru_cache(maxsize=None)
-def make_optimizer(name: str) -> optax.GradientTransformation:
-    """The optax optimizer `name` with its learning rate in the state
-    (`inject_hyperparams`): one object per name, so the compiled step is shared."""
-    return optax.inject_hyperparams(getattr(optax, name))(learning_rate=1.0)
 
 
 def init_optimizer(name: str, learning_rate: float, z):
@@ -160,7 +139,7 @@ class Codesigner:
     and for an `[uncertain]` key that `[design]` also names.
     """
 
-    def __init__(self, base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None = None):
+    def __init__(self, base: Scenario, dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, uncertain: dict | None = None):
         if not base.options.solver.supports_observers:
             raise ValueError("simulation.solver = 'kvaerno5' has no online metrics: jaxfin codesign needs the "
                              "'rosenbrock' solver (peak |u| over the dense output, forward-mode derivatives)")
@@ -171,7 +150,7 @@ class Codesigner:
         self.base = eqx.tree_at(lambda s: s.options, base, opts)
         design_names = {v.name for v in dvars}
         if uncertain is None:
-            table = {k: v for k, v in DEFAULT_UNCERTAIN.items() if k not in design_names}
+            table = {k: v for k, v in DEFAULT_TUNING_UNCERTAIN.items() if k not in design_names}
             self.sample_source = "default [uncertain] of jaxfin._tune (without the designed keys)"
         else:
             clash = sorted(design_names & set(uncertain))
@@ -184,7 +163,7 @@ class Codesigner:
         self.constraints: tuple[Constraint, ...] = ()
         self.spec = spec_of(dvars, cfg)
         # The SPR constraint's box points (`update_box_points`): until the first search, the
-        # nominal point with ζ at its lowest (`jaxfin._spr_box`).
+        # nominal point with ζ at its lowest (`jaxfin._study.spr_box`).
         lo, _ = _spr_box.spr_box(self.spec_table)
         nominal = np.where(np.isin(np.asarray(self.spec_table.names), _spr_box.MONOTONE_LOW), lo,
                            np.asarray(self.spec_table.nominal, dtype=float))
@@ -192,10 +171,10 @@ class Codesigner:
         self._spr = None
 
     def update_box_points(self, z, *, starts: int = _spr_box.STARTS, steps: int = _spr_box.STEPS) -> BoxMuStar:
-        """Search the box for the smallest μ* at the design z (`jaxfin._spr_box`, its last
+        """Search the box for the smallest μ* at the design z (`jaxfin._study.spr_box`, its last
         points as extra starts) and put the answer first among the SPR constraint's box
         points (the oldest drops out). Changes no compiled structure."""
-        s = apply_design(self.base, to_design(jnp.asarray(z, dtype=jnp.float64), self.spec, self.box), self.spec)
+        s = apply_values(self.base, from_unit_box(jnp.asarray(z, dtype=jnp.float64), self.spec, self.box), self.spec)
         r = search_mu_star(s, self.spec_table, starts=starts, steps=steps, seed=self.cfg.seed, extra_points=self.box_points)
         x = np.asarray([r.params[n] for n in self.spec_table.names])
         self.box_points = np.concatenate([x[None, :], self.box_points[:-1]])

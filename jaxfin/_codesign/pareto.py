@@ -26,7 +26,7 @@ and the large end of a lower one (`omega1_min` [rad/s], `spr_margin_min` [1/s]).
 
 **One compilation.** The limits, the SPR scale, the start and the multipliers are array
 arguments of the compiled step (`optimizer`); the swept constraint is on at every point,
-so every point has the same constraint names and the same `Spec`: the step and the forward
+so every point has the same constraint names and the same `DesignSpec`: the step and the forward
 evaluation compile once for the study (each point's `step_traces` is 0 after the first).
 """
 
@@ -49,12 +49,11 @@ from .._validate import check_field_unit, check_table, did_you_mean
 from .config import (
     DEFAULT_CODESIGN,
     DEFAULT_DESIGN,
-    OBJECTIVE_UNITS,
     CodesignConfig,
-    DesignVar,
     codesign_config_from_dict,
-    parse_design,
 )
+from .._plot.labels import OBJECTIVE_UNITS
+from .._study.param_box import BoxedParameter, parse_param_box
 from .optimizer import TRACES, Codesigner
 from .problem import Constraint, constraints_of, normalized
 from .result import CodesignRun
@@ -144,7 +143,7 @@ def pareto_config_from_dict(table: dict) -> ParetoConfig:
         raise ValueError(f"[pareto] needs limit, low, high and n; missing: {', '.join(missing)} "
                          f"(e.g. limit = \"field_max\", low = 0.5e6, high = 4e6, n = 8)")
     cfg = ParetoConfig(**data)
-    if cfg.limit == "field_max":  # issue 28 item 4: V/m, not kV/mm
+    if cfg.limit == "field_max":  # V/m, not kV/mm
         check_field_unit("pareto field_max low", cfg.low)
     return cfg
 
@@ -311,13 +310,13 @@ def best_start(pool: list[Candidate], cons: tuple[Constraint, ...], backoff: flo
     return min(ok, key=lambda c: sign * c.objective) if ok else None
 
 
-def _warm(dvars: tuple[DesignVar, ...], design: dict[str, float]) -> tuple[DesignVar, ...]:
+def _warm(dvars: tuple[BoxedParameter, ...], design: dict[str, float]) -> tuple[BoxedParameter, ...]:
     """The design variables started at `design` (clipped onto each box: the returned
     design is inside it up to the rounding of z ↔ x)."""
     return tuple(dataclasses.replace(v, init=min(max(float(design[v.key]), v.low), v.high)) for v in dvars)
 
 
-def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig, uncertain: dict | None,
+def run_pareto(base: Scenario, dvars: tuple[BoxedParameter, ...], cfg: CodesignConfig, uncertain: dict | None,
                pcfg: ParetoConfig, *, progress: bool | str | None = None, log: Callable[[str], None] | None = None,
                on_point: Callable[[ParetoRun, CodesignRun], None] | None = None) -> ParetoRun:
     """Re-solve the co-design at each limit of `pcfg` (tightest first, warm-started: module
@@ -361,7 +360,7 @@ def run_pareto(base: Scenario, dvars: tuple[DesignVar, ...], cfg: CodesignConfig
     try:
         for k, (value, cfg_k) in enumerate(zip(values, cfgs)):
             t0 = time.perf_counter()
-            # The point's "compiling …" (first point only) and "stopped: …" lines (issue 28 items 2, 10).
+            # The point's "compiling …" (first point only) and "stopped: …" lines.
             point_log = lambda m: say(m if m.startswith("compiling") else f"pareto point_{k}: {m}") \
                 if m.startswith(("compiling", "stopped")) else None
             run = run_codesign(Codesigner(base, dv, cfg_k, uncertain), progress=False, mu_star_ref=spr_scale, log=point_log)
@@ -402,6 +401,6 @@ def pareto(scenario: Scenario | str | os.PathLike | None = None, design: dict | 
         raise ValueError("pareto = None: give the [pareto] table, e.g. {'limit': 'field_max', 'low': 0.5e6, 'high': 4e6, 'n': 8}")
     pcfg = pareto if isinstance(pareto, ParetoConfig) else pareto_config_from_dict(pareto)
     sc = scenario
-    dvars = parse_design(DEFAULT_DESIGN if design is None else design, sc)
+    dvars = parse_param_box(DEFAULT_DESIGN if design is None else design, sc)
     cfg = codesign_config_from_dict(DEFAULT_CODESIGN if codesign is None else codesign)
     return run_pareto(sc, dvars, cfg, uncertain, pcfg, progress=progress, log=log, on_point=on_point)
