@@ -599,3 +599,29 @@ def test_baseline_verdict_names_whose_design_each_number_is():
         "the returned design is better: it is feasible on the validation set, the baseline's is not")
     assert baseline_verdict(cmp("neither feasible", 0.1, False, False)).startswith("neither the returned design")
     assert baseline_verdict(cmp("equal", 1e-4, True, True)).startswith("the returned design and the baseline's are equal")
+
+
+@pytest.mark.xdist_group("ensemble")  # the compiled programs of examples/codesign_field.toml (the same structure)
+def test_a_feasible_start_never_ends_infeasible():
+    """examples/codesign_2kv.toml at 10 steps (the issue's run): the paper's design holds on
+    the validation set but not with the training back-off; no iterate is training-feasible,
+    and the least violating one drives the field past 2 MV/m on validation. The returned
+    design is feasible on every validation sample (the initial design, as no better iterate
+    holds there), the certificate agrees, and the report says which design each number is."""
+    path = EXAMPLE.parent / "codesign_2kv.toml"
+    sc, extras = read_scenario_tables(path, extra_tables=("design", "codesign", "uncertain"))
+    cfg = codesign_config_from_dict(dict(extras["codesign"], steps=10, baseline=False))
+    run = run_codesign(Codesigner(sc, parse_param_box(extras["design"], sc), cfg, extras["uncertain"]), progress=False)
+    assert all(c["satisfied"] for c in run.constraints_initial.values())  # the start holds on validation
+    assert run.feasible and all(c["satisfied"] for c in run.constraints.values())
+    assert all(c["satisfied"] for c in run.certificate["design"]["constraints"].values())
+    # The rule had work to do: no iterate was training-feasible, so the training ranking's
+    # first (the least violating iterate) was checked and failed validation.
+    assert all(h["max_violation"] > 0 for h in run.history)
+    assert run.selection["step"] == 0 and run.selection["what"] == "the initial design"
+    assert "violates the validation set" in run.selection["why"]
+    assert run.design == run.initial
+    text = codesign_report(run)
+    assert text.splitlines()[0] == f"returned design: {run.selection['why']}"
+    assert "A the initial design, B the returned design" in text
+    assert "the returned design is feasible on every validation sample" in text

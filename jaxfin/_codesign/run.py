@@ -13,7 +13,7 @@ import numpy as np
 
 from .._study import spr_box as _spr_box
 from .._io import read_scenario_tables
-from .._progress import Progress
+from .._progress import Progress, compile_stats, compile_summary, persistent_cache_dir
 from .._scenario import Scenario
 from .._study.scenarios import stack_scenarios
 from .baseline import random_search
@@ -31,6 +31,7 @@ from .optimizer import TRACES, Codesigner
 from .problem import Q_NAMES, objective_value
 from .report import report as _report
 from .result import CodesignRun, CodesignTrajectories
+from .selection import describe as describe_selection, select as select_design
 
 CODESIGN_TABLES = ("design", "codesign", "uncertain", "pareto")  # the tables of a co-design file besides the scenario's
 ACTIVE_TOL = 0.02  # a constraint within 2 % (normalized) of its training boundary is reported as limiting
@@ -81,9 +82,11 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     chunk = cfg.n_samples
     z0 = designer.z0()
     structure = (designer.spec.without_constraints(), chunk, float(designer.base.options.T), designer.base.beam.n_elements)
-    if structure not in _COMPILED:  # say so once, before the silent minute
+    first_compile = structure not in _COMPILED
+    stats0 = compile_stats()
+    if first_compile:  # say so once, before the silent minute; after the first step, how long it took
         _COMPILED.add(structure)
-        log("compiling the co-design step and evaluation (first run of this structure) …")
+        log("compiling the co-design step and evaluation …")
     designer.update_box_points(z0)
     ev0 = designer.evaluate(z0, train, chunk)
     ok0 = np.asarray(ev0.ok)
@@ -121,6 +124,8 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         dt = time.perf_counter() - t0
         if k == 0:
             t_compile = dt
+            if first_compile:
+                log(compile_summary("the co-design step and evaluation", compile_stats() - stats0, persistent_cache_dir()))
         else:
             times.append(dt)
         g = np.asarray(info.terms.g)
@@ -192,11 +197,16 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
     if fz["n_failed"] == 0:
         vz = max([0.0] + [max(c["normalized"] + cfg.backoff, 0.0) for c in cz.values()])
         candidates.append((vz, sign * Fz, n_steps, z))
-    if not candidates:
-        raise ValueError("every iterate had a failed training sample: no design to report (see the history)")
-    feasible_c = [c for c in candidates if c[0] <= 0.0]
-    best = min(feasible_c, key=lambda c: c[1]) if feasible_c else min(candidates, key=lambda c: (c[0], c[1]))
+    # The returned design: the best training-ranked iterate that holds on the validation set,
+    # the initial design included (`selection`): a feasible start never ends infeasible.
+    def feasible_on_validation(c) -> bool:
+        designer.update_box_points(c[3], starts=2 * _spr_box.STARTS, steps=2 * _spr_box.STEPS)
+        return _report(designer.evaluate(c[3], val, chunk), designer)[2]
+
+    initial = next((c for c in candidates if c[2] == 0), None)
+    best, why_selected = select_design(candidates, initial, feasible_on_validation, n_steps=n_steps)
     z_best = best[3]
+    log(f"returned design: {why_selected}")
 
     # SPR over the box at the initial and the returned design (a finer search; both answers
     # stay among the box points of every evaluation below: any point of the box counts).
@@ -285,6 +295,7 @@ def run_codesign(designer: Codesigner, *, progress: bool | None = None, log=None
         scenario=apply_values(designer.base, jnp.asarray(x1), designer.spec),
         certificate=certificate,
         baseline=baseline,
+        selection={**describe_selection(best, n_steps), "why": why_selected},
     )
 
 
