@@ -389,11 +389,11 @@ def _check_figure(fig):
     for a in axes[3:]:
         lines = {ln.get_label(): ln for ln in a.get_lines()}
         init = next(ln for k, ln in lines.items() if k.startswith("initial design"))
-        opt = next(ln for k, ln in lines.items() if k.startswith("optimized design"))
+        opt = next(ln for k, ln in lines.items() if k.startswith("returned design"))
         assert init.get_linestyle() == "--" and init.get_zorder() > opt.get_zorder()
     labels = [t.get_text() for t in axes[5].get_legend().get_texts()]
     assert any(t.startswith("initial design: static hold of the command") and t.endswith("V/m") for t in labels), labels
-    assert any(t.startswith("optimized design: static hold of the command") and t.endswith("V/m") for t in labels), labels
+    assert any(t.startswith("returned design: static hold of the command") and t.endswith("V/m") for t in labels), labels
 
 
 def _box_example_and_design_file(tmp_path, capsys, monkeypatch):

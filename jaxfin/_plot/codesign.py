@@ -1,5 +1,5 @@
 """The co-design figure of `jaxfin codesign`: the objective, the constraints and the design
-per iteration, and the nominal response (θ, u, field) of the initial and optimized designs."""
+per iteration, and the nominal response (θ, u, field) of the initial and the returned design."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def codesign_figure(run) -> Figure:
     normalized constraints g_j = ±(value − limit)/scale per step (dimensionless, ≤ 0: holds),
     (c) design trajectory in box coordinates, (d) nominal fin angle, (e) nominal voltage, (f)
     nominal field |u|/h_p [MV/m], the field that holds the command at rest (dotted) and the
-    limit. The initial design is dashed and drawn over the optimized one (never hidden);
+    limit. The initial design is dashed and drawn over the returned one (never hidden);
     every legend names the design and the unit, below its panel. Units as in the text
     output (SI, with a prefix)."""
     h = run.history
@@ -34,14 +34,14 @@ def codesign_figure(run) -> Figure:
     tr = run.trajectories
     obj = run.objective
     unit = OBJECTIVE_UNITS.get(obj["name"], "")
-    initial = dict(color="0.3", lw=1.3, ls="--", zorder=3)  # over the optimized line
+    initial = dict(color="0.3", lw=1.3, ls="--", zorder=3)  # over the returned design's line
     final = dict(lw=1.8, zorder=2)
     with mpl.rc_context(STYLE), warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)
         fig = Figure(figsize=(12.0, 8.4), constrained_layout=True)
         ax = fig.subplots(2, 3).ravel()
         ax[0].plot(steps, [e["objective"] for e in h], "o-", ms=3, color="C0", label="training, per step")
-        ax[0].axhline(obj["final_val"], color="C2", ls="-", lw=1.2, label=f"validation, optimized design {quantity(obj['final_val'], unit, 4)}")
+        ax[0].axhline(obj["final_val"], color="C2", ls="-", lw=1.2, label=f"validation, returned design {quantity(obj['final_val'], unit, 4)}")
         ax[0].axhline(obj["initial_val"], color="0.3", ls="--", lw=1.2, label=f"validation, initial design {quantity(obj['initial_val'], unit, 4)}")
         ax[0].set_title(f"(a) objective: {obj['statistic']} {obj['name']} ({obj['direction']})")
         ax[0].set_xlabel("step")
@@ -69,21 +69,21 @@ def codesign_figure(run) -> Figure:
         for a in ax[:3]:
             a.xaxis.set_major_locator(MaxNLocator(integer=True))
         t = np.asarray(tr.t)
-        ax[3].plot(t, np.rad2deg(tr.theta_final), color="C0", **final, label="optimized design")
+        ax[3].plot(t, np.rad2deg(tr.theta_final), color="C0", **final, label="returned design")
         ax[3].plot(t, np.rad2deg(tr.theta_initial), **initial, label="initial design")
         ax[3].axhline(np.rad2deg(tr.theta_cmd), color="0.4", lw=0.8, ls=":", label=f"command {quantity(np.rad2deg(tr.theta_cmd), 'deg')}")
         ax[3].set_title("(d) nominal fin angle")
         ax[3].set_ylabel("θ [deg]")
-        ax[4].plot(t, tr.u_final, color="C3", **final, label="optimized design")
+        ax[4].plot(t, tr.u_final, color="C3", **final, label="returned design")
         ax[4].plot(t, tr.u_initial, **initial, label="initial design")
         ax[4].set_title("(e) nominal voltage")
         ax[4].set_ylabel("u [V]")
         mvm = 1e-6  # V/m → MV/m
         ax[5].plot(t, np.abs(tr.u_final) / tr.h_p_final * mvm, color="C3", **final,
-                   label=f"optimized design (h_p = {quantity(tr.h_p_final, 'm')})")
+                   label=f"returned design (h_p = {quantity(tr.h_p_final, 'm')})")
         ax[5].plot(t, np.abs(tr.u_initial) / tr.h_p_initial * mvm, **initial,
                    label=f"initial design (h_p = {quantity(tr.h_p_initial, 'm')})")
-        for which, u_s, hp, color in (("optimized", tr.u_static_final, tr.h_p_final, "C3"),
+        for which, u_s, hp, color in (("returned", tr.u_static_final, tr.h_p_final, "C3"),
                                       ("initial", tr.u_static_initial, tr.h_p_initial, "0.3")):
             ax[5].axhline(abs(u_s) / hp * mvm, color=color, lw=0.9, ls=":",
                           label=f"{which} design: static hold of the command {quantity(abs(u_s) / hp, 'V/m')}")
