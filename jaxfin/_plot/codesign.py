@@ -41,6 +41,11 @@ def codesign_figure(run) -> Figure:
         fig = Figure(figsize=(12.0, 8.4), constrained_layout=True)
         ax = fig.subplots(2, 3).ravel()
         ax[0].plot(steps, [e["objective"] for e in h], "o-", ms=3, color="C0", label="training, per step")
+        sel = getattr(run, "selection", None)
+        if sel and sel["step"] < len(h):  # the returned design is one of the plotted iterates
+            k = sel["step"]
+            ax[0].plot([k], [h[k]["objective"]], marker="*", ms=13, ls="none", color="C2", zorder=4,
+                       label=f"returned design: {sel['what']} (training)")
         ax[0].axhline(obj["final_val"], color="C2", ls="-", lw=1.2, label=f"validation, returned design {quantity(obj['final_val'], unit, 4)}")
         ax[0].axhline(obj["initial_val"], color="0.3", ls="--", lw=1.2, label=f"validation, initial design {quantity(obj['initial_val'], unit, 4)}")
         ax[0].set_title(f"(a) objective: {obj['statistic']} {obj['name']} ({obj['direction']})")
