@@ -569,7 +569,7 @@ def test_selection_returns_the_best_iterate_feasible_on_validation():
     assert chosen[2] == 1 and seen == [2, 1] and "step 2's design) violates the validation set" in why
     holds = {"z2"}
     chosen, why = select(cands, initial, on_validation, n_steps=5)
-    assert chosen[2] == 2 and why == ("step 2's design: the best training-feasible (with the back-off) iterate, "
+    assert chosen[2] == 2 and why == ("step 2's design: the best training-feasible iterate (with the back-off), "
                                       "feasible on the validation set")
     holds = set()  # nothing holds: the best-ranked, said so
     chosen, why = select(cands, initial, on_validation, n_steps=5)

@@ -49,19 +49,22 @@ def select(candidates: list[tuple], initial: tuple | None, feasible_on_validatio
     failed = []
     for c in checked:
         if feasible_on_validation(c):
-            first = "the best" if c is order[0] else "the best validated"
-            kind = "training-feasible (with the back-off)" if c[0] <= 0.0 else "least violating on the training set"
             if not failed:
-                return c, f"{_what(c, n_steps)}: {first} {kind} iterate, feasible on the validation set"
+                return c, f"{_what(c, n_steps)}: {_rank(c)}, feasible on the validation set"
             above = ", ".join(_what(f, n_steps) for f in failed)
             return c, (f"{_what(c, n_steps)}, feasible on the validation set: the iterate{'s' * (len(failed) > 1)} ranked "
                        f"above it on the training set ({above}) violate{'s' * (len(failed) == 1)} the validation set")
         failed.append(c)
     names = ", ".join(_what(f, n_steps) for f in failed)
-    best = order[0]
-    kind = "training-feasible (with the back-off)" if best[0] <= 0.0 else "least violating on the training set"
-    return best, (f"{_what(best, n_steps)}: the best {kind} iterate; none of the designs checked ({names}) is "
-                  "feasible on the validation set")
+    return order[0], (f"{_what(order[0], n_steps)}: {_rank(order[0])}; none of the designs checked ({names}) is "
+                      "feasible on the validation set")
+
+
+def _rank(c: tuple) -> str:
+    """What the best-ranked candidate is on the training set."""
+    if c[0] <= 0.0:
+        return "the best training-feasible iterate (with the back-off)"
+    return "the least violating iterate on the training set (none is feasible there with the back-off)"
 
 
 def describe(c: tuple, n_steps: int) -> dict[str, Any]:
