@@ -625,3 +625,6 @@ def test_a_feasible_start_never_ends_infeasible():
     assert text.splitlines()[0] == f"returned design: {run.selection['why']}"
     assert "A the initial design, B the returned design" in text
     assert "the returned design is feasible on every validation sample" in text
+    # codesign.png marks the returned iterate on the objective's panel.
+    (star,) = [ln for ln in codesign_figure(run).axes[0].get_lines() if ln.get_label().startswith("returned design:")]
+    np.testing.assert_array_equal(star.get_xydata(), [[0.0, run.history[0]["objective"]]])
