@@ -389,11 +389,11 @@ def _check_figure(fig):
     for a in axes[3:]:
         lines = {ln.get_label(): ln for ln in a.get_lines()}
         init = next(ln for k, ln in lines.items() if k.startswith("initial design"))
-        opt = next(ln for k, ln in lines.items() if k.startswith("optimized design"))
+        opt = next(ln for k, ln in lines.items() if k.startswith("returned design"))
         assert init.get_linestyle() == "--" and init.get_zorder() > opt.get_zorder()
     labels = [t.get_text() for t in axes[5].get_legend().get_texts()]
     assert any(t.startswith("initial design: static hold of the command") and t.endswith("V/m") for t in labels), labels
-    assert any(t.startswith("optimized design: static hold of the command") and t.endswith("V/m") for t in labels), labels
+    assert any(t.startswith("returned design: static hold of the command") and t.endswith("V/m") for t in labels), labels
 
 
 def _box_example_and_design_file(tmp_path, capsys, monkeypatch):
@@ -539,3 +539,92 @@ def test_stationarity_measures_of_the_stopping_rule():
     assert moved == pytest.approx(0.05) and improved == pytest.approx((2.0 - 1.5) / 1.5)
     moved, improved = stationarity(zs, bests, 3)
     assert moved == pytest.approx(0.11) and improved == math.inf
+
+
+def test_selection_returns_the_best_iterate_feasible_on_validation():
+    """The returned design (`selection.select`): ranked on the training set (feasible with the
+    back-off by objective, then by violation), the first that holds on the validation set
+    among the first N_CHECKED and the initial design; the initial design when every better
+    one fails validation, so a feasible start never ends infeasible. Replayed by hand."""
+    from jaxfin._codesign.selection import N_CHECKED, ranked, select
+
+    # (violation, signed objective, step, z): step 0 is the initial design.
+    initial = (0.01, 5.0, 0, "z0")  # violates the training back-off, holds on validation
+    cands = [initial, (0.0, 3.0, 1, "z1"), (-0.1, 2.0, 2, "z2"), (0.02, 1.0, 3, "z3"), (0.005, 4.0, 4, "z4")]
+    assert [c[2] for c in ranked(cands)] == [2, 1, 4, 0, 3]
+    holds = {"z0"}
+    seen = []
+
+    def on_validation(c):
+        seen.append(c[2])
+        return c[3] in holds
+
+    chosen, why = select(cands, initial, on_validation, n_steps=4)
+    assert chosen is initial and seen == [2, 1, 4, 0] and N_CHECKED == 3
+    assert why.startswith("the initial design, feasible on the validation set: the iterates ranked above it")
+    assert "step 2's design, step 1's design, the last update's design" in why
+    holds = {"z1", "z0"}
+    seen.clear()
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 1 and seen == [2, 1] and "step 2's design) violates the validation set" in why
+    holds = {"z2"}
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 2 and why == ("step 2's design: the best training-feasible iterate (with the back-off), "
+                                      "feasible on the validation set")
+    holds = set()  # nothing holds: the best-ranked, said so
+    chosen, why = select(cands, initial, on_validation, n_steps=5)
+    assert chosen[2] == 2 and "none of the designs checked" in why and "the initial design" in why
+    with pytest.raises(ValueError, match="no design to report"):
+        select([], None, on_validation, n_steps=1)
+
+
+def test_baseline_verdict_names_whose_design_each_number_is():
+    """The issue's contradiction — "validation 0.0029337 (feasible); baseline better (baseline
+    +15.8 % vs the optimizer)" — read as: the baseline's design wins on feasibility although
+    its objective is worse; each case of `compare` in words."""
+    from jaxfin._cli.codesign import baseline_verdict
+
+    cmp = lambda result, rel, fo, fb: {"result": result, "relative_difference": rel, "feasible_optimizer": fo,
+                                       "feasible_baseline": fb}
+    assert baseline_verdict(cmp(*compare(1.0, 2.5e-3, False, 2.9e-3, True), False, True)) == (
+        "the baseline's design is better: it is feasible on the validation set, the returned design is not (the "
+        "baseline's validation objective is 16.0 % worse than the returned design's)")
+    assert baseline_verdict(cmp("optimizer better", 0.2, True, True)) == (
+        "the returned design is better: both are feasible on the validation set, and the baseline's validation "
+        "objective is 20.0 % worse than the returned design's")
+    assert baseline_verdict(cmp("baseline better", -0.05, True, True)).startswith(
+        "the baseline's design is better: both are feasible") and "5.0 % better than the returned" in \
+        baseline_verdict(cmp("baseline better", -0.05, True, True))
+    assert baseline_verdict(cmp("optimizer better", -0.3, True, False)).startswith(
+        "the returned design is better: it is feasible on the validation set, the baseline's is not")
+    assert baseline_verdict(cmp("neither feasible", 0.1, False, False)).startswith("neither the returned design")
+    assert baseline_verdict(cmp("equal", 1e-4, True, True)).startswith("the returned design and the baseline's are equal")
+
+
+@pytest.mark.xdist_group("ensemble")  # the compiled programs of examples/codesign_field.toml (the same structure)
+def test_a_feasible_start_never_ends_infeasible():
+    """examples/codesign_2kv.toml at 10 steps (the issue's run): the paper's design holds on
+    the validation set but not with the training back-off; no iterate is training-feasible,
+    and the least violating one drives the field past 2 MV/m on validation. The returned
+    design is feasible on every validation sample (the initial design, as no better iterate
+    holds there), the certificate agrees, and the report says which design each number is."""
+    path = EXAMPLE.parent / "codesign_2kv.toml"
+    sc, extras = read_scenario_tables(path, extra_tables=("design", "codesign", "uncertain"))
+    cfg = codesign_config_from_dict(dict(extras["codesign"], steps=10, baseline=False))
+    run = run_codesign(Codesigner(sc, parse_param_box(extras["design"], sc), cfg, extras["uncertain"]), progress=False)
+    assert all(c["satisfied"] for c in run.constraints_initial.values())  # the start holds on validation
+    assert run.feasible and all(c["satisfied"] for c in run.constraints.values())
+    assert all(c["satisfied"] for c in run.certificate["design"]["constraints"].values())
+    # The rule had work to do: no iterate was training-feasible, so the training ranking's
+    # first (the least violating iterate) was checked and failed validation.
+    assert all(h["max_violation"] > 0 for h in run.history)
+    assert run.selection["step"] == 0 and run.selection["what"] == "the initial design"
+    assert "violates the validation set" in run.selection["why"]
+    assert run.design == run.initial
+    text = codesign_report(run)
+    assert text.splitlines()[0] == f"returned design: {run.selection['why']}"
+    assert "A the initial design, B the returned design" in text
+    assert "the returned design is feasible on every validation sample" in text
+    # codesign.png marks the returned iterate on the objective's panel.
+    (star,) = [ln for ln in codesign_figure(run).axes[0].get_lines() if ln.get_label().startswith("returned design:")]
+    np.testing.assert_array_equal(star.get_xydata(), [[0.0, run.history[0]["objective"]]])

@@ -241,6 +241,19 @@ def test_T_redraws_the_noise_for_the_new_horizon():
     assert float(m1.noise_theta) == 1e-4 and m1.seed == 3 and m1.delay_states == m0.delay_states
 
 
+def test_T_keeps_the_delay_pade_order():
+    """`--T` rebuilds the measurement model for the new horizon: the delay's Padé order (chosen
+    from the file's plant, or given) and its states stay as they were."""
+    from jaxfin._cli._common import with_horizon
+    from jaxfin._io import scenario_from_dict
+
+    sc, _ = scenario_from_dict({"measurement": {"delay": 2e-5, "pade_order": 3}, "simulation": {"T": 1.0}})
+    short = with_horizon(sc, 0.5)
+    m0, m1 = sc.controller.measurement, short.controller.measurement
+    assert (m0.pade_order, m1.pade_order, m1.horizon) == (3, 3, 0.5)
+    assert m1.delay_states and float(m1.delay) == 2e-5
+
+
 def test_readme_and_examples_write_under_jaxfin_out():
     """Every output folder the README, a docs page or an example suggests is under jaxfin-out/
     (ignored by git), so following them leaves no untracked files (a cluster's /shared/... aside)."""
@@ -262,8 +275,8 @@ def test_modal_refuses_a_horizon_it_would_not_use(capsys):
 
 
 def test_compile_notice_says_once_when_a_block_is_slow():
-    """Issue 28 item 10: a block still running after `after_s` (a first run that compiles)
-    says so once on the stream; a quick block (a cached program) and a repeat say nothing."""
+    """A block still running after `after_s` (a run that compiles) says so once on the
+    stream; a quick block (a cached program) and a repeat say nothing."""
     import io
     import time
 
@@ -272,7 +285,7 @@ def test_compile_notice_says_once_when_a_block_is_slow():
     buf = io.StringIO()
     with compile_notice("a test program", after_s=0.05, stream=buf):
         time.sleep(0.3)
-    assert buf.getvalue() == "jaxfin: compiling a test program (first run) …\n"
+    assert buf.getvalue().startswith("jaxfin: compiling a test program ")  # then how long it took
     with compile_notice("a test program", after_s=0.05, stream=buf):
         time.sleep(0.3)
     assert buf.getvalue().count("compiling") == 1
@@ -281,3 +294,127 @@ def test_compile_notice_says_once_when_a_block_is_slow():
         pass
     time.sleep(0.6)
     assert quick.getvalue() == ""
+
+
+def test_scenario_replace_changes_static_options_with_validation():
+    """`Scenario.replace` changes the static options (`eqx.tree_at` cannot: they are not
+    leaves) and gives what building the scenario with them gives; a bad value is refused
+    naming the option, an unknown name lists the valid ones."""
+    import dataclasses
+
+    import equinox as eqx
+
+    from jaxfin._measurement import Measurement
+    from jaxfin._scenario import Scenario, SimulationOptions
+    from jaxfin._solver import DiffraxSolver
+
+    sc = Scenario.paper()
+    with pytest.raises(TypeError, match="not a leaf"):  # the reason for the method
+        eqx.tree_at(lambda s: s.options.T, sc, 2.0)
+    short = sc.replace(T=2, n_save=401, rtol=1e-7)
+    assert short.options == SimulationOptions(T=2.0, n_save=401, rtol=1e-7)
+    assert isinstance(short.options.T, float) and isinstance(short.options.n_save, int)
+    assert sc.options.T == 10.0  # the original is unchanged
+    assert isinstance(sc.replace(solver=DiffraxSolver()).options.solver, DiffraxSolver)
+    for kw, msg in [({"T": -1.0}, "options.T = -1 is invalid"), ({"n_save": 1}, "options.n_save = 1 is invalid"),
+                    ({"n_save": 2.5}, "options.n_save = 2.5 is invalid"), ({"T": "2"}, "options.T = '2' is invalid"),
+                    ({"solver": "kvaerno5"}, "options.solver = 'kvaerno5' is invalid"),
+                    ({"horizon": 2.0}, "the static options are T, n_save, rtol, atol, max_steps, solver")]:
+        with pytest.raises((ValueError, TypeError), match=re.escape(msg)):
+            sc.replace(**kw)
+    # A measurement's noise is drawn for the horizon: replace(T=) gives the model built at that horizon.
+    m = Measurement(noise_theta=1e-4, noise_theta_dot=2e-3, delay=2e-5, seed=7, horizon=10.0)
+    noisy = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, measurement=m))
+    got = noisy.replace(T=1.5).controller.measurement
+    want = Measurement(noise_theta=1e-4, noise_theta_dot=2e-3, delay=2e-5, seed=7, horizon=1.5)
+    assert got.horizon == 1.5 and got.delay_states == want.delay_states
+    np.testing.assert_array_equal(np.asarray(got.unit_noise), np.asarray(want.unit_noise))
+
+
+class _FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_progress_rate_and_eta_with_a_fake_clock():
+    """One rate: the units after the first update (which holds the compilation) over the wall
+    time since it, the time between updates (host work) included; the ETA is what is left
+    over that rate. Hand arithmetic on a fake clock."""
+    import io
+
+    from jaxfin._progress import Progress
+
+    clock, log = _FakeClock(), io.StringIO()
+    bar = Progress(100, label="sweep", unit="samples", stream=log, enabled="log", clock=clock, log_fraction=1.0)
+    clock.t = 10.0
+    bar.update(10)  # compilation and the first 10
+    assert math.isnan(bar.rate) and bar.eta == math.inf and not bar.measured
+    clock.t = 12.0
+    bar.update(10)
+    assert bar.rate == pytest.approx(10 / 2) and bar.eta == pytest.approx(80 / 5)
+    assert log.getvalue() == ("sweep: 5 samples/s after the first 10 samples (compilation left out); estimated 0:00:16 "
+                              "for the remaining 80 samples\n")
+    clock.t = 14.0  # host work, no update: it costs rate
+    assert bar.rate == pytest.approx(10 / 4) and bar.eta == pytest.approx(80 / 2.5)
+    clock.t = 16.0
+    bar.update(20)
+    assert bar.rate == pytest.approx(30 / 6) and bar.eta == pytest.approx(60 / 5)
+    bar.skip(10)  # found done (a resumed chunk): not in the rate, not in what is left
+    assert bar.rate == pytest.approx(30 / 6) and bar.eta == pytest.approx(50 / 5)
+    assert bar.line() == "sweep: 50/100 samples (50 %), 5 samples/s, ETA 0:00:10, elapsed 0:00:16"
+    clock.t = 26.0
+    bar.update(50)
+    assert bar.eta == 0.0 and bar.rate == pytest.approx(80 / 16)
+    bar.close()
+    assert log.getvalue().splitlines()[-1] == "sweep: 100/100 samples (100 %), 5 samples/s, ETA 0:00:00, elapsed 0:00:26"
+    # The bar shows the same rate (tqdm's own, compilation included, is not shown).
+    clock, buf = _FakeClock(), io.StringIO()
+    with Progress(10, unit="samples", stream=buf, enabled=True, clock=clock) as bar:
+        clock.t = 5.0
+        bar.update(2)
+        clock.t = 6.0
+        bar.update(4)
+    assert "4 samples/s, ETA 0:00:01" in buf.getvalue()
+
+
+def test_sweep_estimate_counts_the_chunk_writing():
+    """The sweep's announced rate is the bar's: it starts after the first chunk (the
+    compilation and the nominal's extra, padded microbatch) and holds a chunk's microbatch
+    and its writing: 4 samples in 1 s of solving + 1 s of writing = 2 samples/s; 4 left = 2 s."""
+    import io
+
+    import numpy as np
+
+    from jaxfin._progress import Progress
+    from jaxfin._sweep.api import _Estimate
+
+    clock, out = _FakeClock(), io.StringIO()
+
+    class Engine:
+        calls = 0
+
+        def run(self, piece):
+            clock.t += (10.0 if self.calls == 0 else 0.0) + -(-piece.size // 4)  # compile, then 1 s per microbatch of 4
+            self.calls += 1
+            return {"x": piece.astype(float)}
+
+    bar = Progress(12, label="sweep", unit="samples", stream=out, enabled="log", announce=False, clock=clock,
+                   log_fraction=1.0)
+    est, engine = _Estimate(bar, 12, 0, 4, 1, None), Engine()
+    chunk = np.arange(-1, 4)  # the nominal (−1) and samples 0..3: two microbatches
+    np.testing.assert_array_equal(est.run(engine, chunk)["x"], chunk)
+    assert est.t_compile == 11.0 and clock.t == 12.0
+    clock.t += 2.0  # writing the first chunk
+    bar.update(4)
+    est.chunk_done(None, 5)
+    assert out.getvalue() == ""  # no rate yet: the first chunk held the compilation
+    chunk = np.arange(4, 8)
+    np.testing.assert_array_equal(est.run(engine, chunk)["x"], chunk)
+    clock.t += 1.0  # writing
+    bar.update(4)
+    est.chunk_done(None, 4)
+    assert out.getvalue() == ("sweep: 2 samples/s after the first 4 samples (compilation left out); estimated 0:00:02 "
+                              "for the remaining 4 samples (1 device)\n")
