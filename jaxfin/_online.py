@@ -12,10 +12,21 @@ Per accepted step [t₀, t₁] (`MetricsObserver.update`), with s ∈ [0, 1] the
   polynomials of degree 7, so ∫(θ − θ_cmd)² is exact for a constant command);
 - peaks (|u|, overshoot, |η_i|) are maxima over the nodes;
 - the settling time is the last exit from the band |θ − θ_cmd,f| ≤ 0.02|θ_cmd,f|, the
-  rise-time crossings the first times θ reaches 10 % / 90 % of θ_cmd,f, each located inside
-  its step by bisection of the cubic θ(s) between the bracketing nodes;
+  rise-time crossings the first times θ reaches 10 % / 90 % of θ_cmd,f: each is *detected*
+  per step (a sign change between node values) and the bracketing step's cubic θ(s) is kept
+  (`_Bracket`: t₀, h, the two nodes, θ's four dense-output coefficients); it is *located*
+  once, after the loop (`MetricsObserver.metrics`), by bisection of that cubic;
+- the peak |u| likewise: per step the node maximum (a running max) and a cheap estimate of
+  the step's peak (the vertex of the parabola through the best node and its neighbours, no
+  evaluation); the two steps with the largest estimates are kept whole and refined once,
+  after the loop (`_peak_between_nodes`: each vertex evaluated exactly on the dense state);
 - θ(6 s) is read from the step that contains t = 6 s (NaN when T < 6 s: not reached); the coarse θ, u grid from the steps
-  that contain its times (θ exactly, u by the quartic through the 5 node values).
+  that contain its times (θ exactly, u by the quartic through the 5 node values), the next
+  grid index carried per lane (the grid is monotone: no search).
+
+So each step does fixed O(1) work, with no loop inside it. Steps without RODAS4's dense-output
+form (`DiffraxSolver`'s `DenseStep`) keep nothing: their crossings and peaks are located in
+the step itself.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree as _ravel
 from jaxtyping import Array, Float, Int
 
 from ._closed_loop import ClosedLoop, Solution, make_solution
@@ -35,7 +47,7 @@ from ._metrics import Metrics
 from ._scenario import Scenario
 from ._solver import AbstractObserver
 from ._solver.base import Outcome
-from ._solver.loop import UNROLL, SaveGrid
+from ._solver.loop import UNROLL, SaveGrid, ScalarStep, Step
 from ._solver.rodas4 import _msum
 from ._solver.rosenbrock import points_per_step
 
@@ -44,6 +56,8 @@ _R = math.sqrt(3.0 / 7.0)
 _NODES = (0.0, 0.5 * (1.0 - _R), 0.5, 0.5 * (1.0 + _R), 1.0)
 _WEIGHTS = (1.0 / 20.0, 49.0 / 180.0, 16.0 / 45.0, 49.0 / 180.0, 1.0 / 20.0)
 _BISECTIONS = 16  # bracket / 2¹⁶ (≤ 4e-6 s for a 0.25-s step), then a secant step
+# The integrals (Metrics fields) and their integrands at a node, in the order of `_Running.integrals`.
+_INTEGRALS = ("ise_theta", "iae_theta", "ise_ref", "ise_y", "iae_y", "ise_u", "time_saturated")
 BAND = 0.02  # settling band, fraction of |θ_cmd|
 T_THETA_6S = 6.0  # [s] the paper's "converges in less than 6 s"
 
@@ -75,27 +89,98 @@ def _node(cl: ClosedLoop, frac_scale, t, y) -> _Node:
     )
 
 
-class MetricsState(eqx.Module):
-    """The running metrics (see the module docs), plus the coarse-grid buffers."""
+class _Bracket(eqx.Module):
+    """A step's cubic θ(s) and the node interval [lo, hi] in which a crossing was detected:
+    located after the loop (`located`)."""
+
+    t0: Array  # [s]
+    h: Array  # [s]
+    lo: Array  # node fraction s
+    hi: Array
+    theta: ScalarStep  # θ's dense output over the step [rad]
+
+    @staticmethod
+    def empty(dtype):
+        z = jnp.zeros((), dtype=dtype)
+        return _Bracket(t0=z, h=z, lo=z, hi=z + 1.0, theta=ScalarStep(z, z, z, z))
+
+    def located(self, g):
+        """t of the root of g(θ) in [lo, hi] (g(θ(lo)) > 0 ≥ g(θ(hi)))."""
+        return self.t0 + _bisect(lambda s: g(self.theta(s)), self.lo, self.hi) * self.h
+
+
+class _PeakCandidate(eqx.Module):
+    """A step kept whole for the final |u| refinement: the estimate it was ranked by [V], the
+    step, and u at its five nodes [V]."""
+
+    est: Array
+    step: Step
+    u_nodes: Array  # (5,)
+
+
+def _integrands(nd: _Node):
+    """The `_INTEGRALS`' integrands at one node, (7,)."""
+    return jnp.stack([nd.e**2, jnp.abs(nd.e), nd.e_ref**2, nd.y_tilde**2, jnp.abs(nd.y_tilde), nd.u**2, nd.sat])
+
+
+class _Running(eqx.Module):
+    """The running metrics (see the module docs)."""
 
     first: _Node  # the integrands at the current step's start
-    ise_theta: Array
-    iae_theta: Array
-    ise_ref: Array
-    ise_y: Array
-    iae_y: Array
-    ise_u: Array
-    time_saturated: Array
+    integrals: Array  # (7,) the `_INTEGRALS` so far
     peak_voltage: Array
     frac_max: Array
     peak_modal: Array
     outside_end: Array  # θ outside the band at the current time
-    t_exit: Array  # last exit from the band so far [s]
-    t_rise10: Array  # NaN until reached [s]
+    t_exit: Array  # last exit from the band so far [s], when not `exit_pending`
+    exit_pending: Array  # the last exit is inside `exit_at` (located after the loop)
+    exit_at: _Bracket
+    t_rise10: Array  # NaN until reached [s] (or pending)
+    rise10_pending: Array
+    rise10_at: _Bracket
     t_rise90: Array
+    rise90_pending: Array
+    rise90_at: _Bracket
+    peak_best: _PeakCandidate  # the step with the largest peak estimate so far
+    peak_second: _PeakCandidate  # the runner-up
     theta_6s: Array
+    k_next: Array  # the next coarse-grid index to write (int32)
+
+    @staticmethod
+    def zeros(n_modal: int, n_state: int, dtype) -> "_Running":
+        """A `_Running` of zeros: the layout of `MetricsState.packed`."""
+        z = jnp.zeros((), dtype)
+        no = jnp.zeros((), bool)
+        zy = jnp.zeros((n_state,), dtype)
+        node = _Node(e=z, e_ref=z, y_tilde=z, u=z, sat=z, frac=z, eta_abs=jnp.zeros((n_modal,), dtype))
+        br = _Bracket.empty(dtype)
+        cand = _PeakCandidate(est=z, step=Step(t0=z, t1=z, y0=zy, y1=zy, k2=zy, k3=zy, at_break=no),
+                              u_nodes=jnp.zeros((len(_NODES),), dtype))
+        return _Running(first=node, integrals=jnp.zeros((len(_INTEGRALS),), dtype), peak_voltage=z, frac_max=z, peak_modal=node.eta_abs, outside_end=no, t_exit=z, exit_pending=no,
+                        exit_at=br, t_rise10=z, rise10_pending=no, rise10_at=br, t_rise90=z, rise90_pending=no,
+                        rise90_at=br, peak_best=cand, peak_second=cand, theta_6s=z, k_next=jnp.zeros((), jnp.int32))
+
+
+class MetricsState(eqx.Module):
+    """The observer's state: the running metrics packed into ONE vector (`running` unpacks
+    them), and the coarse-grid buffers. Packed, a step's masked update (`jnp.where(accept,
+    new, old)`) is one select instead of one per metric: each leaf of a loop's carry is a
+    kernel of its own in the compiled step."""
+
+    packed: Array  # `_Running`, raveled (float64; booleans and the index as 0/1 and integers)
     theta_c: Array  # buffer (n_traj,)
     u_c: Array  # buffer (n_traj,)
+    n_modal: int = eqx.field(static=True)
+    n_state: int = eqx.field(static=True)
+
+    @property
+    def running(self) -> _Running:
+        return _ravel(_Running.zeros(self.n_modal, self.n_state, self.packed.dtype))[1](self.packed)
+
+    @staticmethod
+    def of(running: _Running, theta_c, u_c) -> "MetricsState":
+        return MetricsState(packed=_ravel(running)[0], theta_c=theta_c, u_c=u_c, n_modal=running.first.eta_abs.shape[0],
+                            n_state=running.peak_best.step.y0.shape[0])
 
 
 def _gap(lo):
@@ -127,13 +212,15 @@ class MetricsObserver(AbstractObserver):
     """Accumulates `Metrics` and the coarse θ, u grid over the accepted steps.
 
     **Fields:** `cmd_final` θ_cmd,f [rad] (the final command, that settling, rise and
-    overshoot refer to), `t_end` T [s], `ts` (n_traj,) the coarse grid [s], `per_step` the
-    most coarse points one step can cover (static).
+    overshoot refer to), `t_end` T [s], `ts` (n_traj,) the coarse grid [s], `closed_loop` the
+    closed loop being integrated (the final peak refinement evaluates its controller),
+    `per_step` the most coarse points one step can cover (static).
     """
 
     cmd_final: Float[Array, ""]
     t_end: Float[Array, ""]
     ts: Float[Array, " n_traj"]
+    closed_loop: ClosedLoop
     per_step: int = eqx.field(static=True)
 
     @property
@@ -148,32 +235,45 @@ class MetricsObserver(AbstractObserver):
         nd = _node(cl, self._frac_scale, t0, y0)
         z = jnp.zeros((), dtype=y0.dtype)
         nan = jnp.full((), jnp.nan, dtype=y0.dtype)
+        no = jnp.zeros((), dtype=bool)
         theta0 = _msum(cl.split(y0)[0] * cl.plant.c0)
-        return MetricsState(
+        zy = jnp.zeros_like(y0)
+        empty_step = Step(t0=z, t1=z, y0=zy, y1=zy, k2=zy, k3=zy, at_break=no)
+        cand = _PeakCandidate(est=jnp.full((), -jnp.inf, dtype=y0.dtype), step=empty_step,
+                              u_nodes=jnp.zeros(len(_NODES), dtype=y0.dtype))
+        br = _Bracket.empty(y0.dtype)
+        running = _Running(
             first=nd,
-            ise_theta=z,
-            iae_theta=z,
-            ise_ref=z,
-            ise_y=z,
-            iae_y=z,
-            ise_u=z,
-            time_saturated=z,
+            integrals=jnp.zeros((len(_INTEGRALS),), dtype=y0.dtype),
             peak_voltage=jnp.abs(nd.u),
             frac_max=nd.frac,
             peak_modal=nd.eta_abs,
             outside_end=self._err_band(theta0) > 0,
-            t_exit=t0,
+            t_exit=t0 + z,
+            exit_pending=no,
+            exit_at=br,
             t_rise10=jnp.where(nd.frac >= 0.1, t0, nan),
+            rise10_pending=no,
+            rise10_at=br,
             t_rise90=jnp.where(nd.frac >= 0.9, t0, nan),
+            rise90_pending=no,
+            rise90_at=br,
+            peak_best=cand,
+            peak_second=cand,
             theta_6s=jnp.where(t0 >= T_THETA_6S, theta0, nan),  # NaN until t = 6 s is reached
-            theta_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(theta0),
-            u_c=jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(nd.u),
+            k_next=jnp.ones((), dtype=jnp.int32),  # index 0 (t0) is written here
         )
+        return MetricsState.of(running, jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(theta0),
+                               jnp.full(self.ts.shape, jnp.nan, dtype=y0.dtype).at[0].set(nd.u))
 
     def buffers(self, state):
         return (state.theta_c, state.u_c)
 
-    def update(self, cl, st: MetricsState, step, accept):
+    def update(self, cl, state: MetricsState, step, accept):
+        # Steps with RODAS4's dense-output form are kept for the after-the-loop location;
+        # others (a diffrax interpolant) are located in the step.
+        keep = isinstance(step, Step)
+        st = state.running
         h = step.t1 - step.t0
         # The three interior nodes in one batched evaluation (one copy of the controller in
         # the compiled step instead of three).
@@ -189,109 +289,172 @@ class MetricsObserver(AbstractObserver):
         quad = lambda fn: h * sum(w * fn(nd) for w, nd in zip(_WEIGHTS, nodes))
         peak = lambda fn: jnp.max(jnp.stack([fn(nd) for nd in nodes]), axis=0)
         theta = step.linear(jnp.concatenate([cl.plant.c0, jnp.zeros(step.y0.shape[0] - cl.plant.c0.shape[0])]))
+        s_n = jnp.asarray(_NODES, dtype=step.y0.dtype)
 
-        # Settling: the last exit from the band (MetricsState.t_exit), located in this step
-        # between the last node outside and the next one.
-        g_band = lambda s: self._err_band(theta(s))
+        # Settling: the last exit from the band, between the last node outside and the next one.
         out = [st.outside_end] + [self._err_band(theta(s)) > 0 for s in _NODES[1:]]
         lo, exits = _NODES[0], out[0]
         for a in range(1, 4):
             lo = jnp.where(out[a], _NODES[a], lo)
             exits = exits | out[a]
-        t_exit = jnp.where(exits, step.t0 + _bisect(g_band, lo, lo + _gap(lo)) * h, st.t_exit)
+        hi = lo + _gap(lo)
+        if keep:
+            exit_at = _select(exits, _Bracket(t0=step.t0, h=h, lo=jnp.asarray(lo, h.dtype), hi=hi, theta=theta), st.exit_at)
+            exit_pending = (st.exit_pending | exits) & ~out[4]
+            t_exit = st.t_exit
+        else:
+            exit_at, exit_pending = st.exit_at, st.exit_pending
+            t_exit = jnp.where(exits, step.t0 + _bisect(lambda s: self._err_band(theta(s)), lo, hi) * h, st.t_exit)
         t_exit = jnp.where(out[4], step.t1, t_exit)
 
         # Rise: first crossings of 10 % and 90 % of the final command, between the first
         # node at or above the level and the node before it.
-        def crossing(t_prev, level):
+        def crossing(t_prev, pending, bracket, level):
             lo, hit = _NODES[3], jnp.zeros((), dtype=bool)
             for b in range(4, 0, -1):
                 at_b = (nodes[b].frac >= level) & (nodes[b - 1].frac < level)
                 lo = jnp.where(at_b, _NODES[b - 1], lo)
                 hit = hit | at_b
+            first = hit & jnp.isnan(t_prev) & ~pending
+            hi = lo + _gap(lo)
+            if keep:
+                new = _Bracket(t0=step.t0, h=h, lo=jnp.asarray(lo, h.dtype), hi=hi, theta=theta)
+                return t_prev, pending | first, _select(first, new, bracket)
             g = lambda s: level - self._frac_scale * theta(s)  # > 0 below the level
-            t_new = jnp.where(hit, step.t0 + _bisect(g, lo, lo + _gap(lo)) * h, t_prev)
-            return jnp.where(jnp.isnan(t_prev), t_new, t_prev)
+            return jnp.where(first, step.t0 + _bisect(g, lo, hi) * h, t_prev), pending, bracket
+
+        t_rise10, rise10_pending, rise10_at = crossing(st.t_rise10, st.rise10_pending, st.rise10_at, 0.1)
+        t_rise90, rise90_pending, rise90_at = crossing(st.t_rise90, st.rise90_pending, st.rise90_at, 0.9)
 
         # θ(6 s), when this step contains it.
         s6 = jnp.clip((T_THETA_6S - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
         has6 = (step.t0 < T_THETA_6S) & (T_THETA_6S <= step.t1)
         theta_6s = jnp.where(has6, theta(s6), st.theta_6s)
 
-        new = MetricsState(
+        # Peak |u|: the nodes' running max; the step kept whole if its estimate ranks in the top two.
+        u_nodes = jnp.stack([nd.u for nd in nodes])
+        node_peak = jnp.max(jnp.abs(u_nodes))
+        best, second = st.peak_best, st.peak_second
+        if keep:
+            est = _peak_estimate(jnp.abs(u_nodes), s_n)
+            cand = _PeakCandidate(est=est, step=step, u_nodes=u_nodes)
+            b1 = est > best.est
+            b2 = ~b1 & (est > second.est)
+            second = _select(b1, best, _select(b2, cand, second))
+            best = _select(b1, cand, best)
+            peak_now = node_peak
+        else:
+            peak_now = jnp.maximum(node_peak, _peak_between_nodes(cl, step, [n.u for n in nodes]))
+
+        new = _Running(
             first=start_next,
-            ise_theta=st.ise_theta + quad(lambda n: n.e**2),
-            iae_theta=st.iae_theta + quad(lambda n: jnp.abs(n.e)),
-            ise_ref=st.ise_ref + quad(lambda n: n.e_ref**2),
-            ise_y=st.ise_y + quad(lambda n: n.y_tilde**2),
-            iae_y=st.iae_y + quad(lambda n: jnp.abs(n.y_tilde)),
-            ise_u=st.ise_u + quad(lambda n: n.u**2),
-            time_saturated=st.time_saturated + quad(lambda n: n.sat),
-            peak_voltage=jnp.maximum(st.peak_voltage, jnp.maximum(peak(lambda n: jnp.abs(n.u)),
-                                                                   _peak_between_nodes(cl, step, [n.u for n in nodes]))),
+            integrals=st.integrals + quad(_integrands),
+            peak_voltage=jnp.maximum(st.peak_voltage, peak_now),
             frac_max=jnp.maximum(st.frac_max, peak(lambda n: n.frac)),
             peak_modal=jnp.maximum(st.peak_modal, peak(lambda n: n.eta_abs)),
             outside_end=out[4],
             t_exit=t_exit,
-            t_rise10=crossing(st.t_rise10, 0.1),
-            t_rise90=crossing(st.t_rise90, 0.9),
+            exit_pending=exit_pending,
+            exit_at=exit_at,
+            t_rise10=t_rise10,
+            rise10_pending=rise10_pending,
+            rise10_at=rise10_at,
+            t_rise90=t_rise90,
+            rise90_pending=rise90_pending,
+            rise90_at=rise90_at,
+            peak_best=best,
+            peak_second=second,
             theta_6s=theta_6s,
-            theta_c=st.theta_c,
-            u_c=st.u_c,
+            k_next=st.k_next,
         )
-        new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, st)
 
-        # The coarse grid: θ exactly (cubic), u by the quartic through the node values.
+        # The coarse grid: θ exactly (cubic), u by the quartic through the node values, from
+        # the carried index on (the points in (t0, t1]; a step covers at most per_step).
         n = self.ts.shape[0]
-        k0 = jnp.searchsorted(self.ts, step.t0, side="right")
-        def write(j, bufs):
-            theta_c, u_c = bufs
-            k = k0 + j
+        def write(j, carry):
+            theta_c, u_c, count = carry
+            k = st.k_next + j
             kc = jnp.minimum(k, n - 1)
             inside = (k < n) & (self.ts[kc] <= step.t1) & accept
             s = jnp.clip((self.ts[kc] - step.t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
             u_s = sum(_lagrange(i, s) * nd.u for i, nd in enumerate(nodes))
-            return eqxi.buffer_at_set(theta_c, kc, theta(s), pred=inside), eqxi.buffer_at_set(u_c, kc, u_s, pred=inside)
+            return (eqxi.buffer_at_set(theta_c, kc, theta(s), pred=inside),
+                    eqxi.buffer_at_set(u_c, kc, u_s, pred=inside), count + inside.astype(jnp.int32))
 
-        bufs = (st.theta_c, st.u_c)
+        carry = (state.theta_c, state.u_c, jnp.zeros((), jnp.int32))
         if self.per_step <= UNROLL:  # a few points per step: unrolled; more: one loop (a smaller program)
             for j in range(self.per_step):
-                bufs = write(j, bufs)
+                carry = write(j, carry)
         else:
-            bufs = jax.lax.fori_loop(0, self.per_step, write, bufs)
-        return eqx.tree_at(lambda m: (m.theta_c, m.u_c), new, bufs)
+            carry = jax.lax.fori_loop(0, self.per_step, write, carry)
+        theta_c, u_c, count = carry
+        new = eqx.tree_at(lambda m: m.k_next, new, new.k_next + count)
+        packed = MetricsState.of(new, theta_c, u_c).packed
+        return MetricsState(packed=jnp.where(accept, packed, state.packed), theta_c=theta_c, u_c=u_c,
+                            n_modal=state.n_modal, n_state=state.n_state)
 
-    def metrics(self, st: MetricsState, theta_final, done) -> Metrics:
-        """The `Metrics` at the end of the run; a failed solve (`done` False) has none: NaN
-        everywhere, `settled` False (the result code says why)."""
+    def metrics(self, state: MetricsState, theta_final, done) -> Metrics:
+        """The `Metrics` at the end of the run, the kept crossings and peak candidates located
+        here; a failed solve (`done` False) has none: NaN everywhere, `settled` False (the
+        result code says why)."""
+        st = state.running
         settled = ~st.outside_end
+        t_exit = jnp.where(st.exit_pending, st.exit_at.located(self._err_band), st.t_exit)
+        rise = lambda t, pending, at, level: jnp.where(
+            pending, at.located(lambda th: level - self._frac_scale * th), t)
+        t_rise10 = rise(st.t_rise10, st.rise10_pending, st.rise10_at, 0.1)
+        t_rise90 = rise(st.t_rise90, st.rise90_pending, st.rise90_at, 0.9)
+        # The kept steps' times carry no tangent (the loop's times are never differentiated, and
+        # nextafter has no JVP): their packed tangents are zero, stop_gradient says so.
+        sg_times = lambda stp: eqx.tree_at(lambda q: (q.t0, q.t1), stp, (jax.lax.stop_gradient(stp.t0),
+                                                                           jax.lax.stop_gradient(stp.t1)))
+        refined = lambda c: jnp.where(c.est > -jnp.inf,
+                                      _peak_between_nodes(self.closed_loop, sg_times(c.step), list(c.u_nodes)), 0.0)
+        peak_voltage = jnp.maximum(st.peak_voltage, jnp.maximum(refined(st.peak_best), refined(st.peak_second)))
         m = Metrics(
-            settling_time=jnp.where(settled, st.t_exit, jnp.nan),
+            settling_time=jnp.where(settled, t_exit, jnp.nan),
             settled=settled,
-            rise_time=st.t_rise90 - st.t_rise10,
+            rise_time=t_rise90 - t_rise10,
             overshoot=jnp.maximum(st.frac_max - 1.0, 0.0) * 100.0,
             theta_6s_deg=jnp.rad2deg(st.theta_6s),
             theta_final_deg=jnp.rad2deg(theta_final),
-            peak_voltage=st.peak_voltage,
+            peak_voltage=peak_voltage,
             final_voltage=st.first.u,
-            ise_theta=st.ise_theta,
-            iae_theta=st.iae_theta,
-            ise_ref=st.ise_ref,
-            ise_y=st.ise_y,
-            iae_y=st.iae_y,
-            ise_u=st.ise_u,
-            time_saturated=st.time_saturated,
+            **{name: st.integrals[i] for i, name in enumerate(_INTEGRALS)},
             peak_modal=st.peak_modal,
         )
         m = jax.tree.map(lambda v: jnp.where(done, v, jnp.nan), eqx.tree_at(lambda q: q.settled, m, jnp.nan))
         return eqx.tree_at(lambda q: q.settled, m, settled & done)
 
 
+def _select(m, a, b):
+    """`a` where m else `b`, two pytrees of one structure, as ONE select of their raveled
+    leaves (one kernel, not one per leaf)."""
+    flat_a, unravel = _ravel(a)
+    return unravel(jnp.where(m, flat_a, _ravel(b)[0]))
+
+
+def _peak_estimate(a, s_n):
+    """An estimate of max |u| over a step from its node values a (5,) alone: the vertex of the
+    parabola through the largest interior-bracketed node and its neighbours (the first step of
+    `_peak_between_nodes`, its vertex not evaluated), at least the node maximum."""
+    j = jnp.clip(jnp.argmax(a), 1, 3)
+    x0, x1, x2 = s_n[j - 1], s_n[j], s_n[j + 1]
+    f0, f1, f2 = a[j - 1], a[j], a[j + 1]
+    num = (x1 - x0) ** 2 * (f1 - f2) - (x1 - x2) ** 2 * (f1 - f0)
+    den = (x1 - x0) * (f1 - f2) - (x1 - x2) * (f1 - f0)
+    concave = (den != 0.0) & (f1 >= f0) & (f1 >= f2)
+    xv = jnp.clip(x1 - 0.5 * num / jnp.where(den != 0.0, den, 1.0), x0, x2)
+    fv = (f0 * (xv - x1) * (xv - x2) / ((x0 - x1) * (x0 - x2)) + f1 * (xv - x0) * (xv - x2) / ((x1 - x0) * (x1 - x2))
+          + f2 * (xv - x0) * (xv - x1) / ((x2 - x0) * (x2 - x1)))
+    return jnp.maximum(jnp.max(a), jnp.where(concave, fv, f1))
+
+
 def _peak_between_nodes(cl: ClosedLoop, step, u_nodes):
     """max |u| inside the step between the nodes: two steps of successive parabolic
     interpolation of |u(s)| from the best interior node and its neighbours, each vertex
     evaluated exactly (the controller on the dense state). The nodes alone sample |u| every
-    ~h/4 and miss a sharp peak by ~|u''|(h/4)²/8 (issue: 1.3 V at a 34-µs peak). A vertex that
+    ~h/4 and miss a sharp peak by ~|u''|(h/4)²/8 (1.3 V at a 34-µs peak, tests/test_peaks.py). A vertex that
     is not new (not concave: the vertex is x1) is not evaluated again: its value is f1 (the
     re-evaluation of the collapsed bracket x1 = x2 was mis-compiled by XLA:CPU's fusion
     emitters in multi-lane programs, 0.2 % above the solution's peak:
@@ -358,8 +521,9 @@ class OnlineResult(Outcome):
 
 
 def forward_mode(scenario: Scenario) -> Scenario:
-    """The scenario with its solver in forward mode (`AbstractSolver.forward_mode`): what sweeps
-    (no derivatives) and forward-mode derivatives (`jvp`, `jacfwd`) run."""
+    """The scenario with its solver in forward mode (`AbstractSolver.forward_mode`): what
+    forward-mode derivatives (`jvp`, `jacfwd`: the tuner, co-design, the studies' gradients)
+    run. Sweeps are never differentiated and run `no_derivatives`."""
     return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
 
 
@@ -378,7 +542,7 @@ def _metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> Metric
     T = float(scenario.options.T)
     ts_c = np.linspace(0.0, T, n_traj)
     return MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c),
-                           per_step=points_per_step(solver.h_max, ts_c))
+                           closed_loop=cl, per_step=points_per_step(solver.h_max, ts_c))
 
 
 def _online_result(obs: MetricsObserver, st: MetricsState, result, n_acc, n_rej, t_stop, y_stop) -> OnlineResult:

@@ -52,7 +52,7 @@ class RosenbrockSolver(AbstractSolver):
     atol: float = eqx.field(default=1e-8, static=True)
     dt0: float = eqx.field(default=1e-6, static=True)
     h_max: float = eqx.field(default=0.25, static=True)
-    adjoint: Literal["reverse", "forward"] = eqx.field(default="reverse", static=True)
+    adjoint: Literal["reverse", "forward", "none"] = eqx.field(default="reverse", static=True)
     checkpoints: int = eqx.field(default=1024, static=True)
     safety: float = eqx.field(default=0.9, static=True)
     fac_min: float = eqx.field(default=0.2, static=True)
@@ -86,10 +86,13 @@ class RosenbrockSolver(AbstractSolver):
     def observe(self, closed_loop, y0, t0, t1, observer: AbstractObserver, *, rtol, atol, max_steps):
         """Integrate from t0 to t1, feeding every accepted step to `observer`.
 
-        `adjoint="forward"`: the batch-first lane loop (`loop.integrate_lanes`); one solve is a
+        `adjoint="none"`: the batch-first lane loop (`loop.integrate_lanes`); one solve is a
         batch of one, and a `jax.vmap` of this call runs the *batch* through that loop (a
         `custom_vmap` rule: the vmapped samples become the lanes' queue, never a vmap of a
-        per-sample loop). `adjoint="reverse"`: the checkpointed one-lane loop (`loop.integrate`).
+        per-sample loop); not differentiable. `adjoint="forward"`: the same lane loop on ONE
+        lane, with no batching rule: a `jax.vmap` batches it by JAX's own rules, and
+        `jvp`/`jacfwd` go through it. `adjoint="reverse"`: the checkpointed one-lane loop
+        (`loop.integrate`).
 
         **Returns:** `(observer_state, result, num_steps, num_rejected, t_stop, y_stop)`.
         """
