@@ -13,9 +13,9 @@
      number of iterations over the steps of one solve (replayed: each lane's accepted
      steps, recorded by a `SaveGrid`-like recorder), so it does the same work it does in
      the sweep; and `both − solver`, the marginal cost.
-   Every timing is the fastest of `--repeats` calls (compilation apart).
+   The three are timed interleaved, each the fastest of `--repeats` calls (compilation apart).
 
-Usage: PYTHONPATH=. python benchmarks/step_profile.py [--lanes 256] [--repeats 3] [--label NAME]
+Usage: PYTHONPATH=. python benchmarks/step_profile.py [--lanes 256] [--repeats 5] [--label NAME] [--smoke]
 Writes benchmarks/results/step_profile.json (one entry per `--label`, kept across runs).
 """
 
@@ -127,23 +127,16 @@ class _Nothing(AbstractObserver):
         return state
 
 
-def _best(fn, *args, repeats):
-    out = C.block(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = C.block(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return min(ts), out
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--lanes", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--T", type=float, default=10.0)
     ap.add_argument("--label", default="current")
+    ap.add_argument("--smoke", action="store_true", help="T = 0.5 s, 4 lanes, 1 repeat (step_profile_smoke.json)")
     a = ap.parse_args(argv)
+    if a.smoke:
+        a.T, a.lanes, a.repeats = 0.5, 4, 1
     L = a.lanes
     sc = C.nominal(T=a.T)
     p = {k: jnp.asarray(v) for k, v in C.sample_params(L, seed=0, scenario=sc).items()}
@@ -173,13 +166,24 @@ def main(argv=None):
     both_fn = run_with(lambda s, cl: _metrics_observer(s, cl, 101))
     prof_solver = while_body_profile(solver_fn.lower(p).compile().as_text())
     prof_both = while_body_profile(both_fn.lower(p).compile().as_text())
-    t_solver, (_, n_acc, n_rej) = _best(solver_fn, p, repeats=a.repeats)
-    t_both, _ = _best(both_fn, p, repeats=a.repeats)
+    _, n_acc, n_rej = C.block(solver_fn(p))
+    C.block(both_fn(p))
     iters = int(np.max(np.asarray(n_acc) + np.asarray(n_rej)))  # the loop runs until its slowest lane ends
     per = lambda t: t / (iters * L) * 1e6
-
     # The observer alone: the accepted steps of each lane replayed through MetricsObserver.update.
-    obs_us = _observer_alone(sc, p, L, iters, a.repeats)
+    replay, rec = _observer_replay(sc, p, iters)
+    C.block(replay(p, rec))
+    # Interleaved (solver, both, observer, solver, ...), the fastest of each: on a shared
+    # machine the three see the same load.
+    times = {"solver": [], "both": [], "observer": []}
+    for _ in range(a.repeats):
+        for name, call in (("solver", lambda: solver_fn(p)), ("both", lambda: both_fn(p)),
+                           ("observer", lambda: replay(p, rec))):
+            t0 = time.perf_counter()
+            C.block(call())
+            times[name].append(time.perf_counter() - t0)
+    t_solver, t_both = min(times["solver"]), min(times["both"])
+    obs_us = per(min(times["observer"]))
 
     row = dict(label=a.label, lanes=L, iterations=iters, mean_accepted=float(np.mean(n_acc)),
                mean_rejected=float(np.mean(n_rej)), compile_s=compile_s,
@@ -200,18 +204,19 @@ def main(argv=None):
                         both=row["us_per_lane_step_both"], both_minus_solver=row["us_per_lane_step_both_minus_solver"],
                         observer_over_solver=row["observer_share_of_solver"])],
                   ["solver", "observer_alone", "both", "both_minus_solver", "observer_over_solver"])
-    path = C.RESULTS / "step_profile.json"
+    path = C.RESULTS / ("step_profile_smoke.json" if a.smoke else "step_profile.json")
     old = json.loads(path.read_text()) if path.exists() else {}
     runs = old.get("runs", {})
     runs[a.label] = row
-    C.write_json("step_profile", dict(runs=runs), smoke=False)
+    path = C.write_json("step_profile", dict(runs=runs, note=old.get("note", "")), smoke=a.smoke)
     print(f"wrote {path}")
 
 
-def _observer_alone(sc, p, L, iters, repeats):
-    """µs per lane-step of `MetricsObserver.update` alone: a loop of `iters` iterations on L
-    lanes, iteration i handing each lane its i-th accepted step of the same solve (recorded
-    first), so the observer sees the step sequence it sees in the sweep."""
+def _observer_replay(sc, p, iters):
+    """`MetricsObserver.update` alone (a jitted function of (p, recorded steps)): a loop of
+    `iters` iterations on the lanes, iteration i handing each lane its i-th accepted step of
+    the same solve (recorded first), so the observer sees the step sequence it sees in the
+    sweep. The replay's per-lane reads of the recorded steps are part of its cost."""
     from jaxfin._solver.loop import Step
 
     opts = sc.options
@@ -260,9 +265,7 @@ def _observer_alone(sc, p, L, iters, repeats):
             return eqx.filter_vmap(one, in_axes=(eqx.if_array(0),) * 5)(obs, cl, st, rec, rec[0])
         return jax.lax.fori_loop(0, iters, body, st)
 
-    fn = jax.jit(replay)
-    t, _ = _best(fn, p, rec, repeats=repeats)
-    return t / (iters * L) * 1e6
+    return jax.jit(replay), rec
 
 
 if __name__ == "__main__":

@@ -201,6 +201,7 @@ def main(argv=None):
     ap.add_argument("--n1", type=int, default=256)
     ap.add_argument("--n2", type=int, default=2304)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-gradient", action="store_true", help="the forward rows only (skip the gradient section)")
     a = ap.parse_args(argv)
     T, n_traj = (0.5, 51) if a.smoke else (10.0, 101)
     n, n1, n2, rep = (2, 4, 8, 1) if a.smoke else (a.n, a.n1, a.n2, a.repeats)
@@ -269,6 +270,18 @@ def main(argv=None):
     for x in rows:
         x["ratio_vs_jaxfin"] = x["per_sample_ms"] / best_jax
     best_ros = min(x["per_sample_ms"] for x in rows if x["side"].startswith("casadi rosenbrock"))
+
+    if a.no_gradient:
+        C.print_table(rows, ["side", "rtol", "per_sample_ms", "ratio_vs_jaxfin", "max_theta_err_deg", "max_u_err_V",
+                             "accuracy_ok"])
+        print(f"\njaxfin sweep (best row) vs best casadi rosenbrock: {best_ros / best_jax:.2f}x "
+              f"(default rtol: {best_ros / (per_jax * 1e3):.2f}x); compile: sweep {compile_s:.1f} s")
+        out = dict(n=n, n1=n1, n2=n2, T=T, n_traj=n_traj, batch_size=B, compile_sweep_s=compile_s, reference_s=ref_s,
+                   sweep_n1_s=t1, sweep_n2_s=t2, marginal_ms_per_sample=per_jax * 1e3, rows=rows, ladders=ladders,
+                   speedup_vs_best_rosenbrock=best_ros / best_jax, speedup_default_rtol=best_ros / (per_jax * 1e3),
+                   jaxfin_ladder=jax_ladder, gradient=None, casadi=ca.__version__)
+        print("wrote", C.write_json("vs_peers", out, a.smoke))
+        return
 
     # Gradient of the ensemble mean ISE: jaxfin (tuner's forward mode) vs CasADi nfwd = 4.
     loss = G.make_loss(sc, {k: jnp.asarray(v) for k, v in p.items()})

@@ -128,7 +128,7 @@ def test_peak_voltage_is_the_continuous_peak_in_simulate_tune_and_sweep(case, tm
 
 
 def test_peak_voltage_meets_the_standard_at_the_default_tolerances(tmp_path):
-    """The issue's "angle" case (n = 5 elements, α = 0, μ = 0.45, Γ = 6e7) at the DEFAULT
+    """The "angle" case (n = 5 elements, α = 0, μ = 0.45, Γ = 6e7) at the DEFAULT
     tolerances: its |u| peaks at ≈ 34 µs, and `jaxfin simulate`'s peak must meet the accuracy
     standard (1e-5·max|u| + 1e-3 V) against the independent numpy model's dense Radau solve
     (tests/reference.py, rtol 1e-10). Before u was under error control (and the peak located
