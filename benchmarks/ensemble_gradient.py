@@ -12,7 +12,7 @@ Routes (ms per sample, compile apart, the fastest of `--repeats` warm calls):
 Each Jacobian is checked against central differences of the per-sample forward (ε = 1e-4).
 Run it on two trees (PYTHONPATH) with `--tag` to compare them: the JSON keeps the gradients.
 
-Usage: PYTHONPATH=. python benchmarks/ensemble_gradient.py [--smoke] [--n 16] [--tag TAG] [--no-reverse]
+Usage: python -m benchmarks.ensemble_gradient [--smoke] [--n 16] [--tag TAG] [--no-reverse]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common as C
+from benchmarks import _common as C
 import jaxfin
 from gradient import with_gains
 
