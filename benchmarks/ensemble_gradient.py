@@ -27,7 +27,7 @@ import numpy as np
 
 from benchmarks import _common as C
 import jaxfin
-from gradient import with_gains
+from benchmarks.gradient import with_gains
 
 try:
     from jaxfin._ensemble_metrics import simulate_metrics_batch
