@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._online import OnlineResult, _metrics_observer, _online_result, simulate_metrics
+from ._online import OnlineResult, metrics_observer, online_result, simulate_metrics
 from ._scenario import Scenario
 from ._solver import RosenbrockSolver
 from ._solver.loop import Controls, integrate_lanes, result_of
@@ -71,7 +71,7 @@ def simulate_metrics_batch(scenarios: Scenario, n_traj: int = 101, *, plants=Non
     _batch_size(scenarios)
     opts = scenarios.options
     cl_q = eqx.filter_vmap(lambda s, p: s.closed_loop(p))(scenarios, plants)
-    obs_q = eqx.filter_vmap(lambda s, c: _metrics_observer(s, c, n_traj))(scenarios, cl_q)
+    obs_q = eqx.filter_vmap(lambda s, c: metrics_observer(s, c, n_traj))(scenarios, cl_q)
     y0_q = eqx.filter_vmap(lambda c: c.init())(cl_q)
     rtol, atol = opts.tolerances
     k = _controls(solver, rtol, atol, opts.max_steps)
@@ -79,5 +79,5 @@ def simulate_metrics_batch(scenarios: Scenario, n_traj: int = 101, *, plants=Non
     st, code, n_acc, n_rej, t_stop, y_stop = integrate_lanes(
         TABLEAUS[solver.method], cl_q, y0_q, jnp.asarray(0.0, dtype=y0_q.dtype), jnp.asarray(T, dtype=y0_q.dtype), obs_q, k,
         n_lanes=solver.n_lanes)
-    return eqx.filter_vmap(lambda o, s, c, a, r, t, y: _online_result(o, s, result_of(c), a, r, t, y))(
+    return eqx.filter_vmap(lambda o, s, c, a, r, t, y: online_result(o, s, result_of(c), a, r, t, y))(
         obs_q, st, code, n_acc, n_rej, t_stop, y_stop)

@@ -48,7 +48,7 @@ from ._scenario import Scenario
 from ._solver import AbstractObserver
 from ._solver.base import Outcome
 from ._solver.loop import UNROLL, SaveGrid, ScalarStep, Step
-from ._solver.rodas4 import _msum
+from ._small import msum as _msum
 from ._solver.rosenbrock import points_per_step
 
 # Gauss–Lobatto 5-point rule on [0, 1].
@@ -534,7 +534,7 @@ def no_derivatives(scenario: Scenario) -> Scenario:
     return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.no_derivatives())
 
 
-def _metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> MetricsObserver:
+def metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> MetricsObserver:
     solver = scenario.options.solver
     if not solver.supports_observers:
         raise TypeError(f"simulate_metrics: the solver {type(solver).__name__} cannot feed observers (no `observe`); "
@@ -545,7 +545,7 @@ def _metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> Metric
                            closed_loop=cl, per_step=points_per_step(solver.h_max, ts_c))
 
 
-def _online_result(obs: MetricsObserver, st: MetricsState, result, n_acc, n_rej, t_stop, y_stop) -> OnlineResult:
+def online_result(obs: MetricsObserver, st: MetricsState, result, n_acc, n_rej, t_stop, y_stop) -> OnlineResult:
     done = result == diffrax.RESULTS.successful
     return OnlineResult(
         metrics=obs.metrics(st, st.theta_c[-1], done),
@@ -574,11 +574,11 @@ def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> On
     """
     opts = scenario.options
     cl = scenario.closed_loop(plant)
-    obs = _metrics_observer(scenario, cl, n_traj)
+    obs = metrics_observer(scenario, cl, n_traj)
     rtol, atol = opts.tolerances
     st, *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
                                        max_steps=opts.max_steps)
-    return _online_result(obs, st, *outcome)
+    return online_result(obs, st, *outcome)
 
 
 class GainPeaks(AbstractObserver):
@@ -624,10 +624,10 @@ def simulate_with_metrics(scenario: Scenario) -> tuple[Solution, OnlineResult]:
     cl = scenario.closed_loop()
     ts = opts.ts
     obs = _Both(grid=SaveGrid(ts=jnp.asarray(ts), per_step=points_per_step(opts.solver.h_max, ts)),
-                online=_metrics_observer(scenario, cl, 2), gains=GainPeaks())
+                online=metrics_observer(scenario, cl, 2), gains=GainPeaks())
     rtol, atol = opts.tolerances
     (ys, st, nu_peak), *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
                                                       max_steps=opts.max_steps)
     sol = make_solution(cl, jnp.asarray(ts), ys, *outcome)
-    return sol, eqx.tree_at(lambda r: r.peak_nu, _online_result(obs.online, st, *outcome), nu_peak,
+    return sol, eqx.tree_at(lambda r: r.peak_nu, online_result(obs.online, st, *outcome), nu_peak,
                             is_leaf=lambda x: x is None)

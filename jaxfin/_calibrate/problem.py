@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from .._study.param_box import Box, apply_values, from_unit_box
-from .._online import _metrics_observer
+from .._online import metrics_observer
 from .._solver import AbstractObserver
 from .observe import SampleObserver
 
@@ -124,7 +124,7 @@ def experiment_outputs(x, sc, ts, spec: CalibrationSpec):
         mv = jnp.stack([st[FINAL_VALUES[k][0], m] * FINAL_VALUES[k][1] for k in spec.metrics])
         return st[:, :m], mv, result == diffrax.RESULTS.successful
     samples = SampleObserver(ts=ts)
-    online = _metrics_observer(s, cl, 2) if spec.has_targets else None
+    online = metrics_observer(s, cl, 2) if spec.has_targets else None
     if spec.has_data and spec.has_targets:
         obs = _Pair(samples=samples, online=online)
     else:

@@ -19,6 +19,7 @@ from .._io import scenario_from_dict
 from .._online import forward_mode
 from .._params import BY_TOML
 from .._study.scenarios import stack_scenarios
+from .._study.param_box import logit
 from .._validate import JaxfinWarning
 from .config import SIGNAL_UNITS, SIGNALS, Calibration, parse_calibration, read_calibration
 from .gof import goodness_of_fit
@@ -36,11 +37,6 @@ MESH_SHIFT = 1.0  # the mesh check warns where a parameter moves by more than th
 UNIT_RATIO = 10.0  # a signal whose data RMS is this far (either way) from the model's at the start gets a unit hint
 _COMPILED: set = set()
 _start_residuals = eqx.filter_jit(residuals_x)
-
-
-def _logit(z):
-    z = np.clip(z, 1e-9, 1 - 1e-9)
-    return np.log(z) - np.log1p(-z)
 
 
 def build(cal: Calibration, sigma: dict[str, float]) -> tuple[CalibrationSpec, Arrays]:
@@ -104,7 +100,7 @@ def unpack(r, arrays: Arrays):
 def _fit_starts(spec, arrays, zs):
     out = []
     for z in zs:
-        fit = solve(jnp.asarray(_logit(z)), arrays, spec)
+        fit = solve(jnp.asarray(logit(z)), arrays, spec)
         out.append(jax.device_get(fit))
         _interrupt.check()  # a Ctrl-C swallowed during the compilation (in a gc callback) stops here
     return out
@@ -272,7 +268,7 @@ def profile_likelihood(cal: Calibration, spec: CalibrationSpec, arrays: Arrays, 
                 z = v.to_unit(x)
                 if not 1e-9 < z < 1 - 1e-9:
                     break  # beyond the box: the profile ends there
-                wj = float(_logit(z))
+                wj = float(logit(z))
                 a = eqx.tree_at(lambda a: (a.pinned, a.w_pinned), arrays,
                                 (jnp.arange(len(names)) == j, jnp.zeros(len(names)).at[j].set(wj)))
                 f = jax.device_get(solve(jnp.asarray(w_prev).at[j].set(wj), a, spec))
@@ -316,7 +312,7 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
     if spec.has_data:
         # The data's magnitude against the model's at the start, before the fit: a column in
         # another unit (θ in degrees, u in kV) fits to nonsense at the bounds, or not at all.
-        r_start = jax.device_get(_start_residuals(to_x(jnp.asarray(_logit(zs[0])), spec, arrays.box), arrays, spec))
+        r_start = jax.device_get(_start_residuals(to_x(jnp.asarray(logit(zs[0])), spec, arrays.box), arrays, spec))
         _interrupt.check()
         hints = unit_hints(cal, unpack(r_start, arrays)[0])
         for h in hints:
@@ -329,7 +325,7 @@ def run_calibration(cal: Calibration, *, log=None) -> CalibrationRun:
     fits = _fit_starts(spec, arrays, zs)
     cost = lambda f: 0.5 * float(np.sum(np.asarray(f.r) ** 2))
     best = min(range(len(fits)), key=lambda i: cost(fits[i]))
-    per_start = [{"start": {n: float(x) for n, x in zip(names, np.asarray(to_x(jnp.asarray(_logit(z)), spec, arrays.box)))},
+    per_start = [{"start": {n: float(x) for n, x in zip(names, np.asarray(to_x(jnp.asarray(logit(z)), spec, arrays.box)))},
                   "estimate": {n: float(x) for n, x in zip(names, np.asarray(f.x))}, "cost": cost(f),
                   "steps": int(f.steps), "converged": bool(f.ok)} for z, f in zip(zs, fits)]
     fit = fits[best]

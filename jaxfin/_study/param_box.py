@@ -145,6 +145,15 @@ class Box(NamedTuple):
     high: jax.Array  # (d,)
 
 
+def logit(z):
+    """The inverse of the sigmoid that maps unbounded coordinates into a box (or (0, 1)):
+    ln z − ln(1 − z), z clipped to [1e-9, 1 − 1e-9] so a start on a bound stays finite
+    (log1p keeps the digits of 1 − z near 1). Host-side (numpy); shared by tuning's μ/μ_max
+    and calibration's unit-box starts."""
+    z = np.clip(np.asarray(z, dtype=np.float64), 1e-9, 1 - 1e-9)
+    return np.log(z) - np.log1p(-z)
+
+
 def box_of(dvars: tuple[BoxedParameter, ...]) -> Box:
     return Box(low=jnp.asarray([v.low for v in dvars], jnp.float64), high=jnp.asarray([v.high for v in dvars], jnp.float64))
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import equinox as eqx
@@ -24,10 +23,6 @@ class Constants(NamedTuple):
     base_nu0: jax.Array  # (3,) ν̂(0) at the start [V/(rad/s), ...]
     base_gamma: jax.Array  # (3, 3) Γ of the scenario (used when gamma = "fixed")
     base_gamma_p: jax.Array  # (3, 3)
-
-
-def _logit(x):
-    return math.log(x / (1.0 - x))
 
 
 def params_to_gains(params: dict, consts: Constants, cfg: TuneConfig, mu_fixed) -> dict:

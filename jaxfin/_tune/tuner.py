@@ -34,7 +34,8 @@ from .loss import (
     spr_penalty,
 )
 from .._study.optim import make_optimizer
-from .params import Constants, _logit, apply_gains, params_to_gains
+from .._study.param_box import logit
+from .params import Constants, apply_gains, params_to_gains
 
 
 class EnsembleEval(NamedTuple):
@@ -165,7 +166,7 @@ class Tuner:
                 raise ValueError(f"tune.mu_init = {cfg.mu_init!r} is not in (0, mu_max = {mu_max:.6g}) [1/s]")
         params: dict = {}
         if cfg.tune_mu:
-            params["a_mu"] = jnp.asarray(_logit(mu0 / mu_max))
+            params["a_mu"] = jnp.asarray(logit(mu0 / mu_max))
         G = np.asarray(c.Gamma)
         if cfg.gamma == "diagonal":
             d = np.diag(G)
