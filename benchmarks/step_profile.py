@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import _common as C
-from jaxfin._online import _metrics_observer, no_derivatives
+from jaxfin._online import metrics_observer, no_derivatives
 from jaxfin._solver import AbstractObserver
 from jaxfin._sweep.engine import evaluate_params
 
@@ -163,7 +163,7 @@ def main(argv=None):
         return jax.jit(jax.vmap(one))
 
     solver_fn = run_with(lambda s, cl: _Nothing())
-    both_fn = run_with(lambda s, cl: _metrics_observer(s, cl, 101))
+    both_fn = run_with(lambda s, cl: metrics_observer(s, cl, 101))
     prof_solver = while_body_profile(solver_fn.lower(p).compile().as_text())
     prof_both = while_body_profile(both_fn.lower(p).compile().as_text())
     _, n_acc, n_rej = C.block(solver_fn(p))
@@ -253,7 +253,7 @@ def _observer_replay(sc, p, iters):
         def one_lane_setup(q):
             s = C.with_params(sc, q)
             cl = s.closed_loop()
-            return cl, _metrics_observer(s, cl, 101)
+            return cl, metrics_observer(s, cl, 101)
         cl, obs = eqx.filter_vmap(one_lane_setup)(q)
         st = eqx.filter_vmap(lambda o, c: o.init(c, jnp.zeros(()), c.init()))(obs, cl)
 

@@ -1,55 +1,22 @@
-"""Metrics computed inside the time loop, from each accepted step's dense output.
-
-`simulate_metrics(scenario)` is the path of sweeps and tuning: it returns the `Metrics` of
-`compute_metrics` (same definitions, see `_metrics.py`) and θ(t), u(t) on a coarse grid,
-without ever storing the trajectory, so its cost and memory do not depend on the step count.
-
-Per accepted step [t₀, t₁] (`MetricsObserver.update`), with s ∈ [0, 1] the step's fraction:
-- θ(s) = c₀·η(s) is RODAS4's cubic dense output (exact within the method's interpolant);
-- the controller signals (u, ỹ, u_cmd, θ_cmd(t), θ_ref) are evaluated at the 5 Gauss–Lobatto
-  nodes s = 0, (1 ∓ √(3/7))/2, 1/2, 1 (the s = 0 values are the previous step's s = 1);
-- integrals (ISE, IAE, ∫u², time saturated) use the 5-point Lobatto rule (exact for
-  polynomials of degree 7, so ∫(θ − θ_cmd)² is exact for a constant command);
-- peaks (|u|, overshoot, |η_i|) are maxima over the nodes;
-- the settling time is the last exit from the band |θ − θ_cmd,f| ≤ 0.02|θ_cmd,f|, the
-  rise-time crossings the first times θ reaches 10 % / 90 % of θ_cmd,f: each is *detected*
-  per step (a sign change between node values) and the bracketing step's cubic θ(s) is kept
-  (`_Bracket`: t₀, h, the two nodes, θ's four dense-output coefficients); it is *located*
-  once, after the loop (`MetricsObserver.metrics`), by bisection of that cubic;
-- the peak |u| likewise: per step the node maximum (a running max) and a cheap estimate of
-  the step's peak (the vertex of the parabola through the best node and its neighbours, no
-  evaluation); the two steps with the largest estimates are kept whole and refined once,
-  after the loop (`_peak_between_nodes`: each vertex evaluated exactly on the dense state);
-- θ(6 s) is read from the step that contains t = 6 s (NaN when T < 6 s: not reached); the coarse θ, u grid from the steps
-  that contain its times (θ exactly, u by the quartic through the 5 node values), the next
-  grid index carried per lane (the grid is monotone: no search).
-
-So each step does fixed O(1) work, with no loop inside it. Steps without RODAS4's dense-output
-form (`DiffraxSolver`'s `DenseStep`) keep nothing: their crossings and peaks are located in
-the step itself.
-"""
+"""The metrics observer: what one accepted step adds to every metric (the package's docstring
+says how), and where the crossings and the peak |u| are located after the loop."""
 
 from __future__ import annotations
 
 import math
 
-import diffrax
 import equinox as eqx
 import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree as _ravel
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
-from ._closed_loop import ClosedLoop, Solution, make_solution
-from ._metrics import Metrics
-from ._scenario import Scenario
-from ._solver import AbstractObserver
-from ._solver.base import Outcome
-from ._solver.loop import UNROLL, SaveGrid, ScalarStep, Step
-from ._small import msum as _msum
-from ._solver.rosenbrock import points_per_step
+from .._closed_loop import ClosedLoop
+from .._metrics import Metrics
+from .._small import msum as _msum
+from .._solver import AbstractObserver
+from .._solver.loop import UNROLL, ScalarStep, Step
 
 # Gauss–Lobatto 5-point rule on [0, 1].
 _R = math.sqrt(3.0 / 7.0)
@@ -497,137 +464,3 @@ def _lagrange(i, s):
         if m != i:
             out = out * (s - xm) / (_NODES[i] - xm)
     return out
-
-
-class OnlineResult(Outcome):
-    """`simulate_metrics`' output.
-
-    **Fields:** `metrics` (`Metrics`), `t` (n_traj,) [s], `theta` [rad] and `u` [V] on it,
-    `result` (`diffrax.RESULTS`; its word: `outcome`), `num_steps`, `num_rejected`, and
-    `t_stop` [s], `y_stop` where the integration ended (see `Solution`); `peak_nu` max |ν̂ᵢ|
-    over the continuous solution (`GainPeaks`; filled by `simulate_with_metrics` only).
-    """
-
-    metrics: Metrics
-    t: Float[Array, " n_traj"]
-    theta: Float[Array, " n_traj"]
-    u: Float[Array, " n_traj"]
-    result: object
-    num_steps: Int[Array, ""]
-    num_rejected: Int[Array, ""]
-    t_stop: Float[Array, ""] = None
-    y_stop: Float[Array, " n_state"] = None
-    peak_nu: Float[Array, "3"] | None = None  # max |ν̂ᵢ| (simulate_with_metrics only)
-
-
-def forward_mode(scenario: Scenario) -> Scenario:
-    """The scenario with its solver in forward mode (`AbstractSolver.forward_mode`): what
-    forward-mode derivatives (`jvp`, `jacfwd`: the tuner, co-design, the studies' gradients)
-    run. Sweeps are never differentiated and run `no_derivatives`."""
-    return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.forward_mode())
-
-
-def no_derivatives(scenario: Scenario) -> Scenario:
-    """The scenario with its solver set up for runs that are never differentiated
-    (`AbstractSolver.no_derivatives`): `RosenbrockSolver`'s batch rule hands a `vmap` of
-    solves whole to the batch-first lane loop. What the sweep and the single runs use."""
-    return eqx.tree_at(lambda s: s.options.solver, scenario, scenario.options.solver.no_derivatives())
-
-
-def metrics_observer(scenario: Scenario, cl: ClosedLoop, n_traj: int) -> MetricsObserver:
-    solver = scenario.options.solver
-    if not solver.supports_observers:
-        raise TypeError(f"simulate_metrics: the solver {type(solver).__name__} cannot feed observers (no `observe`); "
-                        "use RosenbrockSolver or DiffraxSolver")
-    T = float(scenario.options.T)
-    ts_c = np.linspace(0.0, T, n_traj)
-    return MetricsObserver(cmd_final=cl.controller.final_command, t_end=jnp.asarray(T), ts=jnp.asarray(ts_c),
-                           closed_loop=cl, per_step=points_per_step(solver.h_max, ts_c))
-
-
-def online_result(obs: MetricsObserver, st: MetricsState, result, n_acc, n_rej, t_stop, y_stop) -> OnlineResult:
-    done = result == diffrax.RESULTS.successful
-    return OnlineResult(
-        metrics=obs.metrics(st, st.theta_c[-1], done),
-        t=obs.ts,
-        theta=jnp.where(done, st.theta_c, jnp.nan),
-        u=jnp.where(done, st.u_c, jnp.nan),
-        result=result,
-        num_steps=n_acc,
-        num_rejected=n_rej,
-        t_stop=t_stop,
-        y_stop=y_stop,
-    )
-
-
-@eqx.filter_jit
-def simulate_metrics(scenario: Scenario, n_traj: int = 101, *, plant=None) -> OnlineResult:
-    """Metrics and a coarse θ(t), u(t) of one scenario, computed online (no trajectory kept).
-
-    Pure, jittable and vmappable like `simulate`; differentiable in the solver's adjoint mode
-    (`RosenbrockSolver(adjoint="forward")` for `jax.jvp`/`jacfwd`). Every solver runs it from
-    its continuous solution: `RosenbrockSolver` from RODAS4's dense output, `DiffraxSolver`
-    from the diffrax solver's own interpolant (`DiffraxSolver.observe`); never a save grid.
-    `n_traj` (static): points of the coarse θ, u grid on [0, T], read from the dense output
-    (2: just the ends, the cheapest). `plant`: the scenario's `modal()`, when the caller has
-    it already (one eigensolve per sample).
-    """
-    opts = scenario.options
-    cl = scenario.closed_loop(plant)
-    obs = metrics_observer(scenario, cl, n_traj)
-    rtol, atol = opts.tolerances
-    st, *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
-                                       max_steps=opts.max_steps)
-    return online_result(obs, st, *outcome)
-
-
-class GainPeaks(AbstractObserver):
-    """max |ν̂ᵢ(t)| over the run (3,), from the dense output at the 5 Lobatto nodes of every
-    accepted step, as the voltage peak (never a save grid)."""
-
-    def init(self, cl, t0, y0):
-        return jnp.abs(cl.split(y0)[2][:3])
-
-    def buffers(self, state):
-        return ()
-
-    def update(self, cl, state, step, accept):
-        nodes = jnp.stack([jnp.abs(cl.split(step.at(s))[2][:3]) for s in _NODES[1:]])
-        return jnp.where(accept, jnp.maximum(state, jnp.max(nodes, axis=0)), state)
-
-
-class _Both(AbstractObserver):
-    """A save grid, the online metrics and the gains' peaks, fed the same steps."""
-
-    grid: SaveGrid
-    online: MetricsObserver
-    gains: GainPeaks
-
-    def init(self, cl, t0, y0):
-        return (self.grid.init(cl, t0, y0), self.online.init(cl, t0, y0), self.gains.init(cl, t0, y0))
-
-    def buffers(self, state):
-        return (self.grid.buffers(state[0]), self.online.buffers(state[1]))
-
-    def update(self, cl, state, step, accept):
-        return (self.grid.update(cl, state[0], step, accept), self.online.update(cl, state[1], step, accept),
-                self.gains.update(cl, state[2], step, accept))
-
-
-@eqx.filter_jit
-def simulate_with_metrics(scenario: Scenario) -> tuple[Solution, OnlineResult]:
-    """`simulate(scenario)` (the trajectory on the save grid) and `simulate_metrics(scenario,
-    2)` (the metrics of the continuous solution) from ONE solve: both observers watch the same
-    steps, and the gains' peaks max |ν̂ᵢ| (`OnlineResult.peak_nu`). What `jaxfin simulate`,
-    `reproduce` and `compare` run."""
-    opts = scenario.options
-    cl = scenario.closed_loop()
-    ts = opts.ts
-    obs = _Both(grid=SaveGrid(ts=jnp.asarray(ts), per_step=points_per_step(opts.solver.h_max, ts)),
-                online=metrics_observer(scenario, cl, 2), gains=GainPeaks())
-    rtol, atol = opts.tolerances
-    (ys, st, nu_peak), *outcome = opts.solver.observe(cl, cl.init(), 0.0, float(opts.T), obs, rtol=rtol, atol=atol,
-                                                      max_steps=opts.max_steps)
-    sol = make_solution(cl, jnp.asarray(ts), ys, *outcome)
-    return sol, eqx.tree_at(lambda r: r.peak_nu, online_result(obs.online, st, *outcome), nu_peak,
-                            is_leaf=lambda x: x is None)
