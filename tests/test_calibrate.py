@@ -33,7 +33,8 @@ import jaxfin
 from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
 from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
-from jaxfin._calibrate.run import MESH_SHIFT, Z_95, _logit, build, covariance, refined, unpack
+from jaxfin._calibrate.run import MESH_SHIFT, Z_95, build, covariance, refined, unpack
+from jaxfin._study.param_box import logit
 from jaxfin._calibrate.quasi_random import sobol_sequence
 from jaxfin._cli import main
 from jaxfin._distributions import sample_parameters
@@ -130,7 +131,7 @@ def test_coverage_of_the_95_percent_intervals(bench):
     cal, run, spec, arrays = bench
     truth = np.array(list(TRUTH.values()))
     z = np.array([v.to_unit(TRUTH[v.name]) for v in cal.params])
-    w_truth = jnp.asarray(_logit(z))
+    w_truth = jnp.asarray(logit(z))
     model = np.nan_to_num(np.stack(run.trajectories["initial"]))  # the model at the truth (run's start)
     w = np.asarray(arrays.w)
     pm = np.asarray(arrays.pm).copy()

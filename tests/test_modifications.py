@@ -462,7 +462,10 @@ def test_toml_keys_build_and_round_trip():
     sc, _ = scenario_from_dict(FULL)
     c = sc.controller
     assert (c.modification, c.projection, c.anti_windup, c.amp_lag) == ("e", "ellipsoid", "augmented", True)
-    assert c.measurement.delay_states and c.measurement.horizon == 4.0 and c.n_state == 8
+    # The delay's Padé order is chosen from the plant's highest mode (ω_max·τ ≈ 2.1 rad here, where
+    # order 1 is tens of degrees short): 2 states per order, one set per measured channel (θ, θ̇).
+    assert c.measurement.delay_states and c.measurement.horizon == 4.0 and c.measurement.pade_order >= 2
+    assert c.n_state == 6 + 2 * c.measurement.pade_order
     assert float(c.command(2.0)) == pytest.approx(math.radians(5.0))
     assert float(sc.maneuver.alpha(1.0)) == pytest.approx(-2.5)
     back, _ = scenario_from_dict(scenario_to_dict(sc))
