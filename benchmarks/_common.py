@@ -93,8 +93,8 @@ def block(x):
     return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
 
 
-def time_call(fn, *args, repeats: int = 3):
-    """(compile+first-call seconds, median of `repeats` warm calls, last output)."""
+def time_call(fn, *args, repeats: int = 3, reduce=statistics.median):
+    """(compile+first-call seconds, `reduce` (the median, or `min`) of `repeats` warm calls, last output)."""
     t0 = time.perf_counter()
     out = block(fn(*args))
     first = time.perf_counter() - t0
@@ -103,7 +103,7 @@ def time_call(fn, *args, repeats: int = 3):
         t0 = time.perf_counter()
         out = block(fn(*args))
         times.append(time.perf_counter() - t0)
-    return first, statistics.median(times), out
+    return first, reduce(times), out
 
 
 def machine_info() -> dict:

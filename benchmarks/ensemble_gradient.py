@@ -18,7 +18,6 @@ Usage: python -m benchmarks.ensemble_gradient [--smoke] [--n 16] [--tag TAG] [--
 from __future__ import annotations
 
 import argparse
-import time
 
 import equinox as eqx
 import jax
@@ -33,19 +32,6 @@ try:
     from jaxfin._ensemble_metrics import simulate_metrics_batch
 except ImportError:  # a tree without the batch route (the baseline)
     simulate_metrics_batch = None
-
-
-def timed(fn, x, repeats):
-    """(compile + first call seconds, fastest warm call seconds, output)."""
-    t0 = time.perf_counter()
-    out = C.block(fn(x))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = C.block(fn(x))
-        best = min(best, time.perf_counter() - t0)
-    return first, best, out
 
 
 def main(argv=None):
@@ -90,7 +76,7 @@ def main(argv=None):
 
     rows, grads = [], {}
     for name, fn in routes.items():
-        c, t, out = timed(fn, theta, rep)
+        c, t, out = C.time_call(fn, theta, repeats=rep, reduce=min)
         row = dict(route=name, per_sample_ms=t / N * 1e3, compile_s=c)
         if isinstance(out, tuple):
             grads[name] = np.asarray(out[1]).tolist()

@@ -33,7 +33,8 @@ import jaxfin
 from jaxfin._calibrate import read_calibration, run_calibration
 from jaxfin._calibrate.outputs import POSTERIOR_TOML, write_outputs
 from jaxfin._calibrate.problem import dx_dw, residuals_x, solve
-from jaxfin._calibrate.run import MESH_SHIFT, Z_95, build, covariance, refined, unpack
+from jaxfin._calibrate.identifiability import covariance
+from jaxfin._calibrate.run import MESH_SHIFT, Z_95, build, refined, unpack
 from jaxfin._study.param_box import logit
 from jaxfin._calibrate.quasi_random import sobol_sequence
 from jaxfin._cli import main
@@ -357,7 +358,7 @@ def test_correlation_table_is_validated_and_refused_by_independent_studies():
 # ---------------------------------------------------------------------------------------
 # The bench-data reader: column maps, extra columns, NaN rows, clock offsets, separators.
 
-from jaxfin._calibrate.config import DataFormat, read_data  # noqa: E402
+from jaxfin._calibrate.data import DataFormat, read_data  # noqa: E402
 
 _ROWS = [(0.0, 0.0, 0.0), (0.001, 0.0015, 1.25), (0.002, 0.0025, 2.5)]
 

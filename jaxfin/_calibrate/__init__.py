@@ -27,9 +27,10 @@ writes no posterior unless accepted); a parameter on its bound is held out of th
 and reported so; a mesh check (a refit from the estimate at n_elements + 1, the shift in
 standard errors).
 
-Modules: `config` (the file and the data reader), `observe` (`SampleObserver`: the signals
+Modules: `config` (the calibration file), `data` (the bench CSV reader), `observe` (`SampleObserver`: the signals
 at the measurement times from the dense output), `problem` (residuals, the compiled LM
-solve), `quasi_random` (the starts), `gof` (the χ² test), `run` (`run_calibration`, `calibrate`), `result`
+solve), `quasi_random` (the starts), `gof` (the χ² test), `identifiability` (the covariance and the
+named weak combinations), `run` (`run_calibration`, `calibrate`), `result`
 (`CalibrationRun`), `outputs` (files; imported by the CLI only, as it draws).
 """
 

@@ -12,8 +12,6 @@ of measurement times, not steps × grid points.
 from __future__ import annotations
 
 import diffrax
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float

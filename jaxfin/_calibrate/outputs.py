@@ -5,7 +5,6 @@ the calibrated robustness study). Not imported by `jaxfin._calibrate` itself: it
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import jax.numpy as jnp
